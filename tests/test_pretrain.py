@@ -3,6 +3,7 @@ import dataclasses
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from vlm2vla_lab.models import chat_prompt, load
@@ -64,3 +65,78 @@ def test_same_seed_same_run(tmp_path):
     a = pretrain(_cfg(tmp_path / "a", steps=6, eval_every=100, log_every=3), seed=2, progress=False)
     b = pretrain(_cfg(tmp_path / "b", steps=6, eval_every=100, log_every=3), seed=2, progress=False)
     assert read_metrics(a)[0].loss.tolist() == read_metrics(b)[0].loss.tolist()
+
+
+def test_token_targets_mark_each_visible_object_and_its_colour():
+    from vlm2vla_lab.pretrain import VisionTargets
+    from vlm2vla_lab.sim.env import SEGMENT_CLASSES
+    from vlm2vla_lab.sim.scene import COLOUR_RGBA
+    from vlm2vla_lab.world import render_scenes, token_targets
+
+    n_cls = len(SEGMENT_CLASSES) - 1
+    for sc in render_scenes(range(6), 64, labels=True):
+        t = token_targets(sc, 4)
+        assert t.shape == (16, n_cls + len(COLOUR_RGBA)) and set(np.unique(t)) <= {0.0, 1.0}
+        for obj in sc.layout.objects:
+            c = SEGMENT_CLASSES.index(obj)
+            if (sc.labels == c).sum() >= 8:  # clearly visible
+                cells = t[:, c - 1] > 0
+                assert cells.any(), obj
+                assert t[cells, n_cls + list(COLOUR_RGBA).index(sc.layout.colours[obj])].all()
+        assert t[:, SEGMENT_CLASSES.index("gripper") - 1].any()  # the hand is always in view
+    with pytest.raises(ValueError, match="labels=True"):
+        token_targets(render_scenes([0], 32)[0], 4)
+    assert VisionTargets(render_scenes(range(3), 64, labels=True), 4).targets.shape[:2] == (3, 16)
+
+
+def test_vision_stage_learns_the_dense_targets():
+    from vlm2vla_lab.models import MicroConfig, build_micro
+    from vlm2vla_lab.pretrain import VisionTargets, pretrain_vision, vision_head, vision_metrics
+    from vlm2vla_lab.world import BENCH_SEED_OFFSET, render_scenes
+
+    _, proc = load("micro-untrained")
+    model, _ = build_micro(proc.tokenizer, MicroConfig(**TINY), 0)
+    train = VisionTargets(render_scenes(range(80), 64, labels=True), 4)
+    held = VisionTargets(render_scenes(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 30), 64, labels=True), 4)
+    torch.manual_seed(0)
+    before = vision_metrics(model, vision_head(model), held)
+    log = []
+    head = pretrain_vision(model, train, 150, batch_size=32, lr=3e-3, heldout=held, eval_every=150, log=log.append, progress=False)
+    after = vision_metrics(model, head, held)
+    losses = [r["loss"] for r in log if r["event"] == "vision_train"]
+    assert losses[-1] < 0.5 * losses[0], losses
+    # the best image-blind predictor: each target's base rate in the training set
+    rate = train.targets.reshape(-1, train.targets.shape[-1]).mean(0).clip(1e-6, 1 - 1e-6)
+    y = held.targets.reshape(-1, held.targets.shape[-1])
+    blind = float(-(y * np.log(rate) + (1 - y) * np.log(1 - rate)).mean())
+    assert after["loss"] < 0.9 * blind < before["loss"], (blind, before, after)
+
+
+def test_curriculum_pools_sample_only_the_phase_families():
+    from vlm2vla_lab.pretrain import _phase_pools
+
+    _, processor = load("micro-untrained")
+    data = QADataset(corpus_items(30, image_size=16), processor)
+    cfg = dataclasses.replace(PRESETS["quick"], phases=((10, ("presence",)), (20, ("presence", "left_of"))), family_weights={"presence": 3.0})
+    pools = _phase_pools(cfg, data)
+    assert [u for u, _ in pools] == [10, 20, float("inf")]
+    fam = np.array(data.family)
+    assert set(fam[pools[0][1][0]]) == {"presence"} and set(fam[pools[1][1][0]]) == {"presence", "left_of"}
+    idx, p = pools[2][1]
+    assert len(idx) == len(data) and np.isclose(p.sum(), 1) and np.isclose(p[fam == "presence"][0], 3 * p[fam != "presence"][0])
+    with pytest.raises(ValueError, match="no pretraining items"):
+        _phase_pools(dataclasses.replace(cfg, phases=((5, ("colour_of_the_sky",)),)), data)
+
+
+def test_staged_pretraining_logs_stage_one_and_resumes_exactly(tmp_path):
+    cfg = dict(steps=8, checkpoint_every=4, eval_every=100, log_every=4, vision_steps=4, vision_batch_size=8,
+               phases=((4, ("presence",)),), freeze_vision_steps=8)
+    whole = pretrain(_cfg(tmp_path / "a", **cfg), seed=3, progress=False)
+    pieces = _cfg(tmp_path / "b", **cfg)
+    pretrain(pieces, seed=3, progress=False, stop_at=4)
+    resumed = pretrain(pieces, seed=3, progress=False)
+    events = [json.loads(line)["event"] for line in (whole / "metrics.jsonl").read_text().splitlines()]
+    assert "vision_eval" in events and events.index("vision_eval") < events.index("train")
+    assert (whole / "vision_stage.pt").exists()
+    a, b = read_metrics(whole)[0], read_metrics(resumed)[0]
+    assert np.allclose(a.loss, b.loss, rtol=1e-5) and a.vision_frozen.all()

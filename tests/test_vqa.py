@@ -44,7 +44,7 @@ def test_answers_are_true_of_the_scene():
                 assert q["answer"] == str(len(lay.objects))
             if q["family"] == "colour":
                 obj = q["question"].split("the ")[1].rstrip("?")
-                assert q["answer"] == world.COLOURS[obj]
+                assert q["answer"] == lay.colours[obj]
             if q["family"] == "left_of":
                 a, b = q["question"][len("Is the "):-1].split(" to the left of the ")
                 assert q["answer"] == ("yes" if lay.objects[a][1] > lay.objects[b][1] else "no")
@@ -53,6 +53,35 @@ def test_answers_are_true_of_the_scene():
                 assert np.linalg.norm(np.array(lay.objects[q["answer"]]) - (np.array(lay.cards[card]) + [0.09, 0])) < 0.03
             if q["family"] == "word":
                 assert q["answer"] == world.CARD_WORDS[next(iter(lay.cards))]
+
+
+def test_object_colours_vary_per_instance_and_are_rendered():
+    """'What colour is the X?' cannot be answered from the name: each instance has one of its
+    colours, and the pixels of the object show the colour the answer names."""
+    from vlm2vla_lab.sim.env import SEGMENT_CLASSES, KitchenEnv
+    from vlm2vla_lab.sim.scene import COLOUR_RGBA, OBJECT_COLOURS
+
+    env = KitchenEnv(world.RandomScene(), image_size=64)
+    seen, checked = {}, 0
+    for seed in range(40):
+        obs, _ = env.reset(seed=seed)
+        labels = env.render_labels()
+        for obj, colour in env.trial.layout.colours.items():
+            assert colour in OBJECT_COLOURS[obj]
+            seen.setdefault(obj, set()).add(colour)
+            pixels = obs["image"][labels == SEGMENT_CLASSES.index(obj)]
+            if len(pixels) < 4:
+                continue
+            mean = pixels.reshape(-1, 3).mean(0) / 255
+            # the nearest of the object's own variants by hue direction (lighting scales brightness)
+            score = {c: np.dot(mean / np.linalg.norm(mean), np.array(COLOUR_RGBA[c][:3]) / np.linalg.norm(COLOUR_RGBA[c][:3])) for c in OBJECT_COLOURS[obj]}
+            assert max(score, key=score.get) == colour, (seed, obj, colour, mean)
+            checked += 1
+    env.close()
+    assert checked > 60
+    assert all(len(v) == 2 for k, v in seen.items() if k != "green pepper")
+    answers = [q["answer"] for it in world.build_items(range(60), image_size=16) for q in [it] if it["family"] == "colour"]
+    assert max(answers.count(a) for a in set(answers)) / len(answers) < 0.3
 
 
 def test_corpus_has_no_robot_actions_or_plans():

@@ -103,6 +103,28 @@ def pretrain_cmd(preset: str = typer.Option("teach", help="quick | teach | paper
         typer.echo(f"shipped {ship_base(run, ship)}")
 
 
+@app.command("ladder")
+def ladder_cmd(families: str = typer.Option("presence,left_of", help="comma-separated: presence, left_of"),
+               rungs: str = typer.Option("text,oracle,tower,pixels", help="comma-separated rungs"),
+               steps: int = 600, eval_every: int = 100, seed: int = 0,
+               tower: str = typer.Option("micro", help="model whose vision tower the 'tower' rung uses"),
+               out: Path = typer.Option(Path("data_samples/micro_base/ladder.csv"), help="CSV of the results")):
+    """The diagnostic ladder: can a fresh language model bind question words to (text | oracle |
+    tower | pixel) image tokens? Writes one row per rung, step and family."""
+    from .ladder import diagnostic_ladder
+    from .models import load
+
+    rung_list = tuple(r for r in rungs.split(",") if r)
+    df = diagnostic_ladder(rung_list, tuple(families.split(",")), steps=steps, eval_every=eval_every, seed=seed,
+                           tower=load(tower)[0] if "tower" in rung_list else None)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    df.to_csv(tmp, index=False)
+    tmp.replace(out)
+    typer.echo(df.pivot_table(index=["rung", "step"], columns="family", values="accuracy").to_string())
+    typer.echo(f"wrote {out}")
+
+
 @app.command("eval-vqa")
 def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, smollm2-135m, a folder or a hub id"),
              limit: Optional[int] = typer.Option(None, help="evaluate this many items (spread over all categories)"),

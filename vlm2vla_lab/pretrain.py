@@ -11,10 +11,23 @@ the answer as the target (labels are -100 on the prompt and image tokens). The l
 - a run folder (``runs/pretrain/<name>_s<seed>/``) with ``config.json`` and ``metrics.jsonl``
   (one JSON line per log or eval event), which the plots read.
 
-Stages: with ``freeze_vision_steps > 0`` the SigLIP tower is frozen for the first steps (only the
-projector and language model learn), then everything trains. Images are rendered at the model's
-input size and normalised exactly as ``Gemma3ImageProcessorPil`` does (tested), so batches are
-built from cached uint8 scenes without calling the processor per step.
+The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
+
+1. **Vision** (``vision_steps``): the SigLIP tower and the multimodal projector learn, with a linear
+   head, what every image token's cell shows: which objects, cards, containers or the hand, and which
+   colours (multi-hot targets from the simulator's segmentation rendering, ``world.token_targets``).
+2. **Language with a frozen tower** (``freeze_vision_steps``): the projector and the language model
+   learn the question-answer items, on a curriculum (``phases``): first only the presence questions
+   ('Is there a X?', in every language), then every question family that names what to look for
+   (``CONDITIONED``), then everything, those families up-weighted (``family_weights``).
+
+Why: trained end to end from scratch the model learns the text-only prior and never uses the image
+(the previous base did exactly that: 0.555 on MiniBench, the same with a blank image). The
+diagnostic ladder (``vlm2vla_lab.ladder``) located the plateau in the language model's binding of a
+question word to an image token, not in the vision tower, and found that presence questions alone
+are learned where a mixture is not. Images are rendered at the model's input size and normalised
+exactly as ``Gemma3ImageProcessorPil`` does (tested), so batches are built from cached uint8
+scenes without calling the processor per step.
 """
 from __future__ import annotations
 
@@ -40,6 +53,14 @@ class PretrainConfig:
     weight_decay: float = 0.01
     warmup_steps: int = 100
     freeze_vision_steps: int = 0
+    # stage 1: the vision tower and projector on dense per-token targets (0: skip)
+    vision_steps: int = 0
+    vision_batch_size: int = 64
+    vision_stage_lr: float = 1e-3
+    # curriculum: ((until_step, families), ...): before until_step only those question families are
+    # sampled; after the last phase, every item (weighted by family_weights, default 1)
+    phases: tuple = ()
+    family_weights: dict = field(default_factory=dict)
     eval_every: int = 500
     eval_items: int = 280  # MiniBench items (every k-th, so all categories) scored at each evaluation
     checkpoint_every: int = 500
@@ -49,10 +70,22 @@ class PretrainConfig:
     micro: dict = field(default_factory=dict)  # MicroConfig overrides for a fresh model
 
 
+#: Question families that name what to look for (an object, a colour, a card): the answer depends
+#: on binding a word of the question to a place in the image.
+PRESENCE = ("presence",)
+CONDITIONED = ("presence", "colour", "which_colour", "left_of", "above")
+
+#: The staged recipe (see the module docstring): stage 1 dense vision targets, then the language
+#: model learns with the tower frozen, on a curriculum that starts with the presence questions.
+STAGED = dict(lr=3e-4, warmup_steps=200, vision_stage_lr=1e-3, vision_batch_size=64,
+              family_weights={f: 2.0 for f in CONDITIONED})
+
 PRESETS = {
     "quick": PretrainConfig(name="quick", n_scenes=60, steps=30, batch_size=8, eval_every=30, eval_items=28, checkpoint_every=15, log_every=5, warmup_steps=5),
-    "teach": PretrainConfig(name="teach", n_scenes=1500, steps=1500, batch_size=32, eval_every=250, checkpoint_every=250),
-    "paper": PretrainConfig(name="micro_base", n_scenes=6000, steps=12000, batch_size=32, eval_every=1000, checkpoint_every=500),
+    "teach": PretrainConfig(name="teach", n_scenes=1500, steps=1500, batch_size=32, eval_every=250, checkpoint_every=250,
+                            **{**STAGED, "warmup_steps": 100}, vision_steps=500, freeze_vision_steps=1500, phases=((500, PRESENCE),)),
+    "paper": PretrainConfig(name="micro_base", n_scenes=6000, steps=10000, batch_size=32, eval_every=500, checkpoint_every=500,
+                            **STAGED, vision_steps=3000, freeze_vision_steps=10000, phases=((1500, PRESENCE), (3500, CONDITIONED))),
 }
 
 
@@ -78,7 +111,7 @@ class QADataset:
 
         tok = processor.tokenizer
         images, index = [], {}
-        self.ids, self.starts, self.image_of, self.category = [], [], [], []
+        self.ids, self.starts, self.image_of, self.category, self.family = [], [], [], [], []
         end = tok.convert_tokens_to_ids("<end_of_turn>")
         prompts = {}
         for it in items:
@@ -97,6 +130,7 @@ class QADataset:
             self.starts.append(len(p))
             self.image_of.append(index[key])
             self.category.append(it["category"])
+            self.family.append(it.get("family", ""))
         self.images = np.stack(images)
         self.pad = tok.pad_token_id
         self.image_token = tok.convert_tokens_to_ids("<image_soft_token>")
@@ -122,7 +156,110 @@ class QADataset:
                 "pixel_values": normalise_images(self.images[[self.image_of[i] for i in idx]])}
 
 
+# --- stage 1: the vision tower on dense targets -----------------------------------------------
+
+class VisionTargets:
+    """Cached images and per-token multi-hot targets (``world.token_targets``) for vision pretraining."""
+
+    def __init__(self, scenes, side: int):
+        from .world import token_targets
+
+        self.images = np.stack([sc.image for sc in scenes])
+        self.targets = np.stack([token_targets(sc, side) for sc in scenes])
+
+    def __len__(self):
+        return len(self.images)
+
+
+def vision_head(model):
+    """The linear probe that stage 1 trains beside the tower (image-token features -> targets)."""
+    import torch
+
+    from .sim.env import SEGMENT_CLASSES
+    from .sim.scene import COLOUR_RGBA
+
+    return torch.nn.Linear(model.config.text_config.hidden_size, len(SEGMENT_CLASSES) - 1 + len(COLOUR_RGBA))
+
+
+def vision_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> dict:
+    """Held-out quality of the image-token features: binary cross-entropy per target, per-token F1
+    of the multi-hot targets, and per-image accuracy of 'which objects are in the image' (a class is present when any token says so)."""
+    import torch
+
+    from .sim.env import SEGMENT_CLASSES
+    from .sim.scene import OBJECTS
+
+    obj = [SEGMENT_CLASSES.index(o) - 1 for o in OBJECTS]
+    tp = fp = fn = 0
+    exact, bce = [], []
+    with torch.no_grad():
+        for i in range(0, len(data), batch_size):
+            x = normalise_images(data.images[i:i + batch_size])
+            logits = head(model.model.get_image_features(x).pooler_output)
+            bce.append(float(torch.nn.functional.binary_cross_entropy_with_logits(logits, torch.from_numpy(data.targets[i:i + batch_size]), reduction="sum")))
+            pred = (logits > 0).numpy()
+            y = data.targets[i:i + batch_size] > 0.5
+            tp += int((pred & y).sum()); fp += int((pred & ~y).sum()); fn += int((~pred & y).sum())
+            exact += list((pred[:, :, obj].any(1) == y[:, :, obj].any(1)).all(1))
+    return {"loss": sum(bce) / data.targets.size, "token_f1": 2 * tp / max(1, 2 * tp + fp + fn), "objects_exact": float(np.mean(exact))}
+
+
+def pretrain_vision(model, train: VisionTargets, steps: int, batch_size: int = 64, lr: float = 1e-3, seed: int = 0,
+                    heldout: VisionTargets | None = None, eval_every: int = 250, log=None, progress: bool = True, head=None):
+    """Stage 1: train the SigLIP tower and the multimodal projector (with a linear head) to say,
+    for every image token, what its cell shows (classes and colours; binary cross-entropy).
+    Returns the head; ``log(record)`` receives train and eval records."""
+    import torch
+    from tqdm.auto import tqdm
+
+    head = head if head is not None else vision_head(model)
+    params = list(model.model.vision_tower.parameters()) + list(model.model.multi_modal_projector.parameters()) + list(head.parameters())
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / 50) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(1.0, s / max(1, steps))))))
+    rng = np.random.default_rng(seed)
+    model.train()
+    losses = []
+    for step in tqdm(range(1, steps + 1), desc="stage 1: vision", disable=not progress):
+        idx = rng.integers(len(train), size=batch_size)
+        logits = head(model.model.get_image_features(normalise_images(train.images[idx])).pooler_output)
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, torch.from_numpy(train.targets[idx]))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+        if log and step % 25 == 0:
+            log({"event": "vision_train", "step": step, "loss": float(np.mean(losses[-25:]))})
+        if heldout is not None and (step % eval_every == 0 or step == steps):
+            model.eval()
+            rec = {"event": "vision_eval", "step": step, **vision_metrics(model, head, heldout)}
+            model.train()
+            if log:
+                log(rec)
+            if progress:
+                tqdm.write(str(rec))
+    return head
+
+
 # --- the loop ----------------------------------------------------------------------------------
+
+def _phase_pools(cfg: PretrainConfig, data: QADataset) -> list:
+    """[(until_step, (item indices, sampling probabilities))] for the curriculum: one entry per
+    phase, then the weighted whole (``(None, None)``: uniform over every item, no weights)."""
+    family = np.array(data.family)
+    pools = []
+    for until, families in cfg.phases:
+        idx = np.nonzero(np.isin(family, list(families)))[0]
+        if not len(idx):
+            raise ValueError(f"no pretraining items of the families {families}; known: {sorted(set(data.family))}")
+        pools.append((until, (idx, None)))
+    if cfg.family_weights:
+        w = np.array([cfg.family_weights.get(f, 1.0) for f in data.family], float)
+        pools.append((float("inf"), (np.arange(len(data)), w / w.sum())))
+    else:
+        pools.append((float("inf"), (None, None)))
+    return pools
+
 
 def run_dir(config: PretrainConfig, seed: int) -> Path:
     return Path(config.out_root) / f"{config.name}_s{seed}"
@@ -164,7 +301,7 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
 
     from .models import MicroConfig, build_micro, load, save_micro
     from .vqa import evaluate_vqa
-    from .world import corpus_items
+    from .world import BENCH_SEED_OFFSET, corpus_items, render_scenes
 
     cfg = PRESETS[config] if isinstance(config, str) else config
     out = Path(out_dir) if out_dir else run_dir(cfg, seed)
@@ -180,9 +317,11 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         else:
             model, processor = load("micro-untrained")
     image_size = model.config.vision_config.image_size
-    items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, progress=progress)
+    scenes = render_scenes(range(cfg.n_scenes), image_size, progress, labels=cfg.vision_steps > 0)
+    items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, scenes=scenes)
     data = QADataset(items, processor)
     bench = eval_subset(cfg.eval_items)
+    pools = _phase_pools(cfg, data)
 
     vision = [p for n, p in model.named_parameters() if "vision_tower" in n]
     other = [p for n, p in model.named_parameters() if "vision_tower" not in n]
@@ -207,14 +346,31 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
         step = state["step"]
-    elif metrics.exists():
-        metrics.unlink()  # a run that never checkpointed starts over
+    else:
+        if metrics.exists():
+            metrics.unlink()  # a run that never checkpointed starts over
+        if cfg.vision_steps:
+            vision_ckpt = out / "vision_stage.pt"
+            if vision_ckpt.exists():  # stage 1 finished before an interruption
+                model.load_state_dict(torch.load(vision_ckpt, weights_only=False)["model"])
+            else:
+                side = int(round(model.config.mm_tokens_per_image ** 0.5))
+                heldout = VisionTargets(render_scenes(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 200), image_size, labels=True), side)
+                head = pretrain_vision(model, VisionTargets(scenes, side), cfg.vision_steps, cfg.vision_batch_size, cfg.vision_stage_lr, seed,
+                                       heldout, eval_every=max(1, cfg.vision_steps // 4), log=lambda r: _log(metrics, r), progress=progress)
+                _atomic_torch_save({"model": model.state_dict(), "head": head.state_dict()}, vision_ckpt)
+            torch.manual_seed(seed)
+        del scenes
 
     def evaluate():
         model.eval()
         res = evaluate_vqa(model, processor, bench, progress=False)
         model.train()
-        rec = {"event": "eval", "step": step, "accuracy": res["overall"]["accuracy"], **{f"acc/{k}": v["accuracy"] for k, v in res["categories"].items()}}
+        fam = {}
+        for f, row in zip(bench["family"], res["predictions"]):
+            fam.setdefault(f, []).append(row["correct"])
+        rec = {"event": "eval", "step": step, "accuracy": res["overall"]["accuracy"], **{f"acc/{k}": v["accuracy"] for k, v in res["categories"].items()},
+               **{f"family/{k}": float(np.mean(v)) for k, v in sorted(fam.items())}}
         _log(metrics, rec)
         return rec
 
@@ -228,7 +384,11 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         frozen = step < cfg.freeze_vision_steps
         for p in vision:
             p.requires_grad_(not frozen)
-        idx = rng.integers(len(data), size=cfg.batch_size)
+        pool, probs = next((pl for until, pl in pools if step < until), (None, None))
+        if pool is None:
+            idx = rng.integers(len(data), size=cfg.batch_size)
+        else:
+            idx = pool[rng.choice(len(pool), size=cfg.batch_size, p=probs)]
         batch = data.batch(idx)
         loss = model(**batch).loss
         opt.zero_grad(set_to_none=True)

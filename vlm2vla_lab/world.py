@@ -25,12 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .sim.scene import CARDS, CONTAINERS, OBJECTS
+from .sim.scene import CARDS, CONTAINERS, OBJECT_COLOURS, OBJECTS
 from .sim.tasks import Layout, Task, Trial
 
 CATEGORIES = ("perception", "counting", "spatial", "pictures", "reading", "multilingual", "text")
-COLOURS = {"carrot": "orange", "eggplant": "purple", "banana": "yellow", "fish": "blue", "corn": "yellow",
-           "tomato": "red", "spoon": "silver", "green pepper": "green"}
+#: Each object's default colour (the robot tasks use it); mini-internet scenes paint each instance
+#: with one of ``OBJECT_COLOURS[name]`` at random, so that a colour question needs the image.
+COLOURS = {name: colours[0] for name, colours in OBJECT_COLOURS.items()}
 NAMES = {  # object -> (Spanish, Mandarin, Hindi)
     "carrot": ("zanahoria", "胡萝卜", "गाजर"),
     "eggplant": ("berenjena", "茄子", "बैंगन"),
@@ -41,7 +42,8 @@ NAMES = {  # object -> (Spanish, Mandarin, Hindi)
     "spoon": ("cuchara", "勺子", "चम्मच"),
     "green pepper": ("pimiento verde", "青椒", "हरी मिर्च"),
 }
-COLOURS_ES = {"orange": "naranja", "purple": "morado", "yellow": "amarillo", "blue": "azul", "red": "rojo", "silver": "plateado", "green": "verde"}
+COLOURS_ES = {"orange": "naranja", "purple": "morado", "yellow": "amarillo", "blue": "azul", "red": "rojo", "silver": "plateado",
+              "green": "verde", "white": "blanco", "pink": "rosa", "black": "negro"}
 _MASCULINE_ES = {"banana", "fish", "corn", "tomato", "green pepper"}  # el plátano, el pez, ...
 YES_NO = {"en": ("yes", "no"), "es": ("sí", "no"), "zh": ("有", "没有"), "hi": ("हाँ", "नहीं")}
 CARD_WORDS = {name: word for name, (_, word) in CARDS.items()}
@@ -52,8 +54,9 @@ BENCH_SEED_OFFSET = 1_000_000
 
 
 class RandomScene(Task):
-    """A random layout for the mini-internet: 2-4 objects, 0-2 cards (an object may lie above one),
-    sometimes a container, the gripper anywhere above the counter."""
+    """A random layout for the mini-internet: 2-4 objects, each in one of its colours
+    (``OBJECT_COLOURS``), 0-2 cards (an object may lie above one), sometimes a container, the
+    gripper anywhere above the counter."""
 
     name = "world_scene"
     max_steps = 1
@@ -88,7 +91,8 @@ class RandomScene(Task):
             if all(np.linalg.norm(np.array(o) - spot) > 0.1 for o in objects.values()):
                 containers[cont] = tuple(np.round(spot, 4))
         ee = (float(rng.uniform(0.2, 0.45)), float(rng.uniform(-0.2, 0.2)), float(rng.uniform(0.08, 0.2)))
-        return Trial(Layout(objects, containers, cards, ee), "", (), None, "world")
+        colours = {o: OBJECT_COLOURS[o][int(rng.integers(len(OBJECT_COLOURS[o])))] for o in objects}
+        return Trial(Layout(objects, containers, cards, ee, colours), "", (), None, "world")
 
     def score(self, episode, plan_text=None):
         return 0.0
@@ -101,10 +105,12 @@ class Scene:
     seed: int
     image: np.ndarray
     layout: Layout
+    labels: np.ndarray | None = None  # per-pixel indices into sim.env.SEGMENT_CLASSES, when rendered
 
 
-def render_scenes(seeds, image_size: int = 96, progress: bool = False) -> list[Scene]:
-    """Render one random scene per seed with the mini-kitchen's robot camera."""
+def render_scenes(seeds, image_size: int = 96, progress: bool = False, labels: bool = False) -> list[Scene]:
+    """Render one random scene per seed with the mini-kitchen's robot camera (and, with
+    ``labels=True``, what each pixel shows: the dense targets of vision pretraining)."""
     from tqdm.auto import tqdm
 
     from .sim.env import KitchenEnv
@@ -113,9 +119,39 @@ def render_scenes(seeds, image_size: int = 96, progress: bool = False) -> list[S
     out = []
     for s in tqdm(list(seeds), desc="rendering scenes", disable=not progress):
         obs, info = env.reset(seed=int(s))
-        out.append(Scene(int(s), obs["image"], env.trial.layout))
+        out.append(Scene(int(s), obs["image"], env.trial.layout, env.render_labels() if labels else None))
     env.close()
     return out
+
+
+#: What vision pretraining predicts for each image token: which classes (``SEGMENT_CLASSES`` minus
+#: the background) and which object colours show in the token's cell.
+def token_targets(scene: Scene, side: int) -> np.ndarray:
+    """(side * side, n_classes - 1 + n_colours) multi-hot targets of ``scene``'s image tokens (row
+    major, as the projector pools the patches): a class or colour is on in a cell where at least 2
+    of its pixels are."""
+    from .sim.env import SEGMENT_CLASSES
+    from .sim.scene import COLOUR_RGBA
+
+    if scene.labels is None:
+        raise ValueError("render the scene with labels=True for vision targets")
+    lab = scene.labels
+    k = lab.shape[0] // side
+    colours = list(COLOUR_RGBA)
+    n_cls = len(SEGMENT_CLASSES) - 1
+    paint = np.full(len(SEGMENT_CLASSES), -1)
+    for obj in scene.layout.objects:
+        paint[SEGMENT_CLASSES.index(obj)] = colours.index(scene.layout.colours.get(obj, COLOURS[obj]))
+    out = np.zeros((side, side, n_cls + len(colours)), np.float32)
+    for i in range(side):
+        for j in range(side):
+            counts = np.bincount(lab[i * k:(i + 1) * k, j * k:(j + 1) * k].ravel(), minlength=len(SEGMENT_CLASSES))
+            on = np.nonzero(counts >= 2)[0]
+            for c in on[on > 0]:
+                out[i, j, c - 1] = 1
+                if paint[c] >= 0:
+                    out[i, j, n_cls + paint[c]] = 1
+    return out.reshape(side * side, -1)
 
 
 # --- questions -------------------------------------------------------------------------------
@@ -137,11 +173,14 @@ def scene_questions(scene: Scene, rng: np.random.Generator) -> list[dict]:
     qs = []
     absent = [o for o in OBJECTS if o not in lay.objects]
     # perception
-    o = objs[int(rng.integers(len(objs)))]
-    qs.append(_q("perception", f"What colour is the {o}?", COLOURS[o], family="colour"))
+    colour = {x: lay.colours.get(x, COLOURS[x]) for x in objs}
+    varied = [x for x in objs if len(OBJECT_COLOURS[x]) > 1]  # the green pepper is always green: not asked
+    if varied:
+        o = varied[int(rng.integers(len(varied)))]
+        qs.append(_q("perception", f"What colour is the {o}?", colour[o], family="colour"))
     by_colour = {}
     for x in objs:
-        by_colour.setdefault(COLOURS[x], []).append(x)
+        by_colour.setdefault(colour[x], []).append(x)
     unique = [c for c, xs in by_colour.items() if len(xs) == 1]
     if unique:
         c = unique[int(rng.integers(len(unique)))]
@@ -245,10 +284,10 @@ def exact_match(prediction: str, answer: str) -> bool:
     return normalize_answer(prediction) == normalize_answer(answer)
 
 
-def build_items(seeds, image_size: int = 96, text_per_scene: float = 0.5, seed: int = 0, progress: bool = False) -> list[dict]:
-    """Question-answer items for the given scene seeds: rows with ``image`` (uint8 array),
-    ``question``, ``answer``, ``category``, ``family``, ``language``, ``scene_seed``."""
-    scenes = render_scenes(seeds, image_size, progress)
+def build_items(seeds, image_size: int = 96, text_per_scene: float = 0.5, seed: int = 0, progress: bool = False, scenes=None) -> list[dict]:
+    """Question-answer items for the given scene seeds (or already rendered ``scenes``): rows with
+    ``image`` (uint8 array), ``question``, ``answer``, ``category``, ``family``, ``language``, ``scene_seed``."""
+    scenes = scenes if scenes is not None else render_scenes(seeds, image_size, progress)
     rng = np.random.default_rng(seed)
     items = []
     for sc in scenes:
@@ -264,11 +303,14 @@ def minibench_items(n_scenes: int = 180, image_size: int = 96, progress: bool = 
     return build_items(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + n_scenes), image_size, seed=BENCH_SEED_OFFSET, progress=progress)
 
 
-def corpus_items(n_scenes: int, seed: int = 0, image_size: int = 96, progress: bool = False) -> list[dict]:
-    """Pretraining items from scene seeds ``seed .. seed + n_scenes`` (must stay below ``BENCH_SEED_OFFSET``)."""
+def corpus_items(n_scenes: int, seed: int = 0, image_size: int = 96, progress: bool = False, scenes=None) -> list[dict]:
+    """Pretraining items from scene seeds ``seed .. seed + n_scenes`` (must stay below ``BENCH_SEED_OFFSET``);
+    pass ``scenes`` (rendered from exactly those seeds) to reuse a rendering."""
     if seed + n_scenes > BENCH_SEED_OFFSET:
         raise ValueError(f"pretraining scene seeds must stay below {BENCH_SEED_OFFSET} (MiniBench's range)")
-    return build_items(range(seed, seed + n_scenes), image_size, seed=seed, progress=progress)
+    if scenes is not None and [sc.seed for sc in scenes] != list(range(seed, seed + n_scenes)):
+        raise ValueError("scenes must be rendered from the seeds seed .. seed + n_scenes")
+    return build_items(range(seed, seed + n_scenes), image_size, seed=seed, progress=progress, scenes=scenes)
 
 
 def text_corpus() -> list[str]:
@@ -276,7 +318,7 @@ def text_corpus() -> list[str]:
     instruction translations. (No robot actions, subtask lists or motion plans.)"""
     lines = []
     for obj, (es, zh, hi) in NAMES.items():
-        lines += [f"The {obj} is {COLOURS[obj]}.", f"'{es}' is Spanish for {obj}.", f"'{zh}' is Mandarin for {obj}.", f"'{hi}' is Hindi for {obj}."]
+        lines += [f"A {obj} can be {' or '.join(OBJECT_COLOURS[obj])}." if len(OBJECT_COLOURS[obj]) > 1 else f"A {obj} is {COLOURS[obj]}.", f"'{es}' is Spanish for {obj}.", f"'{zh}' is Mandarin for {obj}.", f"'{hi}' is Hindi for {obj}."]
         for lang, (src, tgt) in TRANSLATIONS.items():
             lines.append(f"'{src.format(es=es, zh=zh, hi=hi)}' means '{tgt.format(en=obj)}'.")
     lines += ["For the robot, +dx is forward and -dx is backward.", "For the robot, +dy is left and -dy is right.",

@@ -27,8 +27,11 @@ try:
 except ImportError as exc:  # pragma: no cover
     raise ImportError("the simulator needs gymnasium and mujoco: pip install 'vlm2vla-lab[sim]'") from exc
 
-from .scene import CARDS, CONTAINERS, FINGER_OPEN, OBJECTS, WORKSPACE, build_scene_xml, _parked
+from .scene import CARDS, COLOUR_RGBA, CONTAINERS, FINGER_OPEN, OBJECT_COLOURS, OBJECTS, WORKSPACE, build_scene_xml, _parked
 from .tasks import APPROACH_DISTANCE, LIFT_HEIGHT, Episode, Trial, get_task
+
+#: Classes of ``KitchenEnv.render_labels``: background (counter, wall, floor), the hand, then every object, card and container.
+SEGMENT_CLASSES = ("background", "gripper", *OBJECTS, *CARDS, *CONTAINERS)
 
 MAX_DELTA = 0.03  # metres per step and axis
 MIN_GRASP_GAP = 0.004  # finger half-opening (metres) below which closed fingers hold nothing
@@ -82,6 +85,13 @@ class KitchenEnv(gym.Env):
             "palm": mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "palm"),
         }
         self._obj_geom = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"geom:{n}"): n for n in OBJECTS}
+        self._geom_class = np.zeros(m.ngeom, np.int64)  # geom id -> index into SEGMENT_CLASSES
+        for g in range(m.ngeom):
+            gname = m.geom(g).name
+            if gname in ("palm", "wrist", "finger_left", "finger_right"):
+                self._geom_class[g] = SEGMENT_CLASSES.index("gripper")
+            elif gname.startswith(("geom:", "rim:")):
+                self._geom_class[g] = SEGMENT_CLASSES.index(gname.split(":", 1)[1].removeprefix("card:"))
         self._obj_qadr = {n: m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"free:{n}")] for n in OBJECTS}
         self._obj_vadr = {n: m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"free:{n}")] for n in OBJECTS}
         self._mocap = {}
@@ -142,6 +152,8 @@ class KitchenEnv(gym.Env):
         self.trial = self.task.sample(self.np_random, int(trial_index))
         lay = self.trial.layout
         mj.mj_resetData(m, d)
+        for g, name in self._obj_geom.items():
+            m.geom_rgba[g] = COLOUR_RGBA[lay.colours.get(name, OBJECT_COLOURS[name][0])]
         for i, name in enumerate(OBJECTS):
             a = self._obj_qadr[name]
             if name in lay.objects:
@@ -282,6 +294,19 @@ class KitchenEnv(gym.Env):
             self._renderer = self.mj.Renderer(self.model, self.image_size, self.image_size)
         self._renderer.update_scene(self.data, camera="robot_right")
         return self._renderer.render().copy()
+
+    def render_labels(self) -> np.ndarray:
+        """What each pixel of the camera image shows: (image_size, image_size) indices into
+        ``SEGMENT_CLASSES`` (MuJoCo's segmentation rendering; 0 is the background)."""
+        if self._renderer is None:
+            self._renderer = self.mj.Renderer(self.model, self.image_size, self.image_size)
+        self._renderer.enable_segmentation_rendering()
+        try:
+            self._renderer.update_scene(self.data, camera="robot_right")
+            seg = self._renderer.render()[..., 0].copy()
+        finally:
+            self._renderer.disable_segmentation_rendering()
+        return np.where(seg >= 0, self._geom_class[np.clip(seg, 0, None)], 0)
 
     def _observe(self):
         left, right, hand, counter, wall = self._contacts()

@@ -61,6 +61,24 @@ OBJECTS = {
     "green pepper": ObjectSpec("green pepper", "sphere", (0.021,), (0.20, 0.65, 0.20, 1)),
 }
 
+#: Named colours an object can be painted with (RGBA).
+COLOUR_RGBA = {
+    "orange": (0.95, 0.45, 0.08, 1), "red": (0.85, 0.12, 0.10, 1), "yellow": (0.98, 0.88, 0.20, 1),
+    "green": (0.30, 0.70, 0.20, 1), "white": (0.96, 0.96, 0.93, 1), "purple": (0.40, 0.12, 0.50, 1),
+    "blue": (0.35, 0.55, 0.75, 1), "pink": (0.95, 0.55, 0.72, 1), "silver": (0.75, 0.75, 0.78, 1),
+    "black": (0.10, 0.10, 0.11, 1),
+}
+#: The colours each object comes in (the first is its default, used by the robot tasks). Within a
+#: shape (capsules: carrot, banana, corn; ellipsoids: eggplant, fish; spheres: tomato, green
+#: pepper) the variants keep the objects apart, except banana and corn, which are both yellow by
+#: default. A layout's ``colours`` picks a variant per instance (the mini-internet does, so that
+#: 'what colour is the X?' needs the image).
+OBJECT_COLOURS = {
+    "carrot": ("orange", "red"), "eggplant": ("purple", "white"), "banana": ("yellow", "green"),
+    "fish": ("blue", "pink"), "corn": ("yellow", "white"), "tomato": ("red", "yellow"),
+    "spoon": ("silver", "black"), "green pepper": ("green",),
+}
+
 
 @dataclass(frozen=True)
 class ContainerSpec:

@@ -73,6 +73,7 @@ class Layout:
     containers: dict = field(default_factory=dict)
     cards: dict = field(default_factory=dict)
     ee_start: tuple = HOME
+    colours: dict = field(default_factory=dict)  # object -> colour name (scene.OBJECT_COLOURS); default colour if absent
 
 
 @dataclass(frozen=True)
