@@ -180,7 +180,9 @@ def test_plugin_loglikelihood_and_multi_round(micro, bench):
         logp = torch.log_softmax(model(**enc).logits[0, -1].float(), -1)
     top = int(logp.argmax())
     tok = processor.tokenizer
-    other = next(i for i in torch.argsort(logp).tolist() if not tok.convert_ids_to_tokens(i).startswith("<"))
+    # an unlikely token that survives decode -> encode on its own (so the continuation is that one token)
+    other = next(i for i in torch.argsort(logp).tolist() if not tok.convert_ids_to_tokens(i).startswith(("<", "Ġ"))
+                 and tok(tok.decode([i]), add_special_tokens=False)["input_ids"] == [i])
     (lp_top, top_greedy), (lp_other, other_greedy) = lm.loglikelihood([
         _Req(doc["question"], tok.decode([top]), visual, 0, "t", "test"), _Req(doc["question"], tok.decode([other]), visual, 0, "t", "test")])
     assert lp_top == pytest.approx(float(logp[top]), abs=1e-4) and top_greedy

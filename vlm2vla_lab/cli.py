@@ -106,17 +106,26 @@ def pretrain_cmd(preset: str = typer.Option("teach", help="quick | teach | paper
 @app.command("ladder")
 def ladder_cmd(families: str = typer.Option("presence,left_of", help="comma-separated: presence, left_of"),
                rungs: str = typer.Option("text,oracle,tower,pixels", help="comma-separated rungs"),
-               steps: int = 600, eval_every: int = 100, seed: int = 0,
-               tower: str = typer.Option("micro", help="model whose vision tower the 'tower' rung uses"),
-               out: Path = typer.Option(Path("data_samples/micro_base/ladder.csv"), help="CSV of the results")):
+               steps: int = 600, eval_every: int = 100, seed: int = 0, threads: Optional[int] = None,
+               tower: str = typer.Option("micro", help="model (or a run's vision_stage.pt) whose vision tower the 'tower' rung uses"),
+               out: Path = typer.Option(Path("data_samples/ladder.csv"), help="CSV of the results")):
     """The diagnostic ladder: can a fresh language model bind question words to (text | oracle |
     tower | pixel) image tokens? Writes one row per rung, step and family."""
     from .ladder import diagnostic_ladder
     from .models import load
 
     rung_list = tuple(r for r in rungs.split(",") if r)
-    df = diagnostic_ladder(rung_list, tuple(families.split(",")), steps=steps, eval_every=eval_every, seed=seed,
-                           tower=load(tower)[0] if "tower" in rung_list else None)
+    tower_model = None
+    if "tower" in rung_list:
+        if tower.endswith(".pt"):  # a pretraining run's stage-1 checkpoint (runs/pretrain/<run>/vision_stage.pt)
+            import torch
+
+            tower_model, _ = load("micro-untrained")
+            tower_model.load_state_dict(torch.load(tower, weights_only=False)["model"])
+        else:
+            tower_model = load(tower)[0]
+    df = diagnostic_ladder(rung_list, tuple(families.split(",")), steps=steps, eval_every=eval_every, seed=seed, tower=tower_model,
+                           threads=threads)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
     df.to_csv(tmp, index=False)

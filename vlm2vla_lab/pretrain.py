@@ -57,7 +57,9 @@ class PretrainConfig:
     vision_steps: int = 0
     vision_batch_size: int = 64
     vision_stage_lr: float = 1e-3
-    # curriculum: ((until_step, families), ...): before until_step only those question families are
+    vision_readout: str = "linear"  # 'linear' probe or 'slice' (the projector writes the targets itself)
+    # curriculum: ((until_step, families), ...): before until_step only those question families
+    # ('presence', or 'category/family' such as 'perception/presence' for the English ones) are
     # sampled; after the last phase, every item (weighted by family_weights, default 1)
     phases: tuple = ()
     family_weights: dict = field(default_factory=dict)
@@ -72,8 +74,9 @@ class PretrainConfig:
 
 #: Question families that name what to look for (an object, a colour, a card): the answer depends
 #: on binding a word of the question to a place in the image.
-PRESENCE = ("presence",)
+PRESENCE = ("perception/presence",)  # English first: the other languages' names are learned later
 CONDITIONED = ("presence", "colour", "which_colour", "left_of", "above")
+TRANSLATION = ("name", "instruction")  # text items that teach the other languages' object names
 
 #: The staged recipe (see the module docstring): stage 1 dense vision targets, then the language
 #: model learns with the tower frozen, on a curriculum that starts with the presence questions.
@@ -85,7 +88,7 @@ PRESETS = {
     "teach": PretrainConfig(name="teach", n_scenes=1500, steps=1500, batch_size=32, eval_every=250, checkpoint_every=250,
                             **{**STAGED, "warmup_steps": 100}, vision_steps=500, freeze_vision_steps=1500, phases=((500, PRESENCE),)),
     "paper": PretrainConfig(name="micro_base", n_scenes=6000, steps=10000, batch_size=32, eval_every=500, checkpoint_every=500,
-                            **STAGED, vision_steps=3000, freeze_vision_steps=10000, phases=((1500, PRESENCE), (3500, CONDITIONED))),
+                            **STAGED, vision_steps=3000, freeze_vision_steps=10000, phases=((1500, PRESENCE), (3500, CONDITIONED + TRANSLATION))),
 }
 
 
@@ -171,14 +174,41 @@ class VisionTargets:
         return len(self.images)
 
 
-def vision_head(model):
-    """The linear probe that stage 1 trains beside the tower (image-token features -> targets)."""
+class SliceReadout:
+    """A readout that is no more than the first ``n`` features of each image token (with a
+    learned bias per target): the projector must write the targets' logits into those features
+    themselves, so the language model receives them as they are."""
+
+    def __init__(self, n: int):
+        import torch
+
+        self.n = n
+        self.bias = torch.nn.Parameter(torch.zeros(n))
+
+    def parameters(self):
+        return [self.bias]
+
+    def state_dict(self):
+        return {"bias": self.bias.detach().clone()}
+
+    def __call__(self, x):
+        return x[..., : self.n] + self.bias
+
+
+def vision_head(model, readout: str = "linear"):
+    """The readout that stage 1 trains beside the tower (image-token features -> targets):
+    ``linear`` (a linear probe) or ``slice`` (``SliceReadout``)."""
     import torch
 
     from .sim.env import SEGMENT_CLASSES
     from .sim.scene import COLOUR_RGBA
 
-    return torch.nn.Linear(model.config.text_config.hidden_size, len(SEGMENT_CLASSES) - 1 + len(COLOUR_RGBA))
+    n = len(SEGMENT_CLASSES) - 1 + len(COLOUR_RGBA)
+    if readout == "slice":
+        return SliceReadout(n)
+    if readout != "linear":
+        raise ValueError(f"vision readout must be 'linear' or 'slice', not {readout!r}")
+    return torch.nn.Linear(model.config.text_config.hidden_size, n)
 
 
 def vision_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> dict:
@@ -205,14 +235,15 @@ def vision_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> d
 
 
 def pretrain_vision(model, train: VisionTargets, steps: int, batch_size: int = 64, lr: float = 1e-3, seed: int = 0,
-                    heldout: VisionTargets | None = None, eval_every: int = 250, log=None, progress: bool = True, head=None):
+                    heldout: VisionTargets | None = None, eval_every: int = 250, log=None, progress: bool = True, head=None,
+                    readout: str = "linear"):
     """Stage 1: train the SigLIP tower and the multimodal projector (with a linear head) to say,
     for every image token, what its cell shows (classes and colours; binary cross-entropy).
     Returns the head; ``log(record)`` receives train and eval records."""
     import torch
     from tqdm.auto import tqdm
 
-    head = head if head is not None else vision_head(model)
+    head = head if head is not None else vision_head(model, readout)
     params = list(model.model.vision_tower.parameters()) + list(model.model.multi_modal_projector.parameters()) + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / 50) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(1.0, s / max(1, steps))))))
@@ -247,9 +278,10 @@ def _phase_pools(cfg: PretrainConfig, data: QADataset) -> list:
     """[(until_step, (item indices, sampling probabilities))] for the curriculum: one entry per
     phase, then the weighted whole (``(None, None)``: uniform over every item, no weights)."""
     family = np.array(data.family)
+    qualified = np.array([f"{c}/{f}" for c, f in zip(data.category, data.family)])
     pools = []
     for until, families in cfg.phases:
-        idx = np.nonzero(np.isin(family, list(families)))[0]
+        idx = np.nonzero(np.isin(family, list(families)) | np.isin(qualified, list(families)))[0]
         if not len(idx):
             raise ValueError(f"no pretraining items of the families {families}; known: {sorted(set(data.family))}")
         pools.append((until, (idx, None)))
@@ -347,17 +379,20 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         torch.set_rng_state(state["torch_rng"])
         step = state["step"]
     else:
-        if metrics.exists():
-            metrics.unlink()  # a run that never checkpointed starts over
+        vision_ckpt = out / "vision_stage.pt"
+        keep_stage1 = cfg.vision_steps and vision_ckpt.exists()
+        if metrics.exists():  # a run that never checkpointed starts over (from stage 1's result if that finished)
+            kept = [line for line in metrics.read_text().splitlines() if keep_stage1 and '"event": "vision_' in line]
+            metrics.write_text("".join(line + "\n" for line in kept))
         if cfg.vision_steps:
-            vision_ckpt = out / "vision_stage.pt"
-            if vision_ckpt.exists():  # stage 1 finished before an interruption
+            if keep_stage1:  # stage 1 finished before an interruption
                 model.load_state_dict(torch.load(vision_ckpt, weights_only=False)["model"])
             else:
                 side = int(round(model.config.mm_tokens_per_image ** 0.5))
                 heldout = VisionTargets(render_scenes(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 200), image_size, labels=True), side)
                 head = pretrain_vision(model, VisionTargets(scenes, side), cfg.vision_steps, cfg.vision_batch_size, cfg.vision_stage_lr, seed,
-                                       heldout, eval_every=max(1, cfg.vision_steps // 4), log=lambda r: _log(metrics, r), progress=progress)
+                                       heldout, eval_every=max(1, cfg.vision_steps // 4), log=lambda r: _log(metrics, r), progress=progress,
+                                       readout=cfg.vision_readout)
                 _atomic_torch_save({"model": model.state_dict(), "head": head.state_dict()}, vision_ckpt)
             torch.manual_seed(seed)
         del scenes
@@ -367,8 +402,8 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         res = evaluate_vqa(model, processor, bench, progress=False)
         model.train()
         fam = {}
-        for f, row in zip(bench["family"], res["predictions"]):
-            fam.setdefault(f, []).append(row["correct"])
+        for c, f, row in zip(bench["category"], bench["family"], res["predictions"]):
+            fam.setdefault(f"{c}/{f}", []).append(row["correct"])
         rec = {"event": "eval", "step": step, "accuracy": res["overall"]["accuracy"], **{f"acc/{k}": v["accuracy"] for k, v in res["categories"].items()},
                **{f"family/{k}": float(np.mean(v)) for k, v in sorted(fam.items())}}
         _log(metrics, rec)
