@@ -23,9 +23,14 @@ The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
 
 Why: trained end to end from scratch the model learns the text-only prior and never uses the image
 (the previous base did exactly that: 0.555 on MiniBench, the same with a blank image). The
-diagnostic ladder (``vlm2vla_lab.ladder``) located the plateau in the language model's binding of a
-question word to an image token, not in the vision tower, and found that presence questions alone
-are learned where a mixture is not. Images are rendered at the model's input size and normalised
+diagnostic ladder (``vlm2vla_lab.ladder``; English presence questions, 600 steps) shows where the
+time goes: a fresh language model binds a question word to the objects within 200-400 steps when
+they are listed in text (1.00) or given as clean oracle tokens (0.82), but stays near chance with
+the frozen stage-1 tower's tokens (0.51-0.56; in the full run the loss starts to fall after about
+1,000 steps) and at chance from pixels (0.51). So the binding is learnable, its speed depends on how
+cleanly the image tokens carry the objects, and it is learned alone before the other families
+compete for the same steps (a probe here found a two-family mixture delays it past 800 steps).
+Images are rendered at the model's input size and normalised
 exactly as ``Gemma3ImageProcessorPil`` does (tested), so batches are built from cached uint8
 scenes without calling the processor per step.
 """
