@@ -141,14 +141,3 @@ def test_staged_pretraining_logs_stage_one_and_resumes_exactly(tmp_path):
     a, b = read_metrics(whole)[0], read_metrics(resumed)[0]
     assert np.allclose(a.loss, b.loss, rtol=1e-5) and a.vision_frozen.all()
 
-
-def test_vision_readouts():
-    from vlm2vla_lab.pretrain import SliceReadout, vision_head
-
-    model, _ = load("micro-untrained")
-    x = torch.randn(2, 16, model.config.text_config.hidden_size)
-    lin, sl = vision_head(model), vision_head(model, "slice")
-    assert lin(x).shape == sl(x).shape == (2, 16, sl.n)
-    assert isinstance(sl, SliceReadout) and torch.equal(sl(x), x[..., : sl.n])  # the bias starts at zero
-    with pytest.raises(ValueError, match="'linear' or 'slice'"):
-        vision_head(model, "mlp")

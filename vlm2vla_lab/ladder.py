@@ -72,14 +72,11 @@ class _Oracle:
 def token_classes(labels: np.ndarray, side: int) -> np.ndarray:
     """The dominant thing in each of ``side`` x ``side`` cells of a segmentation (objects, cards,
     containers and the hand before the background), row major."""
-    k = labels.shape[0] // side
-    out = np.zeros(side * side, np.int64)
-    for i in range(side):
-        for j in range(side):
-            c = labels[i * k:(i + 1) * k, j * k:(j + 1) * k].ravel()
-            fg = c[c > 0]
-            out[i * side + j] = np.bincount(fg if len(fg) else c).argmax()
-    return out
+    from .world import cell_counts
+
+    counts = cell_counts(labels, side, int(labels.max()) + 1)
+    fg = counts[:, 1:]
+    return np.where(fg.sum(1) > 0, fg.argmax(1) + 1, 0).astype(np.int64)
 
 
 def diagnostic_ladder(rungs=RUNGS, families=("presence",), steps: int = 600, eval_every: int = 100, n_scenes: int = 3000,
@@ -143,14 +140,11 @@ def diagnostic_ladder(rungs=RUNGS, families=("presence",), steps: int = 600, eva
         def prompt(split, i, question):
             if rung == "text":
                 question = "Objects: " + ", ".join(scenes[split][i].layout.objects) + ". " + question
-                key = question
-                text = chat_prompt(proc, question, 0)
-            else:
-                key = question
-                text = chat_prompt(proc, question, 1).replace(proc.boi_token, proc.full_image_sequence)
-            if key not in cache:
-                cache[key] = tok(text, add_special_tokens=False)["input_ids"]
-            return cache[key]
+            if question not in cache:
+                text = (chat_prompt(proc, question, 0) if rung == "text"
+                        else chat_prompt(proc, question, 1).replace(proc.boi_token, proc.full_image_sequence))
+                cache[question] = tok(text, add_special_tokens=False)["input_ids"]
+            return cache[question]
 
         def batch(split, its):
             seqs = [prompt(split, i, q) for i, _, q, _ in its]

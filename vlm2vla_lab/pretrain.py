@@ -17,9 +17,10 @@ The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
    head, what every image token's cell shows: which objects, cards, containers or the hand, and which
    colours (multi-hot targets from the simulator's segmentation rendering, ``world.token_targets``).
 2. **Language with a frozen tower** (``freeze_vision_steps``): the projector and the language model
-   learn the question-answer items, on a curriculum (``phases``): first only the presence questions
-   ('Is there a X?', in every language), then every question family that names what to look for
-   (``CONDITIONED``), then everything, those families up-weighted (``family_weights``).
+   learn the question-answer items, on a curriculum (``phases``): first only the English presence
+   questions ('Is there a X?'), then every question family that names what to look for
+   (``CONDITIONED``) with the translation items, then everything, those families up-weighted
+   (``family_weights``).
 
 Why: trained end to end from scratch the model learns the text-only prior and never uses the image
 (the previous base did exactly that: 0.555 on MiniBench, the same with a blank image). The
@@ -30,9 +31,8 @@ the frozen stage-1 tower's tokens (0.51-0.56; in the full run the loss starts to
 1,000 steps) and at chance from pixels (0.51). So the binding is learnable, its speed depends on how
 cleanly the image tokens carry the objects, and it is learned alone before the other families
 compete for the same steps (a probe here found a two-family mixture delays it past 800 steps).
-Images are rendered at the model's input size and normalised
-exactly as ``Gemma3ImageProcessorPil`` does (tested), so batches are built from cached uint8
-scenes without calling the processor per step.
+Images are rendered at the model's input size and normalised exactly as ``Gemma3ImageProcessorPil``
+does (tested), so batches are built from cached uint8 scenes without calling the processor per step.
 """
 from __future__ import annotations
 
@@ -62,7 +62,6 @@ class PretrainConfig:
     vision_steps: int = 0
     vision_batch_size: int = 64
     vision_stage_lr: float = 1e-3
-    vision_readout: str = "linear"  # 'linear' probe or 'slice' (the projector writes the targets itself)
     # curriculum: ((until_step, families), ...): before until_step only those question families
     # ('presence', or 'category/family' such as 'perception/presence' for the English ones) are
     # sampled; after the last phase, every item (weighted by family_weights, default 1)
@@ -179,41 +178,14 @@ class VisionTargets:
         return len(self.images)
 
 
-class SliceReadout:
-    """A readout that is no more than the first ``n`` features of each image token (with a
-    learned bias per target): the projector must write the targets' logits into those features
-    themselves, so the language model receives them as they are."""
-
-    def __init__(self, n: int):
-        import torch
-
-        self.n = n
-        self.bias = torch.nn.Parameter(torch.zeros(n))
-
-    def parameters(self):
-        return [self.bias]
-
-    def state_dict(self):
-        return {"bias": self.bias.detach().clone()}
-
-    def __call__(self, x):
-        return x[..., : self.n] + self.bias
-
-
-def vision_head(model, readout: str = "linear"):
-    """The readout that stage 1 trains beside the tower (image-token features -> targets):
-    ``linear`` (a linear probe) or ``slice`` (``SliceReadout``)."""
+def vision_head(model):
+    """The linear probe that stage 1 trains beside the tower (image-token features -> targets)."""
     import torch
 
     from .sim.env import SEGMENT_CLASSES
     from .sim.scene import COLOUR_RGBA
 
-    n = len(SEGMENT_CLASSES) - 1 + len(COLOUR_RGBA)
-    if readout == "slice":
-        return SliceReadout(n)
-    if readout != "linear":
-        raise ValueError(f"vision readout must be 'linear' or 'slice', not {readout!r}")
-    return torch.nn.Linear(model.config.text_config.hidden_size, n)
+    return torch.nn.Linear(model.config.text_config.hidden_size, len(SEGMENT_CLASSES) - 1 + len(COLOUR_RGBA))
 
 
 def vision_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> dict:
@@ -240,15 +212,14 @@ def vision_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> d
 
 
 def pretrain_vision(model, train: VisionTargets, steps: int, batch_size: int = 64, lr: float = 1e-3, seed: int = 0,
-                    heldout: VisionTargets | None = None, eval_every: int = 250, log=None, progress: bool = True, head=None,
-                    readout: str = "linear"):
+                    heldout: VisionTargets | None = None, eval_every: int = 250, log=None, progress: bool = True, head=None):
     """Stage 1: train the SigLIP tower and the multimodal projector (with a linear head) to say,
     for every image token, what its cell shows (classes and colours; binary cross-entropy).
     Returns the head; ``log(record)`` receives train and eval records."""
     import torch
     from tqdm.auto import tqdm
 
-    head = head if head is not None else vision_head(model, readout)
+    head = head if head is not None else vision_head(model)
     params = list(model.model.vision_tower.parameters()) + list(model.model.multi_modal_projector.parameters()) + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / 50) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(1.0, s / max(1, steps))))))
@@ -354,7 +325,9 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         else:
             model, processor = load("micro-untrained")
     image_size = model.config.vision_config.image_size
-    scenes = render_scenes(range(cfg.n_scenes), image_size, progress, labels=cfg.vision_steps > 0)
+    ckpt, vision_ckpt, metrics = out / "checkpoint.pt", out / "vision_stage.pt", out / "metrics.jsonl"
+    run_stage1 = bool(cfg.vision_steps) and not ckpt.exists() and not vision_ckpt.exists()
+    scenes = render_scenes(range(cfg.n_scenes), image_size, progress, labels=run_stage1)
     items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, scenes=scenes)
     data = QADataset(items, processor)
     bench = eval_subset(cfg.eval_items)
@@ -373,8 +346,6 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
     rng = np.random.default_rng(seed)
     step = 0
-    ckpt = out / "checkpoint.pt"
-    metrics = out / "metrics.jsonl"
     if ckpt.exists():
         state = torch.load(ckpt, weights_only=False)
         model.load_state_dict(state["model"])
@@ -384,20 +355,18 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         torch.set_rng_state(state["torch_rng"])
         step = state["step"]
     else:
-        vision_ckpt = out / "vision_stage.pt"
-        keep_stage1 = cfg.vision_steps and vision_ckpt.exists()
+        keep_stage1 = bool(cfg.vision_steps) and not run_stage1  # stage 1 finished before an interruption
         if metrics.exists():  # a run that never checkpointed starts over (from stage 1's result if that finished)
-            kept = [line for line in metrics.read_text().splitlines() if keep_stage1 and '"event": "vision_' in line]
+            kept = [line for line in metrics.read_text().splitlines() if keep_stage1 and json.loads(line)["event"].startswith("vision_")]
             metrics.write_text("".join(line + "\n" for line in kept))
         if cfg.vision_steps:
-            if keep_stage1:  # stage 1 finished before an interruption
+            if keep_stage1:
                 model.load_state_dict(torch.load(vision_ckpt, weights_only=False)["model"])
             else:
                 side = int(round(model.config.mm_tokens_per_image ** 0.5))
                 heldout = VisionTargets(render_scenes(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 200), image_size, labels=True), side)
                 head = pretrain_vision(model, VisionTargets(scenes, side), cfg.vision_steps, cfg.vision_batch_size, cfg.vision_stage_lr, seed,
-                                       heldout, eval_every=max(1, cfg.vision_steps // 4), log=lambda r: _log(metrics, r), progress=progress,
-                                       readout=cfg.vision_readout)
+                                       heldout, eval_every=max(1, cfg.vision_steps // 4), log=lambda r: _log(metrics, r), progress=progress)
                 _atomic_torch_save({"model": model.state_dict(), "head": head.state_dict()}, vision_ckpt)
             torch.manual_seed(seed)
         del scenes

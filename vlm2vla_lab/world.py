@@ -124,6 +124,14 @@ def render_scenes(seeds, image_size: int = 96, progress: bool = False, labels: b
     return out
 
 
+def cell_counts(labels: np.ndarray, side: int, n_classes: int) -> np.ndarray:
+    """(side * side, n_classes) pixel counts of each class in the ``side`` x ``side`` cells of a
+    segmentation (row major, as the projector pools the patches)."""
+    k = labels.shape[0] // side
+    cells = labels[: side * k, : side * k].reshape(side, k, side, k).transpose(0, 2, 1, 3).reshape(side * side, k * k)
+    return np.stack([np.bincount(c, minlength=n_classes) for c in cells])
+
+
 #: What vision pretraining predicts for each image token: which classes (``SEGMENT_CLASSES`` minus
 #: the background) and which object colours show in the token's cell.
 def token_targets(scene: Scene, side: int) -> np.ndarray:
@@ -135,23 +143,18 @@ def token_targets(scene: Scene, side: int) -> np.ndarray:
 
     if scene.labels is None:
         raise ValueError("render the scene with labels=True for vision targets")
-    lab = scene.labels
-    k = lab.shape[0] // side
     colours = list(COLOUR_RGBA)
     n_cls = len(SEGMENT_CLASSES) - 1
     paint = np.full(len(SEGMENT_CLASSES), -1)
     for obj in scene.layout.objects:
         paint[SEGMENT_CLASSES.index(obj)] = colours.index(scene.layout.colours.get(obj, COLOURS[obj]))
-    out = np.zeros((side, side, n_cls + len(colours)), np.float32)
-    for i in range(side):
-        for j in range(side):
-            counts = np.bincount(lab[i * k:(i + 1) * k, j * k:(j + 1) * k].ravel(), minlength=len(SEGMENT_CLASSES))
-            on = np.nonzero(counts >= 2)[0]
-            for c in on[on > 0]:
-                out[i, j, c - 1] = 1
-                if paint[c] >= 0:
-                    out[i, j, n_cls + paint[c]] = 1
-    return out.reshape(side * side, -1)
+    counts = cell_counts(scene.labels, side, len(SEGMENT_CLASSES))
+    out = np.zeros((side * side, n_cls + len(colours)), np.float32)
+    for cell, c in zip(*np.nonzero(counts[:, 1:] >= 2)):
+        out[cell, c] = 1
+        if paint[c + 1] >= 0:
+            out[cell, n_cls + paint[c + 1]] = 1
+    return out
 
 
 # --- questions -------------------------------------------------------------------------------
