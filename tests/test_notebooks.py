@@ -13,8 +13,9 @@ def test_notebook_runs_in_quick_preset(path, tmp_path):
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
     assert errors == []
     assert list(tmp_path.glob("*.png")), "the notebook wrote no figure"
-    for png in tmp_path.glob("*.png"):  # every figure has its data file beside it
-        assert png.with_suffix(".csv").exists() or png.with_suffix(".json").exists(), png.name
+    for png in tmp_path.glob("*.png"):  # every figure has its data file in figures/data/
+        data = tmp_path / "data" / png.stem
+        assert data.with_suffix(".csv").exists() or data.with_suffix(".json").exists(), png.name
 
 
 def test_there_is_a_notebook_to_run():

@@ -141,3 +141,28 @@ def test_staged_pretraining_logs_stage_one_and_resumes_exactly(tmp_path):
     a, b = read_metrics(whole)[0], read_metrics(resumed)[0]
     assert np.allclose(a.loss, b.loss, rtol=1e-5) and a.vision_frozen.all()
 
+
+
+def test_extra_text_items_never_hold_a_minibench_number_question():
+    from vlm2vla_lab.pretrain import pretraining_items
+    from vlm2vla_lab.vqa import load_benchmark
+    from vlm2vla_lab.world import SKILL_FAMILIES, render_scenes, text_items
+
+    bench = load_benchmark()
+    held_out = {q for q, f in zip(bench["question"], bench["family"]) if f in SKILL_FAMILIES}
+    assert len(held_out) >= 20
+    scenes = render_scenes(range(40), 16)
+    extra = text_items(3000, scenes, seed=1)
+    assert len(extra) == 3000 and {it["family"] for it in extra} == {"larger", "magnitude", "direction", "name", "instruction"}
+    assert any(it["question"] in held_out for it in extra)  # without the filter the pool does hit the benchmark
+    clean = text_items(3000, scenes, seed=1, exclude=held_out)
+    assert len(clean) == 3000 and not any(it["question"] in held_out for it in clean)
+    assert [it["question"] for it in clean] == [it["question"] for it in text_items(3000, scenes, seed=1, exclude=held_out)]
+    assert clean[41]["scene_seed"] == 1 and clean[41]["image"] is scenes[1].image
+    cfg = dataclasses.replace(PRESETS["quick"], n_scenes=40, text_items=500)
+    items = pretraining_items(cfg, scenes, 16)
+    plain = corpus_items(40, image_size=16, scenes=scenes)
+    assert len(items) == len([it for it in plain if it["question"] not in held_out or it["family"] not in SKILL_FAMILIES]) + 500
+    assert not any(it["family"] in SKILL_FAMILIES and it["question"] in held_out for it in items)
+    with pytest.raises(ValueError, match="at least one scene"):
+        text_items(5, [])

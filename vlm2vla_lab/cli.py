@@ -148,6 +148,23 @@ def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, 
 
 
 @app.command()
+def finetune(
+    dlan_dir: Path = typer.Argument(..., help="D_lan folder written by 'relabel'"),
+    base: str = typer.Option("micro", help="micro, smollm2-135m, a Gemma-3 folder or hub id (local files only offline)"),
+    method: str = typer.Option("lora", help="'lora' or 'full'"),
+    representation: str = typer.Option("language", help="'language' or 'tokens'"),
+    preset: str = typer.Option("teach", help="quick | teach | paper"),
+    seed: int = 0,
+    lr: Optional[float] = typer.Option(None, help="learning rate (default: the preset's for this method)"),
+    out_dir: Optional[Path] = typer.Option(None, help="run folder (default runs/finetune/<base>_<method>_<repr>_<preset>_s<seed>)"),
+):
+    """Fine-tune a VLM into a VLA on D_lan (resumes an interrupted run); see also accelerate_zero2.yaml."""
+    from .train import finetune as run
+
+    typer.echo(f"run folder: {run(base, str(dlan_dir), method, representation, preset, seed, out_dir=out_dir, lr=lr)}")
+
+
+@app.command()
 def figures(preset: str = typer.Option("teach", help="quick | teach | paper"), root: Path = Path("."), only: Optional[str] = None):
     """Execute the numbered notebooks (as 'make figures' does) and write figures/."""
     from .notebooks import execute_notebook, notebook_paths

@@ -347,7 +347,8 @@ def chat_prompt(processor, text: str, n_images: int = 0) -> str:
 def encode(processor, prompts: list[str], images: list | None = None, **kw):
     """Batch-encode formatted prompts (and their images, one list per prompt) as tensors."""
     if is_multimodal(processor) and images is not None and any(images):
-        return processor(text=prompts, images=images, return_tensors="pt", padding=True, **kw)
+        # the chat template already wrote <bos>: a tokenizer that adds one (Gemma-3's) must not add a second
+        return processor(text=prompts, images=images, return_tensors="pt", padding=True, add_special_tokens=False, **kw)
     return tokenizer_of(processor)(prompts, return_tensors="pt", padding=True, add_special_tokens=False, **kw)
 
 

@@ -31,16 +31,31 @@ def _style():
 
 
 def save_figure(fig, name: str, data, out_dir: str | os.PathLike | None = None) -> Path:
-    """Write ``<name>.png`` and its data (``<name>.csv`` for a DataFrame, else ``<name>.json``). Returns the image path."""
+    """Write ``<figures>/<name>.png`` and the data behind it to ``<figures>/data/``: ``<name>.csv``
+    for a DataFrame (``save_data``), else ``<name>.json``. Returns the image path."""
     out = Path(out_dir) if out_dir is not None else figures_dir()
     out.mkdir(parents=True, exist_ok=True)
     image = out / f"{name}.png"
     fig.savefig(image, bbox_inches="tight")
     if hasattr(data, "to_csv"):
-        data.to_csv(out / f"{name}.csv", index=False)
+        save_data(data, name, out)
     else:
-        (out / f"{name}.json").write_text(json.dumps(data, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+        (out / "data").mkdir(exist_ok=True)
+        (out / "data" / f"{name}.json").write_text(json.dumps(data, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
     return image
+
+
+def save_data(df, name: str, out_dir: str | os.PathLike | None = None) -> Path:
+    """Write a table behind a figure or a paper table to ``<figures>/data/<name>.csv`` (list cells as JSON)."""
+    out = (Path(out_dir) if out_dir is not None else figures_dir()) / "data"
+    out.mkdir(parents=True, exist_ok=True)
+    df = df.copy()
+    for col in df.columns:
+        if df[col].map(lambda v: isinstance(v, (list, tuple))).any():
+            df[col] = df[col].map(lambda v: json.dumps(list(v)) if isinstance(v, (list, tuple)) else v)
+    path = out / f"{name}.csv"
+    df.to_csv(path, index=False)
+    return path
 
 
 def plot_actions(actions, boundaries=(), labels=(), title: str = ""):
@@ -158,3 +173,30 @@ def plot_retention(retention, threshold: float | None = 0.85, title: str = "Rete
         lab.set_ha("right")
     ax.figure.tight_layout()
     return ax.figure
+
+
+def plot_logprobs(df, title: str = "Log-probability of the same action chunks, before fine-tuning (Fig. 3)"):
+    """Fig. 3: per model (rows), the distribution of the mean log-prob per token and of the sequence
+    log-prob (columns), one colour per representation; dashed lines mark each representation's mean.
+    ``df``: ``logprobs.score_representations``' long table (several models may be concatenated)."""
+    import matplotlib.pyplot as plt
+    import seaborn as sns
+
+    _style()
+    models = list(dict.fromkeys(df["model"]))
+    reps = list(dict.fromkeys(df["representation"]))
+    colours = dict(zip(reps, PALETTE))
+    fig, axes = plt.subplots(len(models), 2, figsize=(9, 2.6 * len(models)), squeeze=False)
+    for r, m in enumerate(models):
+        sub = df[df["model"] == m]
+        for c, (col, label) in enumerate((("logprob_per_token", "mean log-prob per token [nats]"), ("logprob_sum", "sequence log-prob [nats]"))):
+            ax = axes[r, c]
+            sns.histplot(data=sub, x=col, hue="representation", hue_order=reps, palette=colours, stat="density", common_norm=False,
+                         element="step", kde=sub.groupby("representation")[col].nunique().min() > 1, ax=ax, legend=(r == 0 and c == 0))
+            for rep in reps:
+                ax.axvline(sub.loc[sub["representation"] == rep, col].mean(), color=colours[rep], ls="--", lw=0.9)
+            ax.set_xlabel(label)
+            ax.set_title(m, fontsize=9, loc="left")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig

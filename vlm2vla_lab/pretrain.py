@@ -19,8 +19,10 @@ The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
 2. **Language with a frozen tower** (``freeze_vision_steps``): the projector and the language model
    learn the question-answer items, on a curriculum (``phases``): first only the English presence
    questions ('Is there a X?'), then every question family that names what to look for
-   (``CONDITIONED``) with the translation items, then everything, those families up-weighted
-   (``family_weights``).
+   (``CONDITIONED``) with the translation items, then everything, those families and the weakest
+   ones (``UPWEIGHTED``) up-weighted (``family_weights``). Beside the scene items the corpus holds
+   ``text_items`` extra text-only questions (``pretraining_items``), MiniBench's number questions
+   left out.
 
 Why: trained end to end from scratch the model learns the text-only prior and never uses the image
 (the previous base did exactly that: 0.555 on MiniBench, the same with a blank image). The
@@ -67,6 +69,9 @@ class PretrainConfig:
     # sampled; after the last phase, every item (weighted by family_weights, default 1)
     phases: tuple = ()
     family_weights: dict = field(default_factory=dict)
+    # extra image-independent text questions (world.text_items) beside the scene items: the plain-text
+    # share of the mini-internet, where copying and comparing numbers is learned (0: none)
+    text_items: int = 0
     eval_every: int = 500
     eval_items: int = 280  # MiniBench items (every k-th, so all categories) scored at each evaluation
     checkpoint_every: int = 500
@@ -81,18 +86,21 @@ class PretrainConfig:
 PRESENCE = ("perception/presence",)  # English first: the other languages' names are learned later
 CONDITIONED = ("presence", "colour", "which_colour", "left_of", "above")
 TRANSLATION = ("name", "instruction")  # text items that teach the other languages' object names
+#: Families the 10,000-step run left weakest (nearest 0.47, forward 0.61, larger 4/13, magnitude 0/11):
+#: weighted like the conditioned ones in the last phase
+UPWEIGHTED = ("nearest", "forward", "larger", "magnitude")
 
 #: The staged recipe (see the module docstring): stage 1 dense vision targets, then the language
 #: model learns with the tower frozen, on a curriculum that starts with the presence questions.
 STAGED = dict(lr=3e-4, warmup_steps=200, vision_stage_lr=1e-3, vision_batch_size=64,
-              family_weights={f: 2.0 for f in CONDITIONED})
+              family_weights={f: 2.0 for f in CONDITIONED + UPWEIGHTED})
 
 PRESETS = {
     "quick": PretrainConfig(name="quick", n_scenes=60, steps=30, batch_size=8, eval_every=30, eval_items=28, checkpoint_every=15, log_every=5, warmup_steps=5),
     "teach": PretrainConfig(name="teach", n_scenes=1500, steps=1500, batch_size=32, eval_every=250, checkpoint_every=250,
                             **{**STAGED, "warmup_steps": 100}, vision_steps=500, freeze_vision_steps=1500, phases=((500, PRESENCE),)),
-    "paper": PretrainConfig(name="micro_base", n_scenes=6000, steps=10000, batch_size=32, eval_every=500, checkpoint_every=500,
-                            **STAGED, vision_steps=3000, freeze_vision_steps=10000, phases=((1500, PRESENCE), (3500, CONDITIONED + TRANSLATION))),
+    "paper": PretrainConfig(name="micro_base", n_scenes=6000, steps=12000, batch_size=32, eval_every=500, checkpoint_every=500,
+                            **STAGED, vision_steps=3000, freeze_vision_steps=12000, text_items=16000, phases=((1500, PRESENCE), (3500, CONDITIONED + TRANSLATION))),
 }
 
 
@@ -269,6 +277,22 @@ def _phase_pools(cfg: PretrainConfig, data: QADataset) -> list:
     return pools
 
 
+def pretraining_items(cfg: PretrainConfig, scenes, image_size: int) -> list[dict]:
+    """The corpus of a run: the scene items of ``world.corpus_items`` and ``cfg.text_items`` extra text
+    questions. With extra text, MiniBench's number-comparison questions (``world.SKILL_FAMILIES``;
+    the question alone fixes the answer) are dropped from both, so the benchmark tests the skill."""
+    from .vqa import load_benchmark
+    from .world import SKILL_FAMILIES, corpus_items, text_items
+
+    items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, scenes=scenes)
+    if not cfg.text_items:
+        return items
+    bench = load_benchmark().select_columns(["question", "family"])
+    held_out = {q for q, f in zip(bench["question"], bench["family"]) if f in SKILL_FAMILIES}
+    items = [it for it in items if not (it.get("family") in SKILL_FAMILIES and it["question"] in held_out)]
+    return items + text_items(cfg.text_items, scenes, seed=1, exclude=held_out)
+
+
 def run_dir(config: PretrainConfig, seed: int) -> Path:
     return Path(config.out_root) / f"{config.name}_s{seed}"
 
@@ -309,7 +333,7 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
 
     from .models import MicroConfig, build_micro, load, save_micro
     from .vqa import evaluate_vqa
-    from .world import BENCH_SEED_OFFSET, corpus_items, render_scenes
+    from .world import BENCH_SEED_OFFSET, render_scenes
 
     cfg = PRESETS[config] if isinstance(config, str) else config
     out = Path(out_dir) if out_dir else run_dir(cfg, seed)
@@ -328,8 +352,7 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
     ckpt, vision_ckpt, metrics = out / "checkpoint.pt", out / "vision_stage.pt", out / "metrics.jsonl"
     run_stage1 = bool(cfg.vision_steps) and not ckpt.exists() and not vision_ckpt.exists()
     scenes = render_scenes(range(cfg.n_scenes), image_size, progress, labels=run_stage1)
-    items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, scenes=scenes)
-    data = QADataset(items, processor)
+    data = QADataset(pretraining_items(cfg, scenes, image_size), processor)
     bench = eval_subset(cfg.eval_items)
     pools = _phase_pools(cfg, data)
 

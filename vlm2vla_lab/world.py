@@ -316,6 +316,27 @@ def corpus_items(n_scenes: int, seed: int = 0, image_size: int = 96, progress: b
     return build_items(range(seed, seed + n_scenes), image_size, seed=seed, progress=progress, scenes=scenes)
 
 
+#: Text families whose question alone fixes the answer and which test a skill (comparing numbers),
+#: not a fact: pretraining drops the MiniBench questions of these families (decontamination).
+SKILL_FAMILIES = ("larger", "magnitude")
+
+
+def text_items(n: int, scenes, seed: int = 0, exclude=()) -> list[dict]:
+    """``n`` extra image-independent questions (``text_questions``) for pretraining, the mini-internet's
+    plain-text share: each is attached to a scene image in turn (the image does not matter for them).
+    Questions in ``exclude`` (e.g. MiniBench's number comparisons) are skipped, so that a held-out
+    question is never trained on."""
+    if n and not len(scenes):
+        raise ValueError("text_items needs at least one scene to attach its items to")
+    exclude, rng, out = set(exclude), np.random.default_rng(seed), []
+    while len(out) < n:
+        for q in text_questions(rng, 256):
+            if q["question"] not in exclude and len(out) < n:
+                sc = scenes[len(out) % len(scenes)]
+                out.append({**q, "image": sc.image, "scene_seed": sc.seed})
+    return out
+
+
 def text_corpus() -> list[str]:
     """Plain-text facts of the mini-internet: object names in four languages, colours, directions,
     instruction translations. (No robot actions, subtask lists or motion plans.)"""

@@ -1,0 +1,94 @@
+"""Fine-tuning throughput: ``finetune``'s TRL ``SFTTrainer`` against a bare PyTorch loop on the same batches.
+
+For LoRA and full fine-tuning of the shipped ``micro`` base on D_lan from simulator demonstrations:
+
+- trainer: ``trainer.train()`` as ``finetune`` runs it, without checkpoints (collation, image processing, logging, the
+  optimiser and scheduler), samples/s and tokens/s;
+- bare loop, live data: the same dataloader (TRL's collator) feeding forward/backward/AdamW;
+- bare loop, pre-collated: the same batches collated beforehand (compute only);
+- the vision tower's share of a step (frozen under LoRA, so its features could be cached);
+- trainable parameters and the process's peak memory.
+
+Run: ``python benchmarks/bench_train.py [--steps 30] [--demos 16] [--threads 2]``.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import resource
+import tempfile
+import time
+
+import torch
+
+
+def _bare(model, batches, lr):
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr)
+    model.train()
+    t0 = time.perf_counter()
+    for b in batches:
+        loss = model(**b).loss
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+    return time.perf_counter() - t0
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--demos", type=int, default=16)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    from vlm2vla_lab import train
+
+    dlan = train.simulated_dlan(a.demos, seed=0)
+    cfg = dataclasses.replace(train.PRESETS["teach"], max_steps=a.steps, save_steps=10**6, eval_actions=0, logging_steps=a.steps, name="bench")
+    print(f"{len(dlan)} trajectories; {a.steps} steps of {cfg.batch_size}; {a.threads} threads")
+    for method in ("lora", "full"):
+        with tempfile.TemporaryDirectory() as tmp:
+            job = train.build_trainer("micro", dlan, method, "language", cfg, seed=0, out_dir=tmp, progress=False)
+            trainer = job["trainer"]
+            lr = trainer.args.learning_rate
+            loader = trainer.get_train_dataloader()
+            batches = [b for _, b in zip(range(a.steps), loader)]
+            tokens = int(sum(b["attention_mask"].sum() for b in batches))
+            samples = sum(len(b["input_ids"]) for b in batches)
+            pristine = copy.deepcopy(trainer.model)
+            # bare loop over pre-collated batches (compute only)
+            t_pre = _bare(copy.deepcopy(pristine), batches, lr)
+            # bare loop with live collation from the same dataloader
+            live = copy.deepcopy(pristine)
+            opt = torch.optim.AdamW([p for p in live.parameters() if p.requires_grad], lr=lr)
+            live.train()
+            t0 = time.perf_counter()
+            for _, b in zip(range(a.steps), loader):
+                live(**b).loss.backward()
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+            t_live = time.perf_counter() - t0
+            # the vision tower's share
+            inner = pristine.get_base_model() if hasattr(pristine, "get_base_model") else pristine
+            with torch.no_grad():
+                t0 = time.perf_counter()
+                for b in batches:
+                    inner.model.get_image_features(pixel_values=b["pixel_values"])
+                t_vis = time.perf_counter() - t0
+            # the trainer
+            t0 = time.perf_counter()
+            out = trainer.train()
+            t_trainer = out.metrics.get("train_runtime", time.perf_counter() - t0)
+            trainable = train.trainable_parameters(trainer.model)
+        print(f"\n{method}: {trainable:,} trainable parameters, {tokens / samples:.0f} tokens per sample")
+        for name, t in (("trainer (finetune)", t_trainer), ("bare loop, live collation", t_live), ("bare loop, pre-collated", t_pre)):
+            print(f"  {name:<28} {samples / t:7.1f} samples/s  {tokens / t:8.0f} tokens/s")
+        print(f"  trainer overhead vs bare loop with the same data pipeline: {100 * (t_trainer / t_live - 1):+.1f}%")
+        print(f"  data pipeline (collation + image processing) share of the bare loop: {100 * (1 - t_pre / t_live):.1f}%")
+        print(f"  vision tower forward: {100 * t_vis / t_pre:.1f}% of a pre-collated step (what caching its features could save at most)")
+    print(f"\npeak memory (process): {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

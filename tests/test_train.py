@@ -1,0 +1,137 @@
+"""Fine-tuning (TRL + PEFT) on a tiny random Gemma-3 VLM: LoRA and full, language and tokens."""
+import json
+import shlex
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from vlm2vla_lab.actions import TokenActionCodec
+from vlm2vla_lab.models import MicroConfig, build_micro, load, save_micro
+from vlm2vla_lab.relabel import RuleAnnotator, annotate_trajectory
+from vlm2vla_lab.train import (
+    PRESETS, adapter_bytes, finetune, launch_command, load_run, lora_target_regex, merge_and_export, read_run_metrics, score_chunks,
+    split_dlan, sweep_lr,
+)
+
+TINY = MicroConfig(hidden_size=64, intermediate_size=128, head_dim=16, num_hidden_layers=2, vision_hidden_size=32, vision_layers=1,
+                   vision_intermediate_size=64)
+
+
+@pytest.fixture(scope="module")
+def tiny_base(tmp_path_factory):
+    _, processor = load("micro-untrained")
+    model, processor = build_micro(processor.tokenizer, TINY, seed=0)
+    return str(save_micro(model, processor, tmp_path_factory.mktemp("tiny_base"), TINY))
+
+
+@pytest.fixture(scope="module")
+def dlan(small_trajectories):
+    return [annotate_trajectory(t, RuleAnnotator()) for t in small_trajectories[:6]]
+
+
+def test_lora_targets_only_the_language_model(tiny_base):
+    from peft import LoraConfig, get_peft_model
+
+    model, _ = load(tiny_base)
+    regex = lora_target_regex(model)
+    peft = get_peft_model(model, LoraConfig(r=4, lora_alpha=8, target_modules=regex))
+    wrapped = [n for n, m in peft.named_modules() if hasattr(m, "lora_A") and "lora_" not in n.split(".")[-1]]
+    assert wrapped and not any("vision" in n for n in wrapped)
+    kinds = {n.split(".")[-1] for n in wrapped}
+    assert kinds == {"q_proj", "k_proj", "v_proj", "o_proj", "up_proj", "down_proj", "gate_proj"}
+    assert all(".language_model." in n for n in wrapped)
+
+
+def test_split_keeps_whole_trajectories_apart(dlan):
+    train, val = split_dlan(dlan, 0.34, seed=0)
+    assert len(val) == 2 and len(train) == 4
+    assert not {t.trajectory_id for t in train} & {t.trajectory_id for t in val}
+    assert [t.trajectory_id for t in split_dlan(dlan, 0.34, seed=0)[1]] == [t.trajectory_id for t in val]
+    with pytest.raises(TypeError, match="D_lan"):
+        split_dlan([{"not": "a trajectory"}])
+
+
+def test_score_chunks():
+    target = "[[0.01, 0.0, -0.02, 1.0], [0.01, 0.0, 0.0, 0.0]]"  # total displacement (0.02, 0, -0.02), gripper 0
+    got = score_chunks(["[[0.02, 0.0, -0.02, 0.0]]", "not an action", "[[0.02, 0.03, 0.01, 1.0]]"], [target] * 3)
+    assert got["n"] == 3 and got["valid"] == pytest.approx(2 / 3)
+    assert got["mae"] == pytest.approx(np.mean([0.0, np.mean([0.0, 0.03, 0.03])]))
+    assert got["gripper"] == pytest.approx(0.5)
+    codec = TokenActionCodec.gemma3()
+    assert score_chunks([codec.encode(target)], [codec.encode(target)], codec)["mae"] == 0.0
+
+
+def test_lora_language_run_is_a_standard_peft_adapter_and_resumes(tiny_base, dlan, tmp_path):
+    cfg = PRESETS["quick"]
+    whole = finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / "whole", progress=False)
+    assert (whole / "DONE").exists() and (whole / "adapter" / "adapter_config.json").exists()
+    logs, actions = read_run_metrics(whole)
+    assert len(logs) == cfg.max_steps and np.isfinite(logs["loss"]).all()
+    assert actions.iloc[-1]["n"] == cfg.eval_actions and 0 <= actions.iloc[-1]["valid"] <= 1
+    config = json.loads((whole / "config.json").read_text())
+    assert config["method"] == "lora" and config["lr"] == cfg.default_lr["lora"] and not set(config["train_trajectories"]) & set(config["val_trajectories"])
+    assert 0 < adapter_bytes(whole) < 2e6
+
+    from peft import PeftModel
+
+    base, processor = load(tiny_base)
+    peft = PeftModel.from_pretrained(base, str(whole / "adapter"))
+    assert any("lora_A" in n for n, _ in peft.named_parameters())
+    merged = merge_and_export(whole, tmp_path / "merged")
+    m2, _ = load(str(merged))
+    ids = processor.tokenizer("pick up the carrot", return_tensors="pt")["input_ids"]
+    with torch.no_grad():
+        assert torch.allclose(peft(input_ids=ids).logits, m2(input_ids=ids).logits, atol=1e-4)
+        base0, _ = load(tiny_base)
+        assert not torch.allclose(base0(input_ids=ids).logits, m2(input_ids=ids).logits, atol=1e-6)  # training changed it
+
+    pieces = tmp_path / "pieces"
+    finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False, stop_at=3)
+    assert not (pieces / "DONE").exists() and any((pieces / "trainer").glob("checkpoint-3"))
+    finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False)
+    a, b = read_run_metrics(whole)[0], read_run_metrics(pieces)[0]
+    assert list(b["step"]) == list(a["step"]) and np.allclose(a["loss"], b["loss"], rtol=1e-4)
+
+
+def test_full_tokens_run_writes_its_codec_and_model(tiny_base, dlan, tmp_path):
+    run = finetune(tiny_base, dlan, "full", "tokens", PRESETS["quick"], seed=1, out_dir=tmp_path / "full", progress=False)
+    codec = TokenActionCodec.from_json((run / "codec.json").read_text())
+    from vlm2vla_lab.logprobs import least_likely_tokens
+
+    base, processor = load(tiny_base)
+    assert codec == least_likely_tokens(base, processor.tokenizer)[1]  # the base model's own ten least likely tokens
+    model, processor, codec2 = load_run(run)
+    assert codec2 == codec and (run / "model" / "config.json").exists()
+    logs, _ = read_run_metrics(run)
+    assert json.loads((run / "config.json").read_text())["lr"] == PRESETS["quick"].default_lr["full"] and len(logs) == PRESETS["quick"].max_steps
+
+
+def test_sweep_picks_the_lowest_validation_loss(tiny_base, dlan, tmp_path):
+    best, table = sweep_lr(tiny_base, dlan, "lora", "language", "quick", out_root=tmp_path)
+    assert list(table.lr) == list(PRESETS["quick"].sweep_lrs["lora"]) and np.isfinite(table.val_loss).all()
+    assert best == table.lr[table.val_loss.idxmin()]
+    again, table2 = sweep_lr(tiny_base, dlan, "lora", "language", "quick", out_root=tmp_path)  # finished points are reused
+    assert again == best and table2.equals(table)
+
+
+def test_paper_preset_is_app_e_and_the_launch_command_is_well_formed():
+    p = PRESETS["paper"]
+    assert (p.lora_r, p.lora_alpha, p.default_lr["lora"], p.scheduler, p.epochs, p.effective_batch, p.max_length) == (16, 32, 5e-5, "linear", 1.0, 8, 1024)
+    cmd = launch_command("runs/dlan_bridge", num_gpus=4)
+    assert cmd[:2] == ["accelerate", "launch"] and cmd[cmd.index("--num_processes") + 1] == "4"
+    cfg = yaml.safe_load(open(cmd[cmd.index("--config_file") + 1]))
+    ds = json.load(open(cfg["deepspeed_config"]["deepspeed_config_file"]))
+    assert cfg["distributed_type"] == "DEEPSPEED" and ds["zero_optimization"]["stage"] == 2
+    from typer.testing import CliRunner
+
+    from vlm2vla_lab.cli import app
+
+    tail = cmd[cmd.index("finetune"):]
+    help_text = CliRunner().invoke(app, ["finetune", "--help"]).output
+    for flag in [t for t in tail if t.startswith("--")]:
+        assert flag in help_text, flag
+    assert shlex.join(cmd).count("gemma-3-12b-it") == 1
+    with pytest.raises(ValueError):
+        launch_command("x", method="qlora")

@@ -1,0 +1,483 @@
+"""Fine-tuning a VLM into a VLA on D_lan (Sec. 3.2, App. E): LoRA or full, actions as language or tokens.
+
+``finetune(base, data, method, representation, preset, seed)`` builds the SFT rows of Eq. (1) from
+D_lan (``sft.build_examples``), trains with TRL's ``SFTTrainer`` (PEFT's LoRA for ``method='lora'``)
+and writes a run folder:
+
+- ``config.json`` (everything that defines the run), ``codec.json`` (for ``representation='tokens'``);
+- ``metrics.jsonl``: one JSON line per trainer log (loss, learning rate, epoch, step) and per
+  action-quality evaluation (``event: 'actions'``: format-valid rate and displacement error of the
+  generated chunks on held-out trajectories);
+- ``adapter/`` (LoRA, standard PEFT format: ``PeftModel.from_pretrained(base, run/'adapter')``) or
+  ``model/`` (full fine-tuning), each with the processor;
+- ``trainer/checkpoint-*``: the trainer's checkpoints; an interrupted run resumes from the last one.
+
+Presets (``PRESETS``): ``paper`` is App. E verbatim (r=16, alpha=32, q/k/v/o/up/down/gate of the
+language model only, AdamW 5e-5, linear decay, 1 epoch, effective batch 8, max length 1024; bf16 on
+a GPU). ``teach`` and ``quick`` fit a tiny model on a CPU: the learning rate comes from the same
+small sweep for every variant (``sweep_lr``), because a tiny model at the paper's 5e-5 barely moves
+in a few hundred steps, and an unfair comparison (LoRA and full at the same rate) is easy to make.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .actions import ActionParseError, TokenActionCodec, chunk_displacement, parse_actions
+
+#: App. E: LoRA on the language model's attention and MLP projections only (SigLIP has q/k/v too).
+LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "up_proj", "down_proj", "gate_proj")
+METHODS = ("lora", "full")
+REPRESENTATIONS = ("language", "tokens")
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters of one fine-tuning run. Presets: ``PRESETS['quick' | 'teach' | 'paper']``."""
+
+    name: str = "teach"
+    lr: float | None = None  # None: ``default_lr[method]``
+    default_lr: dict = field(default_factory=lambda: {"lora": 5e-5, "full": 5e-5})
+    epochs: float = 1.0
+    max_steps: int = -1  # > 0 overrides epochs
+    batch_size: int = 8  # per device
+    grad_accum: int = 1
+    effective_batch: int | None = None  # if set, grad_accum = effective_batch / (batch_size x devices)
+    max_length: int = 1024
+    lora_r: int = 16
+    lora_alpha: int = 32
+    lora_dropout: float = 0.0
+    scheduler: str = "linear"
+    warmup_steps: int = 0
+    weight_decay: float = 0.0
+    kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
+    action_prompt: str = "inference"
+    val_fraction: float = 0.1  # trajectories held out for the validation loss and action quality
+    eval_actions: int = 32  # held-out action rows generated at each action evaluation
+    eval_every: int = 0  # steps between action evaluations (0: at the end only)
+    save_steps: int = 0  # checkpoint every N steps (0: at the end only)
+    logging_steps: int = 10
+    # TRL's fused, chunked LM-head loss (with entropy and token-accuracy metrics): saves memory for a
+    # 262k vocabulary on a GPU; on this CPU with a small vocabulary the model's own loss was 1.2x faster
+    fused_loss: bool = False
+    gradient_checkpointing: bool = False  # TRL's default is on: it recomputes the forward in backward (memory for time)
+    sweep_lrs: dict = field(default_factory=lambda: {"lora": (3e-4, 1e-3, 3e-3), "full": (1e-4, 3e-4, 1e-3)})
+    sweep_steps: int = 60
+    threads: int | None = None
+
+
+PRESETS = {
+    "paper": TrainConfig(name="paper", default_lr={"lora": 5e-5, "full": 5e-5}, epochs=1.0, batch_size=1, effective_batch=8, max_length=1024,
+                         eval_actions=256, save_steps=500, logging_steps=10, fused_loss=True, gradient_checkpointing=True, sweep_lrs={"lora": (5e-5,), "full": (5e-5,)}),
+    "teach": TrainConfig(name="teach", default_lr={"lora": 1e-3, "full": 3e-4}, epochs=1.0, batch_size=8, max_length=512,
+                         eval_actions=48, save_steps=50, logging_steps=10, sweep_steps=60),
+    "quick": TrainConfig(name="quick", default_lr={"lora": 1e-3, "full": 3e-4}, max_steps=6, batch_size=2, max_length=384, eval_actions=2,
+                         save_steps=3, logging_steps=1, sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)}, sweep_steps=2),
+}
+
+
+# --- data --------------------------------------------------------------------------------------
+
+def _as_dlan(data):
+    from .relabel import load_dlan
+
+    if isinstance(data, (str, os.PathLike)):
+        return load_dlan(data)
+    data = list(data)
+    if not data:
+        raise ValueError("no D_lan trajectories to train on")
+    if not hasattr(data[0], "steps"):
+        raise TypeError(f"data must be D_lan (AnnotatedTrajectory objects or a folder written by relabel), got {type(data[0]).__name__}")
+    return data
+
+
+def split_dlan(dlan, val_fraction: float = 0.1, seed: int = 0):
+    """Train and validation trajectories (whole trajectories held out, chosen by ``seed``)."""
+    dlan = _as_dlan(dlan)
+    n_val = int(round(len(dlan) * val_fraction)) if len(dlan) > 1 else 0
+    n_val = min(max(n_val, 1 if val_fraction > 0 and len(dlan) > 1 else 0), len(dlan) - 1)
+    order = np.random.default_rng(seed).permutation(len(dlan))
+    val = set(order[:n_val].tolist())
+    return [t for i, t in enumerate(dlan) if i not in val], [t for i, t in enumerate(dlan) if i in val]
+
+
+def default_codec(model, processor) -> TokenActionCodec:
+    """The paper's table for a Gemma-3 vocabulary, else the model's own ten least likely tokens."""
+    from .logprobs import least_likely_tokens
+
+    tok = getattr(processor, "tokenizer", processor)
+    gemma = TokenActionCodec.gemma3()
+    if len(tok) > max(gemma.token_ids) and tok.convert_ids_to_tokens(list(gemma.token_ids)) == list(gemma.tokens):
+        return gemma
+    return least_likely_tokens(model, tok)[1]
+
+
+def lora_target_regex(model) -> str:
+    """PEFT ``target_modules`` (a full-match regex): the projections of the language model only."""
+    names = [n for n, _ in model.named_modules()]
+    inner = "|".join(LORA_TARGETS)
+    if any("language_model" in n for n in names):
+        return rf".*language_model.*\.({inner})"
+    return rf".*\.({inner})"
+
+
+# --- action quality ------------------------------------------------------------------------------
+
+def score_chunks(outputs, targets, codec: TokenActionCodec | None = None) -> dict:
+    """Generated action texts against the demonstrations' chunk texts (both decoded with ``codec``
+    for the token representation): ``valid`` (fraction that parse as a chunk), ``mae`` (mean absolute
+    error of the chunk's total [dx, dy, dz] displacement in metres, over the valid ones), ``gripper``
+    (fraction of valid chunks whose final gripper value is right), ``n``."""
+    errors, grip, valid = [], [], 0
+    for out, target_text in zip(outputs, targets, strict=True):
+        if codec is not None:
+            out, target_text = codec.decode(out), codec.decode(target_text)
+        target = parse_actions(target_text)
+        try:
+            pred = parse_actions(out)
+        except ActionParseError:
+            continue
+        valid += 1
+        errors.append(float(np.abs(np.subtract(chunk_displacement(pred), chunk_displacement(target))).mean()))
+        grip.append(float(round(pred[-1][3]) == round(target[-1][3])))
+    n = len(targets)
+    return {"valid": valid / n if n else float("nan"), "mae": float(np.mean(errors)) if errors else float("nan"),
+            "gripper": float(np.mean(grip)) if grip else float("nan"), "n": n}
+
+
+def action_quality(model, processor, rows, codec: TokenActionCodec | None = None, max_new_tokens: int = 160, batch_size: int = 8) -> dict:
+    """Generate (greedy) the action chunk of each held-out ``action`` row and ``score_chunks`` it."""
+    from .models import generate
+
+    rows = [r for r in rows if r["kind"] == "action"]
+    texts = [r["prompt"][0]["content"][-1]["text"] for r in rows]
+    images = [r["images"] for r in rows]
+    outs = []
+    for s in range(0, len(rows), batch_size):
+        outs += generate(model, processor, texts[s : s + batch_size], images[s : s + batch_size], max_new_tokens=max_new_tokens)
+    return score_chunks(outs, [r["completion"][0]["content"][0]["text"] for r in rows], codec)
+
+
+# --- training ----------------------------------------------------------------------------------
+
+def _jsonl(path: Path, record: dict):
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(record) + "\n")
+
+
+def run_dir(base: str, method: str, representation: str, cfg: TrainConfig, seed: int, root: str | os.PathLike = "runs/finetune") -> Path:
+    tag = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(str(base)).name)
+    return Path(root) / f"{tag}_{method}_{representation}_{cfg.name}_s{seed}"
+
+
+def _ModelLossSFTTrainer():
+    """TRL's ``SFTTrainer`` (its data preparation, vision collator, completion-only labels, PEFT) with
+    the model's own cross-entropy as the loss (``transformers.Trainer.compute_loss``), normalised by
+    the same number of completion tokens, instead of TRL's chunked LM head and its extra metrics."""
+    from transformers import Trainer
+    from trl import SFTTrainer
+
+    class ModelLossSFTTrainer(SFTTrainer):
+        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+            inputs["use_cache"] = False
+            return Trainer.compute_loss(self, model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch)
+
+    return ModelLossSFTTrainer
+
+
+def build_trainer(base="micro", data=None, method: str = "lora", representation: str = "language", preset: str | TrainConfig = "teach",
+             seed: int = 0, out_dir: str | os.PathLike | None = None, lr: float | None = None, codec: TokenActionCodec | None = None,
+             progress: bool = True, eval_every: int | None = None, stop_at: int | None = None) -> dict:
+    """Set up a fine-tuning run (``finetune`` runs it): the run folder, the rows, TRL's ``SFTTrainer``.
+
+    Args:
+        base: a model name or folder for ``models.load`` (``micro``, ``smollm2-135m``, a Gemma-3 folder).
+        data: D_lan: ``AnnotatedTrajectory`` objects or a folder written by ``relabel``.
+        method: 'lora' (PEFT, language model projections) or 'full' (every parameter).
+        representation: 'language' (actions as text) or 'tokens' (digits -> ``codec``; default the
+            paper's table for Gemma-3, else the base model's ten least likely tokens).
+        preset: a ``PRESETS`` name or a ``TrainConfig``.
+        lr: overrides the preset's learning rate (e.g. the one ``sweep_lr`` picked).
+        stop_at: end this call after that many optimiser steps (checkpointed), to continue later.
+    """
+    import torch
+    from transformers import TrainerCallback
+    from trl import SFTConfig, SFTTrainer
+
+    from .models import load
+    from .sft import build_examples, examples_to_dataset
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if representation not in REPRESENTATIONS:
+        raise ValueError(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
+    if data is None:
+        raise ValueError("finetune needs D_lan data (AnnotatedTrajectory objects or a relabel folder)")
+    cfg = PRESETS[preset] if isinstance(preset, str) else preset
+    if eval_every is not None:
+        cfg = replace(cfg, eval_every=eval_every)
+    lr = lr if lr is not None else (cfg.lr if cfg.lr is not None else cfg.default_lr[method])
+    out = Path(out_dir) if out_dir is not None else run_dir(base, method, representation, cfg, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    base_name = str(base) if isinstance(base, (str, os.PathLike)) else getattr(base[0].config, "_name_or_path", "model")
+    identity = {**asdict(cfg), "base": base_name, "method": method, "representation": representation, "lr": lr, "seed": seed}
+    if (out / "config.json").exists():
+        old = json.loads((out / "config.json").read_text())
+        changed = sorted(k for k in identity if k in old and json.loads(json.dumps(identity[k], default=list)) != old[k])
+        if changed:
+            raise ValueError(f"{out} holds a run with other settings ({', '.join(changed)}); pass another out_dir or delete it")
+        if (out / "DONE").exists():
+            return {"done": True, "out": out}  # finished: nothing to do
+    model, processor = load(base) if isinstance(base, (str, os.PathLike)) else base
+    train_dlan, val_dlan = split_dlan(data, cfg.val_fraction, seed)
+    if representation == "tokens":
+        saved = out / "codec.json"
+        codec = codec or (TokenActionCodec.from_json(saved.read_text()) if saved.exists() else default_codec(model, processor))
+        saved.write_text(codec.to_json())
+    else:
+        codec = None
+    kw = dict(representation=representation, codec=codec, kinds=cfg.kinds, action_prompt=cfg.action_prompt, seed=seed)
+    train_rows = build_examples(train_dlan, **kw)
+    val_rows = build_examples(val_dlan, **kw)
+    eval_rows = [r for r in val_rows if r["kind"] == "action"][: cfg.eval_actions]
+    (out / "config.json").write_text(json.dumps({**identity, "n_train_rows": len(train_rows), "n_val_rows": len(val_rows),
+                                                 "train_trajectories": [t.trajectory_id for t in train_dlan],
+                                                 "val_trajectories": [t.trajectory_id for t in val_dlan]}, indent=1, default=list))
+    metrics = out / "metrics.jsonl"
+    trainer_dir = out / "trainer"
+    resuming = any(trainer_dir.glob("checkpoint-*"))
+    if not resuming and metrics.exists():
+        metrics.unlink()
+
+    peft_config = None
+    if method == "lora":
+        from peft import LoraConfig
+
+        peft_config = LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout, target_modules=lora_target_regex(model),
+                                 task_type="CAUSAL_LM", bias="none")
+    cuda = torch.cuda.is_available()
+    world = int(os.environ.get("WORLD_SIZE", "1"))  # set by accelerate launch / torchrun
+    accum = cfg.grad_accum
+    if cfg.effective_batch:
+        if cfg.effective_batch % (cfg.batch_size * world):
+            raise ValueError(f"effective batch {cfg.effective_batch} is not a multiple of {cfg.batch_size} per device x {world} devices")
+        accum = cfg.effective_batch // (cfg.batch_size * world)
+    steps_per_epoch = max(1, int(np.ceil(len(train_rows) / (cfg.batch_size * accum * world))))
+    total = cfg.max_steps if cfg.max_steps > 0 else int(np.ceil(cfg.epochs * steps_per_epoch))
+    args = SFTConfig(
+        output_dir=str(trainer_dir), per_device_train_batch_size=cfg.batch_size, per_device_eval_batch_size=cfg.batch_size,
+        gradient_accumulation_steps=accum, learning_rate=lr, lr_scheduler_type=cfg.scheduler, warmup_steps=cfg.warmup_steps,
+        weight_decay=cfg.weight_decay, num_train_epochs=cfg.epochs, max_steps=total, max_length=cfg.max_length,
+        logging_steps=cfg.logging_steps, save_strategy="steps", save_steps=cfg.save_steps or total, save_total_limit=None,
+        seed=seed, data_seed=seed, report_to=[], use_cpu=not cuda, bf16=cuda, dataloader_num_workers=0,
+        disable_tqdm=not progress, completion_only_loss=True, gradient_checkpointing=cfg.gradient_checkpointing, eval_strategy="no", save_only_model=False,
+    )
+    quality_every = cfg.eval_every
+
+    class Record(TrainerCallback):
+        def on_log(self, a, state, control, logs=None, **k):
+            if logs:
+                _jsonl(metrics, {"event": "log", "step": state.global_step, **{k2: v for k2, v in logs.items() if isinstance(v, (int, float))}})
+
+        def on_step_end(self, a, state, control, **k):
+            if stop_at is not None and state.global_step >= stop_at:
+                control.should_save = True
+                control.should_training_stop = True
+            if quality_every and state.global_step % quality_every == 0 and state.global_step < total:
+                _quality(state.global_step)
+
+    trainer_cls = SFTTrainer if cfg.fused_loss else _ModelLossSFTTrainer()
+    trainer = trainer_cls(model=model, args=args, train_dataset=examples_to_dataset(train_rows), processing_class=processor,
+                          peft_config=peft_config, callbacks=[Record()])
+    if not progress:  # quiet: no printed log dicts either (metrics.jsonl has them)
+        from transformers.trainer_callback import PrinterCallback
+
+        trainer.remove_callback(PrinterCallback)
+
+    def _quality(step):
+        m = trainer.model
+        was = m.training
+        m.eval()
+        q = action_quality(m, processor, eval_rows, codec)
+        m.train(was)
+        _jsonl(metrics, {"event": "actions", "step": step, **q})
+
+    return {"done": False, "out": out, "trainer": trainer, "processor": processor, "codec": codec, "total": total, "resuming": resuming,
+            "val_rows": val_rows, "quality": _quality, "metrics": metrics, "method": method}
+
+
+def finetune(base="micro", data=None, method: str = "lora", representation: str = "language", preset: str | TrainConfig = "teach",
+             seed: int = 0, out_dir: str | os.PathLike | None = None, lr: float | None = None, codec: TokenActionCodec | None = None,
+             progress: bool = True, eval_every: int | None = None, stop_at: int | None = None) -> Path:
+    """Fine-tune ``base`` on D_lan ``data``; returns the run folder (resumes if it holds a checkpoint;
+    returns at once if the run finished). Arguments as ``build_trainer``."""
+    from .sft import examples_to_dataset
+
+    job = build_trainer(base, data, method, representation, preset, seed, out_dir, lr, codec, progress, eval_every, stop_at)
+    out = job["out"]
+    if job["done"]:
+        return out
+    trainer, metrics, processor = job["trainer"], job["metrics"], job["processor"]
+    result = trainer.train(resume_from_checkpoint=True if job["resuming"] else None)
+    _jsonl(metrics, {"event": "train_output", "step": trainer.state.global_step, **{k: v for k, v in result.metrics.items() if isinstance(v, (int, float))}})
+    if trainer.state.global_step < job["total"]:
+        return out  # stopped early (stop_at): resume with the same call
+    val_rows = job["val_rows"]
+    val_loss = trainer.evaluate(examples_to_dataset(val_rows))["eval_loss"] if val_rows else float("nan")
+    _jsonl(metrics, {"event": "val", "step": trainer.state.global_step, "val_loss": val_loss})
+    job["quality"](trainer.state.global_step)
+    final = out / ("adapter" if method == "lora" else "model")
+    trainer.model.save_pretrained(str(final))
+    processor.save_pretrained(str(final))
+    if method == "lora":
+        _jsonl(metrics, {"event": "adapter", "bytes": adapter_bytes(out), "trainable_params": trainable_parameters(trainer.model)})
+    (out / "DONE").write_text(json.dumps({"steps": trainer.state.global_step, "val_loss": val_loss}))
+    return out
+
+
+def trainable_parameters(model) -> int:
+    return int(sum(p.numel() for p in model.parameters() if p.requires_grad))
+
+
+def adapter_bytes(run: str | os.PathLike) -> int:
+    """Size of the saved LoRA weights (``adapter/adapter_model.safetensors``)."""
+    path = Path(run) / "adapter" / "adapter_model.safetensors"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: not a finished LoRA run")
+    return path.stat().st_size
+
+
+def load_run(run: str | os.PathLike, merge: bool = False):
+    """``(model, processor, codec)`` of a finished run (LoRA: base + adapter, merged if ``merge``)."""
+    from .models import load
+
+    run = Path(run)
+    cfg = json.loads((run / "config.json").read_text())
+    codec = TokenActionCodec.from_json((run / "codec.json").read_text()) if (run / "codec.json").exists() else None
+    if (run / "adapter").exists():
+        model, processor = load(cfg["base"], adapter=run / "adapter")
+        if merge:
+            model = model.merge_and_unload()
+    elif (run / "model").exists():
+        model, processor = load(str(run / "model"))
+    else:
+        raise FileNotFoundError(f"{run} holds neither adapter/ nor model/: the run has not finished")
+    return model, processor, codec
+
+
+def merge_and_export(run: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """Merge a LoRA run's adapter into its base and save a plain model folder (loadable by ``models.load``)."""
+    model, processor, codec = load_run(run, merge=True)
+    out = Path(out)
+    model.save_pretrained(str(out))
+    processor.save_pretrained(str(out))
+    if codec is not None:
+        (out / "codec.json").write_text(codec.to_json())
+    return out
+
+
+def read_run_metrics(run: str | os.PathLike):
+    """``(logs, actions)`` DataFrames of a run's ``metrics.jsonl``."""
+    import pandas as pd
+
+    rows = [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    logs = pd.DataFrame([r for r in rows if r["event"] == "log" and "loss" in r])
+    actions = pd.DataFrame([r for r in rows if r["event"] == "actions"])
+    return logs, actions
+
+
+def sweep_lr(base, data, method: str, representation: str, preset: str | TrainConfig = "teach", seed: int = 0, lrs=None,
+             out_root: str | os.PathLike = "runs/sweep", progress: bool = False):
+    """The same small sweep for every variant: ``sweep_steps`` steps at each learning rate, scored by
+    the validation loss. Returns ``(best_lr, DataFrame[lr, val_loss, train_loss])``; finished points are reused."""
+    import pandas as pd
+
+    cfg = PRESETS[preset] if isinstance(preset, str) else preset
+    lrs = tuple(lrs or cfg.sweep_lrs[method])
+    short = replace(cfg, max_steps=cfg.sweep_steps, save_steps=0, eval_every=0, eval_actions=0, name=f"{cfg.name}-sweep")
+    rows = []
+    for lr in lrs:
+        out = Path(out_root) / f"{run_dir(base if isinstance(base, (str, os.PathLike)) else 'model', method, representation, short, seed).name}_lr{lr:g}"
+        done = out / "DONE"
+        if not done.exists():
+            finetune(base, data, method, representation, short, seed, out_dir=out, lr=lr, progress=progress)
+        logs, _ = read_run_metrics(out)
+        rows.append({"lr": lr, "val_loss": json.loads(done.read_text())["val_loss"], "train_loss": float(logs["loss"].iloc[-1]) if len(logs) else float("nan")})
+    table = pd.DataFrame(rows)
+    return float(table.loc[table["val_loss"].idxmin(), "lr"]), table
+
+
+def launch_command(dlan_dir: str | os.PathLike, base: str = "google/gemma-3-12b-it", method: str = "lora", representation: str = "language",
+                   preset: str = "paper", num_gpus: int = 8, out_dir: str | os.PathLike | None = None,
+                   config_file: str = "configs/accelerate_zero2.yaml") -> list[str]:
+    """The multi-GPU command (accelerate + DeepSpeed ZeRO-2, ``configs/``) for ``finetune``, as argv.
+    With the paper preset the effective batch stays 8: 1 per GPU, gradient accumulation 8 / num_gpus."""
+    if method not in METHODS or representation not in REPRESENTATIONS or preset not in PRESETS:
+        raise ValueError(f"method in {METHODS}, representation in {REPRESENTATIONS}, preset in {tuple(PRESETS)}")
+    cmd = ["accelerate", "launch", "--config_file", config_file, "--num_processes", str(num_gpus), "-m", "vlm2vla_lab.cli", "finetune",
+           str(dlan_dir), "--base", base, "--method", method, "--representation", representation, "--preset", preset]
+    return cmd + (["--out-dir", str(out_dir)] if out_dir is not None else [])
+
+
+# --- the paper's comparison ------------------------------------------------------------------------
+
+#: The four variants of the paper's comparison and their names in tables and plots.
+VARIANTS = {("lora", "language"): "VLM2VLA (LoRA + language)", ("lora", "tokens"): "VLM2VLA-AT (LoRA + tokens)",
+            ("full", "language"): "full + language", ("full", "tokens"): "full + tokens (OpenVLA-style)"}
+
+
+def simulated_dlan(n_demos: int, seed: int = 0, out_dir: str | os.PathLike | None = None, image_size: int = 64, annotator=None):
+    """D_lan from ``n_demos`` expert demonstrations of the training tasks (episode seeds from
+    100,000 + ``seed``, never an evaluation seed), relabeled by ``annotator`` (default: rules).
+    With ``out_dir`` the demonstrations are cached as parquet shards and reused."""
+    from .data import load_trajectories
+    from .relabel import RuleAnnotator, annotate_trajectory
+    from .sim import generate_demonstrations
+
+    got = generate_demonstrations(["training"], n=n_demos, seed=100_000 + seed, out_dir=out_dir, image_size=image_size, progress=False)
+    trajectories = [t for p in got for t in load_trajectories(p)] if out_dir is not None else got
+    annotator = annotator or RuleAnnotator()
+    return [annotate_trajectory(t, annotator) for t in trajectories]
+
+
+def compare_variants(base, dlan, preset: str = "teach", seed: int = 0, root: str | os.PathLike = "runs", variants=tuple(VARIANTS), progress: bool = True):
+    """Sweep, then train, each variant on the same D_lan (finished sweeps and runs are reused).
+    Returns ``(runs {(method, representation): run folder}, best learning rates, sweep table)``."""
+    import pandas as pd
+
+    root = Path(root)
+    tag = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(str(base)).name)
+    runs, best, sweeps = {}, {}, []
+    for method, rep in variants:
+        lr, table = sweep_lr(base, dlan, method, rep, preset, seed, out_root=root / "sweep")
+        best[method, rep] = lr
+        sweeps.append(table.assign(method=method, representation=rep, variant=VARIANTS[method, rep]))
+        runs[method, rep] = finetune(base, dlan, method, rep, preset, seed, lr=lr, progress=progress,
+                                     out_dir=root / "finetune" / f"{tag}_{method}_{rep}_{preset if isinstance(preset, str) else preset.name}_s{seed}")
+    return runs, best, pd.concat(sweeps, ignore_index=True)
+
+
+def checkpoints(run: str | os.PathLike) -> list[tuple[int, Path]]:
+    """The trainer checkpoints of a run, ``[(step, folder)]`` in step order."""
+    found = [(int(p.name.split("-")[1]), p) for p in (Path(run) / "trainer").glob("checkpoint-*") if p.name.split("-")[1].isdigit()]
+    return sorted(found)
+
+
+def load_checkpoint(run: str | os.PathLike, checkpoint: str | os.PathLike):
+    """``(model, processor)`` at a trainer checkpoint of a run (LoRA: the base plus that step's adapter)."""
+    from .models import load
+
+    run, checkpoint = Path(run), Path(checkpoint)
+    cfg = json.loads((run / "config.json").read_text())
+    if (checkpoint / "adapter_config.json").exists():
+        return load(cfg["base"], adapter=checkpoint)
+    model, _ = load(str(checkpoint))
+    _, processor = load(cfg["base"])  # a checkpoint of a full run holds the weights; the processor is the base's
+    return model, processor
