@@ -38,7 +38,7 @@ figures: setup
 test: setup
 	$(BIN)/python -m pytest
 
-# Pretrain the base VLM from scratch and ship it to data_samples/micro_base (about an hour here).
+# Pretrain the base VLM from scratch and ship it to data_samples/micro_base (about 75 minutes here).
 base-model: setup
 	$(BIN)/python -m vlm2vla_lab.cli pretrain --preset paper --seed 0 --ship data_samples/micro_base
 
@@ -46,6 +46,7 @@ bench: setup
 	$(BIN)/python benchmarks/bench_relabel.py
 	$(BIN)/python benchmarks/bench_sim.py
 	$(BIN)/python benchmarks/bench_pretrain.py
+	$(BIN)/python benchmarks/bench_train.py
 
 clean-venv:
 	rm -rf $(VENV)

@@ -75,7 +75,8 @@ PRESETS = {
     "paper": TrainConfig(name="paper", default_lr={"lora": 5e-5, "full": 5e-5}, epochs=1.0, batch_size=1, effective_batch=8, max_length=1024,
                          eval_actions=256, save_steps=500, logging_steps=10, fused_loss=True, gradient_checkpointing=True, sweep_lrs={"lora": (5e-5,), "full": (5e-5,)}),
     "teach": TrainConfig(name="teach", default_lr={"lora": 1e-3, "full": 3e-4}, epochs=1.0, batch_size=8, max_length=512,
-                         eval_actions=48, save_steps=50, logging_steps=10, sweep_steps=60),
+                         eval_actions=48, save_steps=50, logging_steps=10, sweep_steps=40,
+                         sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)}),
     "quick": TrainConfig(name="quick", default_lr={"lora": 1e-3, "full": 3e-4}, max_steps=6, batch_size=2, max_length=384, eval_actions=2,
                          save_steps=3, logging_steps=1, sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)}, sweep_steps=2),
 }
@@ -150,7 +151,7 @@ def score_chunks(outputs, targets, codec: TokenActionCodec | None = None) -> dic
             "gripper": float(np.mean(grip)) if grip else float("nan"), "n": n}
 
 
-def action_quality(model, processor, rows, codec: TokenActionCodec | None = None, max_new_tokens: int = 160, batch_size: int = 8) -> dict:
+def action_quality(model, processor, rows, codec: TokenActionCodec | None = None, max_new_tokens: int = 320, batch_size: int = 8) -> dict:
     """Generate (greedy) the action chunk of each held-out ``action`` row and ``score_chunks`` it."""
     from .models import generate
 
@@ -277,7 +278,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
         weight_decay=cfg.weight_decay, num_train_epochs=cfg.epochs, max_steps=total, max_length=cfg.max_length,
         logging_steps=cfg.logging_steps, save_strategy="steps", save_steps=cfg.save_steps or total, save_total_limit=None,
         seed=seed, data_seed=seed, report_to=[], use_cpu=not cuda, bf16=cuda, dataloader_num_workers=0,
-        disable_tqdm=not progress, completion_only_loss=True, gradient_checkpointing=cfg.gradient_checkpointing, eval_strategy="no", save_only_model=False,
+        disable_tqdm=not progress, completion_only_loss=True, activation_checkpointing=cfg.gradient_checkpointing, eval_strategy="no", save_only_model=False,
     )
     quality_every = cfg.eval_every
 
