@@ -142,22 +142,8 @@ def test_tiny_random_gemma3_folder_with_a_lora_adapter_round_trip(tmp_path):
     assert not torch.allclose(plain, want, atol=1e-3)  # the adapter changed the model
 
 
-def test_tiny_random_idefics3_smolvlm_architecture(tmp_path):
-    from transformers import Idefics3Config, Idefics3ForConditionalGeneration, Idefics3ImageProcessorPil, Idefics3Processor, LlamaConfig
-
-    tok = train_tokenizer(["hello world what colour is the carrot"] * 20, 400)
-    tok.add_special_tokens({"additional_special_tokens": ["<image>", "<fake_token_around_image>", "<global-img>", "<end_of_utterance>"]})
-    text = LlamaConfig(vocab_size=len(tok), hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2, pad_token_id=tok.pad_token_id)
-    vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4, image_size=32, patch_size=8)
-    cfg = Idefics3Config(text_config=text.to_dict(), vision_config=vision, image_token_id=tok.convert_tokens_to_ids("<image>"), scale_factor=2)
-    torch.manual_seed(0)
-    template = ("{{ bos_token }}{% for m in messages %}{{ m['role'] | capitalize }}:{% for c in m['content'] %}{% if c['type'] == 'image' %}<image>"
-                "{% else %}{{ c['text'] }}{% endif %}{% endfor %}<end_of_utterance>\n{% endfor %}{% if add_generation_prompt %}Assistant:{% endif %}")
-    proc = Idefics3Processor(image_processor=Idefics3ImageProcessorPil(size={"longest_edge": 32}, max_image_size={"longest_edge": 32}, do_image_splitting=False),
-                             tokenizer=tok, chat_template=template, image_seq_len=4)
-    Idefics3ForConditionalGeneration(cfg).save_pretrained(tmp_path)
-    proc.save_pretrained(tmp_path)
-    model, processor = load(tmp_path)
+def test_tiny_random_idefics3_smolvlm_architecture(tiny_smolvlm_dir):
+    model, processor = load(tiny_smolvlm_dir)
     assert type(model).__name__ == "Idefics3ForConditionalGeneration"
     a = generate(model, processor, "What colour?", [np.zeros((32, 32, 3), np.uint8)], max_new_tokens=4)
     b = generate(model, processor, "What colour?", [np.full((32, 32, 3), 255, np.uint8)], max_new_tokens=4)

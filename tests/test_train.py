@@ -44,6 +44,17 @@ def test_lora_targets_only_the_language_model(tiny_base):
     assert all(".language_model." in n for n in wrapped)
 
 
+def test_lora_targets_smolvlm_text_model_only(tiny_smolvlm_dir):
+    from peft import LoraConfig, get_peft_model
+
+    model, _ = load(str(tiny_smolvlm_dir))
+    assert any("vision_model" in n and n.endswith("q_proj") for n, _ in model.named_modules())  # SigLIP has q/k/v too
+    peft = get_peft_model(model, LoraConfig(r=4, lora_alpha=8, target_modules=lora_target_regex(model)))
+    wrapped = [n for n, m in peft.named_modules() if hasattr(m, "lora_A") and "lora_" not in n.split(".")[-1]]
+    assert {n.split(".")[-1] for n in wrapped} == {"q_proj", "k_proj", "v_proj", "o_proj", "up_proj", "down_proj", "gate_proj"}
+    assert all(".text_model." in n and "vision" not in n for n in wrapped)
+
+
 def test_split_keeps_whole_trajectories_apart(dlan):
     train, val = split_dlan(dlan, 0.34, seed=0)
     assert len(val) == 2 and len(train) == 4

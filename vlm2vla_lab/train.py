@@ -122,9 +122,12 @@ def lora_target_regex(model) -> str:
     """PEFT ``target_modules`` (a full-match regex): the projections of the language model only."""
     names = [n for n, _ in model.named_modules()]
     inner = "|".join(LORA_TARGETS)
-    if any("language_model" in n for n in names):
-        return rf".*language_model.*\.({inner})"
-    return rf".*\.({inner})"
+    for part in ("language_model", "text_model"):  # Gemma-3, PaliGemma, Qwen2.5-VL / Idefics3 (SmolVLM)
+        if any(f".{part}." in f".{n}." for n in names):
+            return rf".*\b{part}\..*\.({inner})"
+    if getattr(model.config, "vision_config", None) is not None:
+        raise ValueError(f"cannot tell the language model apart in {type(model).__name__}; pass LoRA target_modules yourself")
+    return rf".*\.({inner})"  # a text-only language model
 
 
 # --- action quality ------------------------------------------------------------------------------
