@@ -104,6 +104,12 @@ def test_lora_language_run_is_a_standard_peft_adapter_and_resumes(tiny_base, dla
     finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False)
     a, b = read_run_metrics(whole)[0], read_run_metrics(pieces)[0]
     assert list(b["step"]) == list(a["step"]) and np.allclose(a["loss"], b["loss"], rtol=1e-4)
+    assert finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False) == pieces  # finished: returns at once
+    with pytest.raises(ValueError, match="other settings"):
+        finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, lr=0.5, progress=False)
+    with pytest.raises(ValueError, match="other D_lan"):
+        finetune(tiny_base, dlan[:5], "lora", "language", cfg, seed=0, out_dir=tmp_path / "partial", progress=False, stop_at=1)
+        finetune(tiny_base, dlan[1:], "lora", "language", cfg, seed=0, out_dir=tmp_path / "partial", progress=False)
 
 
 def test_full_tokens_run_writes_its_codec_and_model(tiny_base, dlan, tmp_path):

@@ -169,6 +169,12 @@ def action_quality(model, processor, rows, codec: TokenActionCodec | None = None
 
 # --- training ----------------------------------------------------------------------------------
 
+def _write_atomic(path: Path, text: str):
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def _jsonl(path: Path, record: dict):
     with open(path, "a", encoding="utf-8") as fh:
         fh.write(json.dumps(record) + "\n")
@@ -244,16 +250,20 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     if representation == "tokens":
         saved = out / "codec.json"
         codec = codec or (TokenActionCodec.from_json(saved.read_text()) if saved.exists() else default_codec(model, processor))
-        saved.write_text(codec.to_json())
+        _write_atomic(saved, codec.to_json())
     else:
         codec = None
     kw = dict(representation=representation, codec=codec, kinds=cfg.kinds, action_prompt=cfg.action_prompt, seed=seed)
     train_rows = build_examples(train_dlan, **kw)
     val_rows = build_examples(val_dlan, **kw)
     eval_rows = [r for r in val_rows if r["kind"] == "action"][: cfg.eval_actions]
-    (out / "config.json").write_text(json.dumps({**identity, "n_train_rows": len(train_rows), "n_val_rows": len(val_rows),
-                                                 "train_trajectories": [t.trajectory_id for t in train_dlan],
-                                                 "val_trajectories": [t.trajectory_id for t in val_dlan]}, indent=1, default=list))
+    record = {**identity, "n_train_rows": len(train_rows), "n_val_rows": len(val_rows),
+              "train_trajectories": [t.trajectory_id for t in train_dlan], "val_trajectories": [t.trajectory_id for t in val_dlan]}
+    if (out / "config.json").exists():
+        old = json.loads((out / "config.json").read_text())
+        if old.get("train_trajectories", record["train_trajectories"]) != record["train_trajectories"]:
+            raise ValueError(f"{out} holds a run on other D_lan trajectories; pass another out_dir or delete it")
+    _write_atomic(out / "config.json", json.dumps(record, indent=1, default=list))
     metrics = out / "metrics.jsonl"
     trainer_dir = out / "trainer"
     resuming = any(trainer_dir.glob("checkpoint-*"))
@@ -342,7 +352,7 @@ def finetune(base="micro", data=None, method: str = "lora", representation: str 
     processor.save_pretrained(str(final))
     if method == "lora":
         _jsonl(metrics, {"event": "adapter", "bytes": adapter_bytes(out), "trainable_params": trainable_parameters(trainer.model)})
-    (out / "DONE").write_text(json.dumps({"steps": trainer.state.global_step, "val_loss": val_loss}))
+    _write_atomic(out / "DONE", json.dumps({"steps": trainer.state.global_step, "val_loss": val_loss}))
     return out
 
 
