@@ -11,8 +11,8 @@ from vlm2vla_lab.actions import TokenActionCodec
 from vlm2vla_lab.models import MicroConfig, build_micro, load, save_micro
 from vlm2vla_lab.relabel import RuleAnnotator, annotate_trajectory
 from vlm2vla_lab.train import (
-    PRESETS, adapter_bytes, finetune, launch_command, load_run, lora_target_regex, merge_and_export, read_run_metrics, score_chunks,
-    split_dlan, sweep_lr,
+    PRESETS, adapter_bytes, checkpoints, finetune, launch_command, load_checkpoint, load_run, lora_target_regex, merge_and_export,
+    read_run_metrics, score_chunks, split_dlan, sweep_lr,
 )
 
 TINY = MicroConfig(hidden_size=64, intermediate_size=128, head_dim=16, num_hidden_layers=2, vision_hidden_size=32, vision_layers=1,
@@ -121,6 +121,15 @@ def test_full_tokens_run_writes_its_codec_and_model(tiny_base, dlan, tmp_path):
     assert codec == least_likely_tokens(base, processor.tokenizer)[1]  # the base model's own ten least likely tokens
     model, processor, codec2 = load_run(run)
     assert codec2 == codec and (run / "model" / "config.json").exists()
+    steps = [step for step, _ in checkpoints(run)]
+    assert steps == [3, 6]
+    last, last_proc = load_checkpoint(run, checkpoints(run)[-1][1])
+    ids = processor.tokenizer("pick up the carrot", return_tensors="pt")["input_ids"]
+    with torch.no_grad():
+        assert torch.allclose(last(input_ids=ids).logits, model(input_ids=ids).logits, atol=1e-6)  # step 6 is the final model
+        first, _ = load_checkpoint(run, checkpoints(run)[0][1])
+        assert not torch.allclose(first(input_ids=ids).logits, model(input_ids=ids).logits, atol=1e-6)
+    assert last_proc.tokenizer("carrot")["input_ids"] == processor.tokenizer("carrot")["input_ids"]
     logs, _ = read_run_metrics(run)
     assert json.loads((run / "config.json").read_text())["lr"] == PRESETS["quick"].default_lr["full"] and len(logs) == PRESETS["quick"].max_steps
 

@@ -24,21 +24,18 @@ from collections.abc import Sequence
 import numpy as np
 
 from .actions import TokenActionCodec
+from .models import tokenizer_of
 
 #: Action chunks for tokenisation checks (every digit, signs, the gripper values).
 _PROBE_CHUNKS = ("[[-0.012, 0.034, -0.056, 1.0], [0.078, -0.009, 0.0, 0.0]]", "[[0.123, -0.045, 0.067, 0.0]]")
 _STRUCTURE_CHARS = set("[]-., \n\t")  # a codec token may hold digits ('<unused6133>') but not these
 
 
-def _tok(processor):
-    return getattr(processor, "tokenizer", processor)
-
-
 def _prompt_batch(processor, prompts, images, chat):
     """Per-example prompt ids (images expanded) and, for a VLM, its pixel tensors."""
     from .models import chat_prompt, is_multimodal
 
-    tok = _tok(processor)
+    tok = tokenizer_of(processor)
     ids, pixels = [], []
     for i, text in enumerate(prompts):
         imgs = list(images[i]) if images is not None and images[i] is not None else []
@@ -80,7 +77,7 @@ def completion_logprobs(model, processor, prompts: Sequence[str], completions: S
         raise ValueError(f"{len(prompts)} prompts but {len(completions)} completions")
     if images is not None and len(images) != len(prompts):
         raise ValueError(f"{len(prompts)} prompts but {len(images)} image lists")
-    tok = _tok(processor)
+    tok = tokenizer_of(processor)
     comp_ids = [list(c) if not isinstance(c, str) else tok(c, add_special_tokens=False)["input_ids"] for c in completions]
     if any(not c for c in comp_ids):
         raise ValueError("every completion needs at least one token")
@@ -137,7 +134,7 @@ def token_scores(model, tokenizer, corpus: Sequence[str] | None = None, batch_si
     ``reference_corpus()``): low means the model rarely expects that token anywhere."""
     import torch
 
-    tok = _tok(tokenizer)
+    tok = tokenizer_of(tokenizer)
     texts = list(corpus) if corpus is not None else reference_corpus()
     if not texts:
         raise ValueError("the reference corpus is empty")
@@ -174,7 +171,7 @@ def atomic_in_actions(tokenizer, tokens: Sequence[str], token_ids: Sequence[int]
     """Whether action chunks with digit d written as ``tokens[d % len]`` tokenise to the language
     chunk's ids with each digit id replaced by ``token_ids[d % len]`` (the codec's tokens stay whole),
     for every ordered pair of the tokens side by side and beside every character of the format."""
-    tok = _tok(tokenizer)
+    tok = tokenizer_of(tokenizer)
     n = len(tokens)
     digit_ids = {}
     for d in "0123456789":
@@ -196,7 +193,7 @@ def atomic_in_actions(tokenizer, tokens: Sequence[str], token_ids: Sequence[int]
 
 def _pick(tokenizer, order: Sequence[int], k: int, vocab: int) -> tuple[list[str], list[int]]:
     """The first ``k`` ids of ``order`` whose strings can serve as codec tokens together."""
-    tok = _tok(tokenizer)
+    tok = tokenizer_of(tokenizer)
     special = _special_ids(tok)
     tokens, ids = [], []
     for i in order:
@@ -224,7 +221,7 @@ def least_likely_tokens(model, tokenizer, k: int = 10, corpus: Sequence[str] | N
     ``TokenActionCodec`` that writes digit d as the d-th of them (``k`` must be 10 for the codec).
     """
     scores = token_scores(model, tokenizer, corpus) if scores is None else np.asarray(scores)
-    tokens, ids = _pick(tokenizer, np.argsort(scores, kind="stable"), k, min(len(scores), len(_tok(tokenizer))))
+    tokens, ids = _pick(tokenizer, np.argsort(scores, kind="stable"), k, min(len(scores), len(tokenizer_of(tokenizer))))
     table = [(t, i, float(scores[i])) for t, i in zip(tokens, ids)]
     codec = TokenActionCodec.from_least_likely(tokens, ids, source=f"{k} least likely tokens (mean log-prob over {'a given' if corpus else 'the reference'} corpus)") if k == 10 else None
     return table, codec
@@ -232,7 +229,7 @@ def least_likely_tokens(model, tokenizer, k: int = 10, corpus: Sequence[str] | N
 
 def frequent_tokens_codec(tokenizer, corpus: Sequence[str] | None = None, top: int = 200, seed: int = 0) -> TokenActionCodec:
     """Digits -> 10 tokens drawn at random (``seed``) from the ``top`` most frequent usable tokens of ``corpus``."""
-    tok = _tok(tokenizer)
+    tok = tokenizer_of(tokenizer)
     texts = list(corpus) if corpus is not None else reference_corpus()
     counts = np.zeros(len(tok), dtype=np.int64)
     for text in texts:
@@ -245,7 +242,7 @@ def frequent_tokens_codec(tokenizer, corpus: Sequence[str] | None = None, top: i
 
 def last_ids_codec(tokenizer, vocab_size: int | None = None) -> TokenActionCodec:
     """Digits -> the last usable ids of the vocabulary (0 -> the lowest of the ten), as OpenVLA maps its action bins."""
-    tok = _tok(tokenizer)
+    tok = tokenizer_of(tokenizer)
     n = vocab_size or len(tok)
     tokens, ids = _pick(tok, range(n - 1, -1, -1), 10, n)
     return TokenActionCodec.from_least_likely(tokens[::-1], ids[::-1], source="the last 10 usable ids of the vocabulary")
@@ -307,16 +304,15 @@ def action_examples(trajectories, annotator=None, limit: int | None = None, prom
     or the test-time prompt with the motion plan ('inference'), its image, and the merged action
     chunk written as language. Rows: ``example_id``, ``prompt``, ``images``, ``completion``."""
     from .relabel import RuleAnnotator, annotate_trajectory
-    from .sft import build_examples
+    from .sft import build_examples, completion_text, prompt_text
 
     annotator = annotator or RuleAnnotator()
     out = []
     for traj in trajectories:
         dlan = annotate_trajectory(traj, annotator)
         for row in build_examples([dlan], kinds=("action",), action_prompt=prompt):
-            text = row["prompt"][0]["content"][-1]["text"]
-            out.append({"example_id": f"{row['trajectory_id']}/{row['step']}", "prompt": text, "images": row["images"],
-                        "completion": row["completion"][0]["content"][0]["text"]})
+            out.append({"example_id": f"{row['trajectory_id']}/{row['step']}", "prompt": prompt_text(row), "images": row["images"],
+                        "completion": completion_text(row)})
             if limit is not None and len(out) >= limit:
                 return out
     return out

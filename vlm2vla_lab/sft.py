@@ -42,6 +42,16 @@ def _row(kind, traj_id, step, images, text, answer):
     }
 
 
+def prompt_text(row: dict) -> str:
+    """The user turn's text of an SFT row (after its image placeholders)."""
+    return row["prompt"][0]["content"][-1]["text"]
+
+
+def completion_text(row: dict) -> str:
+    """The assistant turn's text of an SFT row: the training target."""
+    return row["completion"][0]["content"][0]["text"]
+
+
 def action_target(actions, representation: str = "language", codec: TokenActionCodec | None = None, cap: float = MERGE_CAP) -> str:
     """The training target of one step's action chunk: merged (App. A.2), then written as text or tokens."""
     text = format_actions(merge_chunk(actions, cap=cap))

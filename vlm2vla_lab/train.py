@@ -110,8 +110,9 @@ def split_dlan(dlan, val_fraction: float = 0.1, seed: int = 0):
 def default_codec(model, processor) -> TokenActionCodec:
     """The paper's table for a Gemma-3 vocabulary, else the model's own ten least likely tokens."""
     from .logprobs import least_likely_tokens
+    from .models import tokenizer_of
 
-    tok = getattr(processor, "tokenizer", processor)
+    tok = tokenizer_of(processor)
     gemma = TokenActionCodec.gemma3()
     if len(tok) > max(gemma.token_ids) and tok.convert_ids_to_tokens(list(gemma.token_ids)) == list(gemma.tokens):
         return gemma
@@ -157,14 +158,15 @@ def score_chunks(outputs, targets, codec: TokenActionCodec | None = None) -> dic
 def action_quality(model, processor, rows, codec: TokenActionCodec | None = None, max_new_tokens: int = 320, batch_size: int = 8) -> dict:
     """Generate (greedy) the action chunk of each held-out ``action`` row and ``score_chunks`` it."""
     from .models import generate
+    from .sft import completion_text, prompt_text
 
     rows = [r for r in rows if r["kind"] == "action"]
-    texts = [r["prompt"][0]["content"][-1]["text"] for r in rows]
+    texts = [prompt_text(r) for r in rows]
     images = [r["images"] for r in rows]
     outs = []
     for s in range(0, len(rows), batch_size):
         outs += generate(model, processor, texts[s : s + batch_size], images[s : s + batch_size], max_new_tokens=max_new_tokens)
-    return score_chunks(outs, [r["completion"][0]["content"][0]["text"] for r in rows], codec)
+    return score_chunks(outs, [completion_text(r) for r in rows], codec)
 
 
 # --- training ----------------------------------------------------------------------------------
@@ -185,7 +187,7 @@ def run_dir(base: str, method: str, representation: str, cfg: TrainConfig, seed:
     return Path(root) / f"{tag}_{method}_{representation}_{cfg.name}_s{seed}"
 
 
-def _ModelLossSFTTrainer():
+def _model_loss_trainer():
     """TRL's ``SFTTrainer`` (its data preparation, vision collator, completion-only labels, PEFT) with
     the model's own cross-entropy as the loss (``transformers.Trainer.compute_loss``), normalised by
     the same number of completion tokens, instead of TRL's chunked LM head and its extra metrics."""
@@ -238,8 +240,8 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
         torch.set_num_threads(cfg.threads)
     base_name = str(base) if isinstance(base, (str, os.PathLike)) else getattr(base[0].config, "_name_or_path", "model")
     identity = {**asdict(cfg), "base": base_name, "method": method, "representation": representation, "lr": lr, "seed": seed}
-    if (out / "config.json").exists():
-        old = json.loads((out / "config.json").read_text())
+    old = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
+    if old is not None:
         changed = sorted(k for k in identity if k in old and json.loads(json.dumps(identity[k], default=list)) != old[k])
         if changed:
             raise ValueError(f"{out} holds a run with other settings ({', '.join(changed)}); pass another out_dir or delete it")
@@ -259,10 +261,8 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     eval_rows = [r for r in val_rows if r["kind"] == "action"][: cfg.eval_actions]
     record = {**identity, "n_train_rows": len(train_rows), "n_val_rows": len(val_rows),
               "train_trajectories": [t.trajectory_id for t in train_dlan], "val_trajectories": [t.trajectory_id for t in val_dlan]}
-    if (out / "config.json").exists():
-        old = json.loads((out / "config.json").read_text())
-        if old.get("train_trajectories", record["train_trajectories"]) != record["train_trajectories"]:
-            raise ValueError(f"{out} holds a run on other D_lan trajectories; pass another out_dir or delete it")
+    if old is not None and old.get("train_trajectories", record["train_trajectories"]) != record["train_trajectories"]:
+        raise ValueError(f"{out} holds a run on other D_lan trajectories; pass another out_dir or delete it")
     _write_atomic(out / "config.json", json.dumps(record, indent=1, default=list))
     metrics = out / "metrics.jsonl"
     trainer_dir = out / "trainer"
@@ -307,7 +307,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
             if quality_every and state.global_step % quality_every == 0 and state.global_step < total:
                 _quality(state.global_step)
 
-    trainer_cls = SFTTrainer if cfg.fused_loss else _ModelLossSFTTrainer()
+    trainer_cls = SFTTrainer if cfg.fused_loss else _model_loss_trainer()
     trainer = trainer_cls(model=model, args=args, train_dataset=examples_to_dataset(train_rows), processing_class=processor,
                           peft_config=peft_config, callbacks=[Record()])
     if not progress:  # quiet: no printed log dicts either (metrics.jsonl has them)
@@ -467,14 +467,14 @@ def compare_variants(base, dlan, preset: str = "teach", seed: int = 0, root: str
     import pandas as pd
 
     root = Path(root)
-    tag = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(str(base)).name)
+    cfg = PRESETS[preset] if isinstance(preset, str) else preset
     runs, best, sweeps = {}, {}, []
     for method, rep in variants:
         lr, table = sweep_lr(base, dlan, method, rep, preset, seed, out_root=root / "sweep")
         best[method, rep] = lr
         sweeps.append(table.assign(method=method, representation=rep, variant=VARIANTS[method, rep]))
-        runs[method, rep] = finetune(base, dlan, method, rep, preset, seed, lr=lr, progress=progress,
-                                     out_dir=root / "finetune" / f"{tag}_{method}_{rep}_{preset if isinstance(preset, str) else preset.name}_s{seed}")
+        runs[method, rep] = finetune(base, dlan, method, rep, cfg, seed, lr=lr, progress=progress,
+                                     out_dir=run_dir(base, method, rep, cfg, seed, root=root / "finetune"))
     return runs, best, pd.concat(sweeps, ignore_index=True)
 
 
@@ -492,6 +492,4 @@ def load_checkpoint(run: str | os.PathLike, checkpoint: str | os.PathLike):
     cfg = json.loads((run / "config.json").read_text())
     if (checkpoint / "adapter_config.json").exists():
         return load(cfg["base"], adapter=checkpoint)
-    model, _ = load(str(checkpoint))
-    _, processor = load(cfg["base"])  # a checkpoint of a full run holds the weights; the processor is the base's
-    return model, processor
+    return load(str(checkpoint))  # a full run's checkpoint holds the weights and the processor
