@@ -143,6 +143,20 @@ def test_staged_pretraining_logs_stage_one_and_resumes_exactly(tmp_path):
 
 
 
+def test_tune_steps_extend_a_finished_run_with_the_tower_training(tmp_path):
+    import dataclasses
+
+    cfg = dict(steps=6, checkpoint_every=3, eval_every=100, log_every=3, freeze_vision_steps=6)
+    whole = pretrain(_cfg(tmp_path / "a", **cfg, tune_steps=3), seed=4, progress=False)
+    first = _cfg(tmp_path / "b", **cfg)
+    pretrain(first, seed=4, progress=False)  # a finished 6-step run ...
+    extended = pretrain(dataclasses.replace(first, tune_steps=3), seed=4, progress=False)  # ... continued by stage 3
+    a, b = read_metrics(whole)[0], read_metrics(extended)[0]
+    assert a.step.tolist() == b.step.tolist() == [3, 6, 9] and np.allclose(a.loss, b.loss, rtol=1e-5)
+    assert a.vision_frozen.tolist() == [True, True, False]
+    assert np.allclose(a.lr.iloc[-1], 0.1 * first.lr)  # stage 3 runs at the schedule's final rate
+
+
 def test_extra_text_items_never_hold_a_minibench_number_question():
     from vlm2vla_lab.pretrain import pretraining_items
     from vlm2vla_lab.vqa import load_benchmark

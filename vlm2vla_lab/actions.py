@@ -124,6 +124,17 @@ _FENCE = re.compile(r"^\s*```[A-Za-z0-9_+-]*\s*\n?(.*?)\n?\s*```\s*$", re.S)
 _PREFIX = re.compile(r"^\s*[A-Za-z][A-Za-z0-9 _-]{0,40}:\s*")
 
 
+def literal_list(body: str, text: str, name: str, kind: str, error: type = ActionParseError):
+    """``ast.literal_eval`` of ``body``, which must start with '[' (``name`` is what it should be,
+    ``kind`` the literal it should be); failures raise ``error`` quoting ``text``."""
+    if not body.startswith("["):
+        raise error(f"{name} must start with '[', got {_quote(text)}")
+    try:
+        return ast.literal_eval(body)
+    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError) as exc:
+        raise error(f"not {kind} ({type(exc).__name__}): {_quote(text)}") from None
+
+
 def parse_actions(text: str) -> list[list[float]]:
     """Parse a language action chunk back into rows of floats.
 
@@ -146,12 +157,7 @@ def parse_actions(text: str) -> list[list[float]]:
         body = fence.group(1).strip()
     if not body:
         raise ActionParseError(f"no action chunk found in {_quote(text)}")
-    if not body.startswith("["):
-        raise ActionParseError(f"an action chunk must start with '[', got {_quote(text)}")
-    try:
-        value = ast.literal_eval(body)
-    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError) as exc:
-        raise ActionParseError(f"not a Python list of lists ({type(exc).__name__}): {_quote(text)}") from None
+    value = literal_list(body, text, "an action chunk", "a Python list of lists")
     if not isinstance(value, list):
         raise ActionParseError(f"expected a list of [dx, dy, dz, gripper] rows, got a {type(value).__name__}: {_quote(text)}")
     if not value:

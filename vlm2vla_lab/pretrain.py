@@ -60,6 +60,9 @@ class PretrainConfig:
     weight_decay: float = 0.01
     warmup_steps: int = 100
     freeze_vision_steps: int = 0
+    # stage 3: after ``steps`` (the cosine horizon), this many more steps at the final learning rate
+    # (10% of lr and vision_lr) with every parameter training, the tower included (0: none)
+    tune_steps: int = 0
     # stage 1: the vision tower and projector on dense per-token targets (0: skip)
     vision_steps: int = 0
     vision_batch_size: int = 64
@@ -325,7 +328,7 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
     """Pretrain on the mini-internet; returns the run folder (resumes if it holds a checkpoint).
 
     ``stop_at`` ends this call after that many steps in total (checkpointed), to continue later:
-    a run done in pieces is identical to one done at once. When all ``config.steps`` are done the
+    a run done in pieces is identical to one done at once. When all ``steps + tune_steps`` are done the
     model and processor are saved to ``<run>/final`` (loadable with ``models.load``).
     """
     import torch
@@ -407,13 +410,14 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         return rec
 
     model.train()
-    bar = tqdm(total=cfg.steps, initial=step, desc=f"pretrain {cfg.name}", unit="step", disable=not progress)
+    total = cfg.steps + cfg.tune_steps
+    bar = tqdm(total=total, initial=step, desc=f"pretrain {cfg.name}", unit="step", disable=not progress)
     tokens, t0, losses = 0, time.perf_counter(), []
     if step == 0:
         evaluate()
-    end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
+    end = total if stop_at is None else min(total, stop_at)
     while step < end:
-        frozen = step < cfg.freeze_vision_steps
+        frozen = step < min(cfg.freeze_vision_steps, cfg.steps)
         for p in vision:
             p.requires_grad_(not frozen)
         pool, probs = next((pl for until, pl in pools if step < until), (None, None))
@@ -432,20 +436,20 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         tokens += int(batch["attention_mask"].sum())
         losses.append(float(loss.detach()))
         bar.update(1)
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        if step % cfg.log_every == 0 or step == total:
             dt = time.perf_counter() - t0
             rec = {"event": "train", "step": step, "loss": float(np.mean(losses)), "lr": sched.get_last_lr()[0], "tokens_per_s": tokens / dt, "vision_frozen": frozen}
             _log(metrics, rec)
             bar.set_postfix(loss=f"{rec['loss']:.3f}", tok_s=f"{rec['tokens_per_s']:.0f}")
             tokens, t0, losses = 0, time.perf_counter(), []
-        if step % cfg.eval_every == 0 or step == cfg.steps:
+        if step % cfg.eval_every == 0 or step in (cfg.steps, total):
             rec = evaluate()
             bar.set_postfix(acc=f"{rec['accuracy']:.3f}")
         if step % cfg.checkpoint_every == 0 or step == end:
             _atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
                                 "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}, ckpt)
     bar.close()
-    if step < cfg.steps:
+    if step < total:
         return out
     model.eval()
     save_micro(model, processor, out / "final")

@@ -105,3 +105,10 @@ DIRECTION_PROMPT = (
     "To complete the subtask '{subtask}', which direction should the robot arm move along the {axis} axis? "
     "+d{axis} is {positive}, -d{axis} is {negative}. Answer {positive}, {negative}, or none."
 )
+
+# Ours: the reactive (OpenVLA-style) baseline maps the instruction and the image straight to an
+# action chunk; the wording follows App. A.2's training prompt with the instruction as the task.
+REACTIVE_PROMPT = (
+    "You are programming a 4-DoF robot arm. Based on the image and task '{instruction}', output the "
+    "sequence of low-level [x, y, z, gripper] actions needed next."
+)

@@ -26,9 +26,13 @@ import numpy as np
 
 from .actions import AXES, AXIS_WORDS, DIRECTION_THRESHOLD, MERGE_CAP, TokenActionCodec, direction_label, format_actions, merge_chunk
 from .annotation import AnnotatedTrajectory
-from .prompts import ACTION_GENERATION_PROMPT, DIRECTION_PROMPT, MOTION_PLANNING_PROMPT, SUBTASK_COMPLETION_PROMPT, SUBTASK_PROMPT, TRAINING_ACTION_PROMPT
+from .prompts import (ACTION_GENERATION_PROMPT, DIRECTION_PROMPT, MOTION_PLANNING_PROMPT, REACTIVE_PROMPT, SUBTASK_COMPLETION_PROMPT, SUBTASK_PROMPT,
+                      TRAINING_ACTION_PROMPT)
 
 KINDS = ("subtask", "motion", "action", "completion", "direction")
+#: Also buildable, never part of VLM2VLA's data: ``reactive`` (o_i and L -> the step's action chunk,
+#: no subtask or plan), the training data of the reactive baseline (``policy.ReactivePolicy``).
+EXTRA_KINDS = ("reactive",)
 
 
 def _row(kind, traj_id, step, images, text, answer):
@@ -79,7 +83,7 @@ def build_examples(
         annotated: D_lan elements (``load_dlan`` or ``annotate_trajectory``).
         representation: 'language' (actions as text) or 'tokens' (digits -> ``codec`` tokens;
             App. A.3; default codec: the paper's Gemma-3 table).
-        kinds: which of ``KINDS`` to emit.
+        kinds: which of ``KINDS`` (or ``EXTRA_KINDS``) to emit.
         action_prompt: 'inference' (App. C.4's prompt, with the motion plan, as at test time) or
             'appendix' (App. A.2's training prompt, subtask only).
         seed: picks the negative frame j of each subtask-completion pair.
@@ -88,9 +92,9 @@ def build_examples(
         A list of row dicts (see the module docstring).
     """
     kinds = set(kinds)
-    unknown = kinds - set(KINDS)
+    unknown = kinds - set(KINDS) - set(EXTRA_KINDS)
     if unknown:
-        raise ValueError(f"unknown example kinds {sorted(unknown)}; choose from {KINDS}")
+        raise ValueError(f"unknown example kinds {sorted(unknown)}; choose from {KINDS + EXTRA_KINDS}")
     if representation not in ("language", "tokens"):
         raise ValueError(f"representation must be 'language' or 'tokens', got {representation!r}")
     if action_prompt not in ("inference", "appendix"):
@@ -122,6 +126,9 @@ def build_examples(
                 else:
                     text = TRAINING_ACTION_PROMPT.format(image="image", subtask=l_i)
                 rows.append(_row("action", tid, i, [o_i], text, action_target(step.actions, representation, codec, merge_cap)))
+            if "reactive" in kinds:
+                rows.append(_row("reactive", tid, i, [o_i], REACTIVE_PROMPT.format(instruction=traj.instruction),
+                                 action_target(step.actions, representation, codec, merge_cap)))
             if "completion" in kinds:
                 prompt = SUBTASK_COMPLETION_PROMPT.format(subtask=l_i)
                 rows.append(_row("completion", tid, i, [o_i, obs[i + 1]], prompt, "yes"))

@@ -160,7 +160,7 @@ def action_quality(model, processor, rows, codec: TokenActionCodec | None = None
     from .models import generate
     from .sft import completion_text, prompt_text
 
-    rows = [r for r in rows if r["kind"] == "action"]
+    rows = [r for r in rows if r["kind"] in ("action", "reactive")]
     texts = [prompt_text(r) for r in rows]
     images = [r["images"] for r in rows]
     outs = []
@@ -258,7 +258,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     kw = dict(representation=representation, codec=codec, kinds=cfg.kinds, action_prompt=cfg.action_prompt, seed=seed)
     train_rows = build_examples(train_dlan, **kw)
     val_rows = build_examples(val_dlan, **kw)
-    eval_rows = [r for r in val_rows if r["kind"] == "action"][: cfg.eval_actions]
+    eval_rows = [r for r in val_rows if r["kind"] in ("action", "reactive")][: cfg.eval_actions]
     record = {**identity, "n_train_rows": len(train_rows), "n_val_rows": len(val_rows),
               "train_trajectories": [t.trajectory_id for t in train_dlan], "val_trajectories": [t.trajectory_id for t in val_dlan]}
     if old is not None and old.get("train_trajectories", record["train_trajectories"]) != record["train_trajectories"]:

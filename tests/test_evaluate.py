@@ -1,0 +1,98 @@
+"""The evaluation harness: App. C.3's decomposition rules, Wilson intervals, resume, workers, tables."""
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from vlm2vla_lab.evaluate import (
+    decomposition_success, decomposition_table, latency_rows, latency_stats, run_episode, run_suite, save_rollout_gif, success_table,
+    trials_for, verifier_agreement, wilson_interval,
+)
+from vlm2vla_lab.policy import ExpertPolicy, RandomPolicy
+
+
+def test_decomposition_rules_for_every_task():
+    egg = "eggplant_in_pan_then_fish"
+    assert decomposition_success(egg, "['Move to the Eggplant', 'Grasp the Eggplant', 'Move the Eggplant to the Pan', 'Lift the Fish']")
+    assert decomposition_success(egg, "grab the PURPLE thing, put it in the pan, then the fish")
+    assert decomposition_success(egg, "aubergine -> pan; fish")
+    assert not decomposition_success(egg, "['Grasp the Eggplant', 'Lift the Fish']")  # no pan
+    assert not decomposition_success(egg, "eggplants in the pans and fishes")  # whole words only
+    ml = "pick_up_carrot_multilingual"
+    assert decomposition_success(ml, "['Move to the Carrot', 'Grasp the Carrot']")
+    assert decomposition_success(ml, "['Move to the Gajar', 'Lift the Gajar']")  # App. C.3's Hindi case
+    assert decomposition_success(ml, "pick up the ORANGE object")
+    assert not decomposition_success(ml, "['Move to the Zanahoria']") and not decomposition_success(ml, None)
+    above = "item_above_picture"
+    assert decomposition_success(above, "['Grasp the Carrot']", target="carrot")
+    assert not decomposition_success(above, "['Grasp the Carrot']", target="eggplant")
+    assert decomposition_success(above, "lift the purple vegetable", target="eggplant")
+    with pytest.raises(ValueError, match="target"):
+        decomposition_success(above, "carrot")
+    assert decomposition_success("pick_up_carrot", "Grasp the carrot") and not decomposition_success("carrot_on_plate", "Grasp the banana")
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(15, 30)
+    assert lo == pytest.approx(0.3315, abs=1e-3) and hi == pytest.approx(0.6685, abs=1e-3)
+    lo, hi = wilson_interval(0, 30)
+    assert lo == 0.0 and hi == pytest.approx(0.1135, abs=1e-3)
+    assert trials_for("pick_up_carrot_multilingual", 30) == 90 and trials_for("pick_up_carrot", 30) == 30
+
+
+class Counting(RandomPolicy):
+    calls = 0
+
+    def run_episode(self, *a, **k):
+        Counting.calls += 1
+        return super().run_episode(*a, **k)
+
+
+def test_suite_resumes_after_an_interruption(tmp_path):
+    tasks = ["pick_up_carrot", "item_above_picture"]
+    full = run_suite({"random": RandomPolicy(), "expert": ExpertPolicy()}, tasks, trials=2, seed=7, out=tmp_path / "a.jsonl", progress=False)
+    assert len(full) == 8 and set(full["seed"]) == {7, 8}
+    assert full[full.policy == "expert"]["success"].all() and not full[full.policy == "random"]["success"].any()
+    path = tmp_path / "b.jsonl"
+    lines = (tmp_path / "a.jsonl").read_text().splitlines()
+    path.write_text(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])  # one whole row, one cut short
+    Counting.calls = 0
+    again = run_suite({"random": Counting(), "expert": ExpertPolicy()}, tasks, trials=2, seed=7, out=path, progress=False)
+    assert Counting.calls == 3  # the finished random episode was not run again
+    cols = ["task", "policy", "seed", "score", "success", "steps"]
+    pd.testing.assert_frame_equal(full[cols], again[cols])
+    assert len(path.read_text().splitlines()) == 8 and all(json.loads(line) for line in path.read_text().splitlines())
+
+
+def test_two_workers_give_the_same_rows(tmp_path):
+    one = run_suite({"random": RandomPolicy()}, ["carrot_on_plate"], trials=3, seed=0, workers=1, progress=False)
+    two = run_suite({"random": RandomPolicy}, ["carrot_on_plate"], trials=3, seed=0, workers=2, progress=False)
+    cols = ["task", "policy", "seed", "score", "success", "steps"]
+    pd.testing.assert_frame_equal(one[cols], two[cols])
+
+
+def test_tables_from_rows():
+    df = run_suite({"expert": ExpertPolicy(), "random": RandomPolicy()}, ["pick_up_carrot"], trials=3, seed=0, progress=False)
+    t = success_table(df).set_index("policy")
+    assert t.loc["expert", "success_rate"] == 1.0 and t.loc["random", "success_rate"] == 0.0
+    assert t.loc["expert", "ci_low"] == pytest.approx(wilson_interval(3, 3)[0])
+    fake = pd.DataFrame([{"task": "pick_up_carrot_multilingual", "policy": "p", "seed": i, "target": "carrot", "variant": f"{l}/front",
+                          "planning": True, "plan_text": "['Grasp the Gajar']" if l == "hi" else "['Grasp it']", "constrained": c,
+                          "cycle_log": [{"cycle_s": 1.0 + i, "motion_s": 0.5, "action_s": 0.5 + i, "retries": i % 2, "fallback": False,
+                                         "verified": True, "oracle": i % 3 == 0}]}
+                         for i, (l, c) in enumerate([("es", False), ("zh", False), ("hi", True)])])
+    d = decomposition_table(fake)
+    assert d.loc[0, "decomposed"] == 1 and d.loc[0, "n"] == 3
+    lat = latency_stats(latency_rows(fake)).set_index("constrained")
+    assert lat.loc[False, "N"] == 2 and lat.loc[False, "median_s"] == 1.5 and lat.loc[False, "retry_share"] == 0.5
+    assert verifier_agreement(fake)["p"]["agreement"] == pytest.approx(1 / 3)
+
+
+def test_rollout_gif(tmp_path):
+    row = run_episode(RandomPolicy(), "pick_up_carrot", 0, 0, record=True)
+    assert len(row["frames"]) == row["steps"] + 1
+    path = save_rollout_gif(row["frames"][:5], row["overlays"][:5], tmp_path / "r.gif")
+    from PIL import Image
+
+    assert Image.open(path).n_frames == 5

@@ -1,0 +1,225 @@
+"""The hierarchical policy: grammars, constrained decoding, retries, prefix caching, verifiers, determinism."""
+import json
+
+import numpy as np
+import pytest
+
+from vlm2vla_lab.actions import TokenActionCodec, format_actions, parse_actions
+from vlm2vla_lab.constrained import ActionChunkGrammar, SubtaskListGrammar, sample_sentence, token_texts
+from vlm2vla_lab.models import MicroConfig, build_micro, load
+from vlm2vla_lab.policy import (
+    GREEDY, PAPER_SAMPLING, ExpertPolicy, HierarchicalPolicy, LLMVerifier, ModelVerifier, OracleVerifier, PolicyOutputError, RandomPolicy,
+    ReactivePolicy, VerifierParseError, expand_chunk, parse_subtasks, parse_verifier_json, subtask_targets,
+)
+from vlm2vla_lab.sim.env import KitchenEnv
+
+TINY = MicroConfig(hidden_size=64, intermediate_size=128, head_dim=16, num_hidden_layers=2, vision_hidden_size=32, vision_layers=1,
+                   vision_intermediate_size=64)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """A randomly initialised micro VLM: its unconstrained output is garbage."""
+    _, processor = load("micro-untrained")
+    return build_micro(processor.tokenizer, TINY, seed=0)
+
+
+@pytest.fixture(scope="module")
+def codec(tiny):
+    tok = tiny[1].tokenizer
+    names = [f"<unused{i}>" for i in range(10)]
+    return TokenActionCodec.from_least_likely(names, [tok.convert_tokens_to_ids(n) for n in names])
+
+
+def _env(task="pick_up_carrot", seed=0, max_steps=12):
+    env = KitchenEnv(task, image_size=64, max_steps=max_steps)
+    obs, info = env.reset(seed=seed, options={"trial": seed})
+    return env, obs, info
+
+
+# --- grammars ------------------------------------------------------------------------------------
+
+def test_action_grammar_accepts_the_format_and_only_parseable_text():
+    g = ActionChunkGrammar(max_rows=8)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        n = rng.integers(1, 9)
+        chunk = np.c_[rng.uniform(-0.05, 0.05, (n, 3)), rng.integers(0, 2, n)]
+        assert g.matches(format_actions(chunk))
+    for bad in ("[[0.1, 0.2]]", "[0.1, 0.2, 0.3, 1.0]", "[[0.1, 0.2, 0.3, 1.0]", "[[0.1,0.2,0.3,1.0]]", "[[0.1, 0.2, 0.3, 2.0]]", "hello"):
+        assert not g.matches(bad), bad
+    assert g.is_prefix("[[-0.0") and not g.is_prefix("[[--")
+    for _ in range(200):  # every complete sentence parses, and none is longer than max_length
+        s = sample_sentence(g, rng, "0123456789.-[], ")
+        assert len(s) <= g.max_length
+        rows = parse_actions(s)
+        assert 1 <= len(rows) <= 8 and all(r[3] in (0.0, 1.0) or 0 <= r[3] < 2 for r in rows)
+
+
+def test_subtask_grammar_accepts_lists_that_parse():
+    g = SubtaskListGrammar(max_items=6, max_chars=30)
+    names = ["Move to the Carrot", "Grasp the Carrot", "Lift the Carrot"]
+    assert g.matches(repr(names)) and parse_subtasks(repr(names)) == names
+    assert not g.matches("['']") and not g.matches("[Move]") and not g.matches('["Move"]')
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        s = sample_sentence(g, rng, "ab C'[], ")
+        assert len(s) <= g.max_length
+        assert len(parse_subtasks(s)) <= 6
+
+
+def test_parse_subtasks_errors_are_specific():
+    with pytest.raises(PolicyOutputError, match="must start with"):
+        parse_subtasks("Move to the carrot")
+    with pytest.raises(PolicyOutputError, match="not a Python list"):
+        parse_subtasks("['Move to the carrot'")
+    with pytest.raises(PolicyOutputError, match="non-empty string"):
+        parse_subtasks("['Move', 3]")
+
+
+def test_token_texts_read_codec_tokens_as_digits(tiny, codec):
+    tok = tiny[1].tokenizer
+    texts = token_texts(tok, codec)
+    assert [texts[i] for i in codec.token_ids] == list("0123456789")
+    plain = token_texts(tok)
+    ids = tok.encode("[[0.012, -0.5]]", add_special_tokens=False)
+    assert "".join(plain[i] for i in ids) == "[[0.012, -0.5]]"
+
+
+# --- generation ------------------------------------------------------------------------------------
+
+def test_constrained_decoding_never_fails_to_parse(tiny, codec):
+    model, processor = tiny
+    env, obs, _ = _env()
+    for rep, c in (("language", None), ("tokens", codec)):
+        pol = HierarchicalPolicy(model, processor, representation=rep, codec=c, sampling=PAPER_SAMPLING, constrained=True)
+        for seed in range(6):
+            cyc = pol.cycle(obs["image"], "Move to the Carrot", seed)
+            assert cyc.retries == 0 and not cyc.fallback, cyc.error
+            assert all(len(r) == 4 for r in cyc.actions)
+        subtasks, retries, raw = pol.predict_subtasks(obs["image"], "pick up the carrot", seed=3)
+        assert retries == 0 and parse_subtasks(raw) == subtasks
+    env.close()
+
+
+def test_garbage_output_is_retried_counted_and_falls_back_to_a_zero_action(tiny):
+    model, processor = tiny
+    env, obs, info = _env(max_steps=6)
+    pol = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, max_retries=2, verifier=OracleVerifier(), max_attempts=50,
+                             max_new_tokens={"actions": 24, "motion": 8, "subtasks": 24})
+    cyc = pol.cycle(obs["image"], "Move to the Carrot", seed=0, gripper=1.0)
+    assert cyc.retries == 2 and cyc.fallback and cyc.actions == [[0.0, 0.0, 0.0, 1.0]] and cyc.error
+    log = pol.run_episode(env, obs, info, seed=0)  # the oracle says 'not done': it retries to the end of the budget
+    assert log.subtasks == ["pick up the carrot"] and log.subtask_retries == 2
+    assert env.episode.steps == 6 and len(log.cycles) == 6 and all(c.fallback and c.retries == 2 and c.oracle is False for c in log.cycles)
+    env.close()
+
+
+def test_prefix_cache_reuse_gives_the_same_greedy_output(tiny):
+    model, processor = tiny
+    env, obs, _ = _env()
+    a = HierarchicalPolicy(model, processor, sampling=GREEDY, reuse_prefix=True, max_new_tokens={"actions": 16, "motion": 16})
+    b = HierarchicalPolicy(model, processor, sampling=GREEDY, reuse_prefix=False, max_new_tokens={"actions": 16, "motion": 16})
+    ca, cb = a.cycle(obs["image"], "Grasp the Carrot", 0), b.cycle(obs["image"], "Grasp the Carrot", 0)
+    assert ca.plan == cb.plan and ca.plan
+    env.close()
+
+
+def test_an_episode_is_deterministic_under_its_seed(tiny):
+    model, processor = tiny
+    rows = []
+    for _ in range(2):
+        env, obs, info = _env(max_steps=10)
+        pol = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, constrained=True, verifier=OracleVerifier(), max_new_tokens={"motion": 12})
+        log = pol.run_episode(env, obs, info, seed=5)
+        rows.append((log.plan_text, [(c.plan, c.actions, c.verified) for c in log.cycles], env._ee().round(6).tolist()))
+        env.close()
+    assert rows[0] == rows[1]
+    env, obs, info = _env(max_steps=10)
+    other = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, constrained=True, max_new_tokens={"motion": 12}).run_episode(env, obs, info, seed=6)
+    assert other.plan_text != rows[0][0] or [c.actions for c in other.cycles] != [c[1] for c in rows[0][1]]
+
+
+def test_reactive_policy_runs_until_the_budget(tiny):
+    model, processor = tiny
+    env, obs, info = _env(max_steps=5)
+    log = ReactivePolicy(model, processor, constrained=True, sampling=PAPER_SAMPLING).run_episode(env, obs, info, seed=0, record=True)
+    assert env.episode.steps == 5 and log.plan_text is None and len(log.frames) == 6 and len(log.overlays) == 6
+    env.close()
+
+
+def test_expand_chunk_splits_merged_actions_into_env_steps():
+    steps = expand_chunk([[0.05, 0.0, -0.01, 1.0], [0.0, 0.0, 0.0, 0.0]])
+    assert len(steps) == 3 and np.allclose(np.sum(steps[:2], 0)[:3], [0.05, 0.0, -0.01]) and steps[-1] == [0.0, 0.0, 0.0, 0.0]
+
+
+# --- verifiers ------------------------------------------------------------------------------------
+
+def test_subtask_targets():
+    assert subtask_targets("Move the Carrot to the Yellow Plate") == ("carrot", "yellow plate")
+    assert subtask_targets("Grasp the Green Pepper") == ("green pepper", None)
+    assert subtask_targets("Retract") == (None, None)
+
+
+def test_oracle_verifier_follows_the_expert():
+    env, obs, info = _env("carrot_on_plate", seed=0, max_steps=200)
+    ov = OracleVerifier()
+    assert not ov("Grasp the Carrot", None, obs, obs, info) and not ov("Move Down to the Carrot", None, obs, obs, info)
+    assert ov("Release the Carrot", None, obs, obs, info) and ov("Retract", None, obs, obs, info)
+    log = ExpertPolicy().run_episode(env, obs, info, seed=0)
+    assert "Grasp the Carrot" in log.subtasks and env.episode.placed_in.get("carrot") == "yellow plate"
+    o2, info2 = env._observe()
+    assert ov("Release the Carrot", None, obs, o2, info2) and not ov("Grasp the Carrot", None, obs, o2, info2)
+    env.close()
+    env, obs, info = _env("pick_up_carrot", seed=0, max_steps=200)  # 'below': the expert lifts it
+    ExpertPolicy().run_episode(env, obs, info, seed=0)
+    o2, info2 = env._observe()
+    assert ov("Grasp the Carrot", None, obs, o2, info2) and ov("Lift the Carrot", None, obs, o2, info2)
+    env.close()
+
+
+def test_verifier_json_parsing():
+    ok = parse_verifier_json('```json\n{"success": true, "confidence": "High", "reasoning": "held"}\n```')
+    assert ok == {"success": True, "confidence": "High", "reasoning": "held"}
+    for text, msg in (("no json here", "no JSON object"), ('{"success": tru}', "invalid"), ('{"confidence": "Low"}', "no 'success'"),
+                      ('{"success": "yes"}', "true or false")):
+        with pytest.raises(VerifierParseError, match=msg):
+            parse_verifier_json(text)
+
+
+def test_llm_verifier_uses_the_paper_prompt_and_its_errors_are_counted(tiny):
+    seen = []
+
+    def backend(prompt, images):
+        seen.append((prompt, len(images)))
+        return '{"success": false, "confidence": "High", "reasoning": "misaligned"}'
+
+    v = LLMVerifier(backend)
+    env, obs, info = _env()
+    assert v("Move to the Carrot", "Grasp the Carrot", obs, obs, info) is False
+    assert "precision-oriented robot inspector" in seen[0][0] and "Grasp the Carrot" in seen[0][0] and seen[0][1] == 2
+    model, processor = tiny
+    pol = HierarchicalPolicy(model, processor, constrained=True, verifier=LLMVerifier(lambda p, i: "I think so"), max_attempts=2,
+                             max_new_tokens={"motion": 8})
+    env2, obs2, info2 = _env(max_steps=8)
+    log = pol.run_episode(env2, obs2, info2, seed=0)
+    assert log.cycles and all(c.verified is None and c.error.startswith("verifier:") for c in log.cycles)
+    env.close(), env2.close()
+
+
+def test_model_verifier_rejects_non_answers(tiny):
+    model, processor = tiny
+    env, obs, info = _env()
+    with pytest.raises(VerifierParseError, match="yes' or 'no"):
+        ModelVerifier(model, processor)("Grasp the Carrot", None, obs, obs, info)
+    env.close()
+
+
+def test_random_policy_is_seeded():
+    a, b = [], []
+    for out in (a, b):
+        env, obs, info = _env(max_steps=15)
+        RandomPolicy().run_episode(env, obs, info, seed=3)
+        out.append(env._ee().tolist())
+        env.close()
+    assert a == b

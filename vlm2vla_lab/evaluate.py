@@ -1,0 +1,320 @@
+"""Closed-loop evaluation on the paper's five tasks (Sec. 4.2, App. C.1, C.3, C.6).
+
+``run_suite(policies, tasks, trials, seed)`` runs every policy on every task, episode i seeded
+``seed + i`` (the task's initial conditions cycle with i, App. C.1), and returns one row per episode.
+Rows are appended to a JSON-lines file as they finish, so an interrupted suite resumes where it
+stopped; ``workers > 1`` runs episodes in parallel processes (each policy is then given as a
+picklable factory, e.g. ``functools.partial(make_policy, 'hierarchical', run=...)``).
+
+Tables and figures from the rows: ``success_table`` (Fig. 6: success rates with 95% Wilson
+intervals and partial-credit means; the multilingual task pools its three languages),
+``decomposition_table`` (Fig. 7: App. C.3's keyword rules), ``latency_rows`` / ``latency_stats``
+(App. C.6's table per inference cycle, and the share of cycles that needed a retry).
+"""
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+
+from .sim.tasks import SYNONYMS, TASKS, get_task, mentions
+
+TASK_NAMES = tuple(TASKS)
+#: App. C.1: 30 roll-outs per task; the multilingual task has 30 per language (90 in all).
+TRIALS_PER_LANGUAGE = 3
+
+
+def trials_for(task: str, trials: int) -> int:
+    return trials * TRIALS_PER_LANGUAGE if task == "pick_up_carrot_multilingual" else trials
+
+
+# --- App. C.3 ----------------------------------------------------------------------------------
+
+def decomposition_success(task, text: str | None, target: str | None = None) -> bool:
+    """App. C.3: whether a planning text holds the task's required keywords (case-insensitive, with
+    the paper's synonyms: eggplant = purple / aubergine, carrot = orange / gajar).
+
+    - eggplant_in_pan_then_fish: 'eggplant', 'pan' and 'fish' all present;
+    - pick_up_carrot_multilingual: 'carrot' present;
+    - item_above_picture: the trial's target ('carrot' or 'eggplant', ``target``) present;
+    - pick_up_carrot, carrot_on_plate (not scored in the paper's Fig. 7): 'carrot' present.
+    """
+    name = get_task(task).name
+    if name == "eggplant_in_pan_then_fish":
+        return all(mentions(text, k) for k in ("eggplant", "pan", "fish"))
+    if name == "item_above_picture":
+        if target not in ("carrot", "eggplant"):
+            raise ValueError(f"item_above_picture needs the trial's target ('carrot' or 'eggplant'), got {target!r}")
+        return mentions(text, target)
+    return mentions(text, "carrot")
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95% for z = 1.96)."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    d = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# --- policies by name (picklable factories for worker processes) ------------------------------
+
+def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
+    """A policy: ``kind`` 'hierarchical' or 'reactive' (from a fine-tuning run folder), 'expert' or 'random'.
+    Extra keywords go to the policy (e.g. ``constrained=True``, ``verifier=OracleVerifier()``, ``name=``)."""
+    from . import policy as P
+
+    if kind == "expert":
+        return P.ExpertPolicy()
+    if kind == "random":
+        return P.RandomPolicy()
+    if kind not in ("hierarchical", "reactive"):
+        raise ValueError(f"kind must be hierarchical, reactive, expert or random, got {kind!r}")
+    if run is None:
+        raise ValueError(f"a {kind} policy needs a fine-tuning run folder (train.finetune's result)")
+    from .train import load_run
+
+    model, processor, codec = load_run(run)
+    representation = "tokens" if codec is not None else "language"
+    cls = P.HierarchicalPolicy if kind == "hierarchical" else P.ReactivePolicy
+    return cls(model, processor, representation=representation, codec=codec, **kw)
+
+
+# --- the harness -------------------------------------------------------------------------------
+
+_WORKER_POLICIES: dict = {}
+
+
+def _policy(spec):
+    from .policy import Policy
+
+    return spec if isinstance(spec, Policy) else spec()
+
+
+def run_episode(policy, task: str, trial: int, seed: int, image_size: int = 64, record: bool = False, max_steps: int | None = None) -> dict:
+    """One episode of ``policy`` on ``task`` (episode ``trial``, seeded ``seed``): its row, and with
+    ``record`` the frames and overlays under ``'frames'`` / ``'overlays'``. ``max_steps`` overrides
+    the task's step budget (App. C.1's tasks: 50 to 150 steps)."""
+    from .sim.env import KitchenEnv
+
+    env = KitchenEnv(task, image_size=image_size, max_steps=max_steps)
+    try:
+        obs, info = env.reset(seed=seed, options={"trial": trial})
+        trial_obj = env.trial
+        log = policy.run_episode(env, obs, info, seed=seed, record=record)
+        ep = env.episode
+        t = env.task
+        plan = log.plan_text if policy.planning else None
+        row = {
+            "task": t.name, "policy": policy.name, "seed": seed, "trial": trial, "variant": trial_obj.variant, "target": trial_obj.target,
+            "instruction": trial_obj.instruction, "score": float(t.score(ep, plan)), "success": bool(t.success(ep)),
+            "planning": bool(policy.planning), "plan_text": plan, "subtasks": list(log.subtasks), "subtask_retries": log.subtask_retries,
+            "cycles": len(log.cycles), "steps": int(ep.steps), "retries": int(sum(c.retries for c in log.cycles)),
+            "fallbacks": int(sum(c.fallback for c in log.cycles)), "constrained": bool(getattr(policy, "constrained", False)),
+            "cycle_log": [{k: v for k, v in vars(c).items() if k != "actions"} | {"n_actions": len(c.actions)} for c in log.cycles],
+        }
+        if record:
+            row["frames"], row["overlays"] = log.frames, log.overlays
+        return row
+    finally:
+        env.close()
+
+
+def _worker_run(name, spec, task, trial, seed, image_size, max_steps):
+    import torch
+
+    torch.set_num_threads(1)
+    if name not in _WORKER_POLICIES:
+        _WORKER_POLICIES[name] = _policy(spec)
+    pol = _WORKER_POLICIES[name]
+    pol.name = name
+    return run_episode(pol, task, trial, seed, image_size, max_steps=max_steps)
+
+
+def _read_rows(path: Path) -> list[dict]:
+    """The complete rows of a results file (a line cut short by an interruption is dropped)."""
+    rows = []
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
+
+
+def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 30, seed: int = 0, workers: int = 1,
+              out: str | os.PathLike | None = None, image_size: int = 64, max_steps: int | None = None, progress: bool = True):
+    """Every policy on every task; one row per episode (``pandas.DataFrame``).
+
+    Args:
+        policies: name -> a ``Policy`` or a zero-argument factory returning one (factories must be
+            picklable when ``workers > 1``: ``functools.partial(make_policy, ...)``).
+        tasks: task names (default: the paper's five).
+        trials: episodes per task (the multilingual task runs ``3 x trials``, one third per language).
+        seed: episode i of a task is seeded ``seed + i``.
+        workers: parallel processes (1: in this process).
+        out: a ``.jsonl`` file the rows are appended to as they finish; rows already there are
+            reused, so an interrupted suite resumes.
+        image_size: camera resolution (the micro model's D_lan is rendered at 64 px).
+        max_steps: a step budget for every episode instead of each task's own (for quick runs).
+    Returns:
+        DataFrame columns: task, policy, seed, trial, variant, target, instruction, score, success,
+        planning, plan_text, subtasks, subtask_retries, cycles, steps, retries, fallbacks,
+        constrained, cycle_log.
+    """
+    import pandas as pd
+    from tqdm.auto import tqdm
+
+    tasks = [get_task(t).name for t in tasks]
+    jobs = [(name, task, i, seed + i) for name in policies for task in tasks for i in range(trials_for(task, trials))]
+    path = Path(out) if out is not None else None
+    done = {}
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rows = _read_rows(path)
+        done = {(r["policy"], r["task"], r["seed"]): r for r in rows}
+        path.write_text("".join(json.dumps(r) + "\n" for r in rows), encoding="utf-8")  # drop a cut-off last line
+    todo = [j for j in jobs if (j[0], j[1], j[3]) not in done]
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes", unit="ep", disable=not progress)
+
+    def keep(row):
+        done[row["policy"], row["task"], row["seed"]] = row
+        if path is not None:
+            with open(path, "a", encoding="utf-8") as fh:
+                fh.write(json.dumps(row) + "\n")
+        bar.update(1)
+
+    if workers <= 1:
+        built = {}
+        for name, task, trial, s in todo:
+            if name not in built:
+                built[name] = _policy(policies[name])
+                built[name].name = name
+            keep(run_episode(built[name], task, trial, s, image_size, max_steps=max_steps))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_worker_run, name, policies[name], task, trial, s, image_size, max_steps) for name, task, trial, s in todo]
+            for f in as_completed(futures):
+                keep(f.result())
+    bar.close()
+    rows = [done[j[0], j[1], j[3]] for j in jobs]
+    return pd.DataFrame(rows)
+
+
+# --- tables ------------------------------------------------------------------------------------
+
+def success_table(df):
+    """Per task and policy: n, successes, success rate with its 95% Wilson interval, mean partial credit."""
+    import pandas as pd
+
+    out = []
+    for (task, pol), g in df.groupby(["task", "policy"], sort=False):
+        k, n = int(g["success"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        out.append({"task": task, "policy": pol, "n": n, "successes": k, "success_rate": k / n, "ci_low": lo, "ci_high": hi,
+                    "mean_score": float(g["score"].mean())})
+    return pd.DataFrame(out)
+
+
+def decomposition_rows(df):
+    """Fig. 7's data: one row per planning episode, with ``decomposed`` by App. C.3's rules."""
+    import pandas as pd
+
+    rows = [{"task": r.task, "policy": r.policy, "seed": r.seed, "target": r.target, "variant": r.variant,
+             "language": r.variant.split("/")[0] if r.task == "pick_up_carrot_multilingual" else "en",
+             "decomposed": decomposition_success(r.task, r.plan_text, r.target), "plan_text": r.plan_text}
+            for r in df.itertuples() if r.planning]
+    return pd.DataFrame(rows, columns=["task", "policy", "seed", "target", "variant", "language", "decomposed", "plan_text"])
+
+
+def decomposition_table(df):
+    """Per task and planning policy: the share of episodes whose plan passes App. C.3, with a Wilson interval."""
+    import pandas as pd
+
+    rows = decomposition_rows(df)
+    out = []
+    for (task, pol), g in rows.groupby(["task", "policy"], sort=False):
+        k, n = int(g["decomposed"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        out.append({"task": task, "policy": pol, "n": n, "decomposed": k, "rate": k / n, "ci_low": lo, "ci_high": hi})
+    return pd.DataFrame(out)
+
+
+def latency_rows(df):
+    """One row per inference cycle of the model policies: policy, task, seed, cycle, cycle_s, motion_s, action_s, retries, constrained."""
+    import pandas as pd
+
+    rows = []
+    for r in df.itertuples():
+        for i, c in enumerate(r.cycle_log):
+            rows.append({"policy": r.policy, "task": r.task, "seed": r.seed, "cycle": i, "cycle_s": c["cycle_s"], "motion_s": c["motion_s"],
+                         "action_s": c["action_s"], "retries": c["retries"], "fallback": c["fallback"], "constrained": r.constrained})
+    return pd.DataFrame(rows, columns=["policy", "task", "seed", "cycle", "cycle_s", "motion_s", "action_s", "retries", "fallback", "constrained"])
+
+
+def latency_stats(lat):
+    """App. C.6's table per policy (and decoding): N, median, mean, standard deviation, IQR, min, max
+    of the cycle time in seconds, and the share of cycles that needed a retry."""
+    import pandas as pd
+
+    out = []
+    for (pol, con), g in lat.groupby(["policy", "constrained"], sort=False):
+        s = g["cycle_s"].to_numpy(float)
+        out.append({"policy": pol, "constrained": bool(con), "N": len(s), "median_s": np.median(s), "mean_s": s.mean(), "std_s": s.std(ddof=1) if len(s) > 1 else 0.0,
+                    "iqr_low_s": np.percentile(s, 25), "iqr_high_s": np.percentile(s, 75), "min_s": s.min(), "max_s": s.max(),
+                    "retry_share": float((g["retries"] > 0).mean()), "fallback_share": float(g["fallback"].mean())})
+    return pd.DataFrame(out)
+
+
+def verifier_agreement(df) -> dict:
+    """How often a policy's verifier agreed with the oracle (cycles where both gave a verdict)."""
+    out = {}
+    for pol, g in df.groupby("policy"):
+        pairs = [(c["verified"], c["oracle"]) for log in g["cycle_log"] for c in log if c.get("verified") is not None and c.get("oracle") is not None]
+        if pairs:
+            out[pol] = {"cycles": len(pairs), "agreement": float(np.mean([a == b for a, b in pairs])),
+                        "said_yes": float(np.mean([a for a, _ in pairs])), "oracle_yes": float(np.mean([b for _, b in pairs]))}
+    return out
+
+
+# --- the rollout viewer --------------------------------------------------------------------------
+
+def annotate_frames(frames, overlays, scale: int = 4) -> list[np.ndarray]:
+    """Frames enlarged ``scale`` times with the current subtask, plan and action written over them."""
+    from PIL import Image, ImageDraw
+
+    out = []
+    for frame, (subtask, plan, action) in zip(frames, overlays):
+        img = Image.fromarray(np.asarray(frame)).resize((frame.shape[1] * scale, frame.shape[0] * scale), Image.NEAREST)
+        canvas = Image.new("RGB", (img.width, img.height + 54), "white")
+        canvas.paste(img, (0, 0))
+        d = ImageDraw.Draw(canvas)
+        d.text((4, img.height + 2), (subtask or "")[:48], fill="black")
+        d.text((4, img.height + 18), (plan or "")[:48], fill=(60, 60, 60))
+        if action is not None:
+            d.text((4, img.height + 34), str(action), fill=(0, 0, 160))
+        out.append(np.asarray(canvas))
+    return out
+
+
+def save_rollout_gif(frames, overlays, path: str | os.PathLike, fps: int = 8, scale: int = 4) -> Path:
+    """The rollout viewer as a GIF (``annotate_frames``), written atomically."""
+    from PIL import Image
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images = [Image.fromarray(f) for f in annotate_frames(frames, overlays, scale)]
+    tmp = path.with_name(path.name + ".tmp")
+    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,574 @@
+"""Policies for the mini-kitchen: VLM2VLA's hierarchical policy (paper Eq. 1, Sec. 3.1 'Inference-Time
+Procedure', App. C.4, C.5) and the baselines it is compared with (Sec. 4.2).
+
+``HierarchicalPolicy`` runs an episode as the paper does: from the first observation o_0 and the
+instruction L it predicts the list of subtasks once (App. C.4's subtask prompt) and keeps it fixed;
+then, for the current subtask, an *inference cycle* predicts a motion plan (App. C.4's
+motion-planning prompt) and an action chunk (App. C.4's action prompt, conditioned on the plan),
+executes the chunk, and asks the verifier whether to advance to the next subtask or retry this one.
+The episode ends when every subtask is done, when the task succeeds, or when its step budget ends.
+
+Robustness, measured rather than assumed:
+
+- output that does not parse (an action chunk, or the subtask list) is resampled up to
+  ``max_retries`` times; every retry is counted in the cycle's record; after the last one the
+  policy does something safe (a zero action that keeps the gripper as it is; a subtask list of the
+  instruction alone) and the rollout goes on;
+- ``constrained=True`` decodes under a grammar (``constrained.py``), so a chunk or a list always
+  parses;
+- ``reuse_prefix=True`` encodes the shared prefix of the motion-planning and action prompts (the
+  chat header and the image tokens) once per cycle and generates both answers from a copy of its
+  key/value cache.
+
+Baselines in the same harness: ``ReactivePolicy`` (instruction and image straight to an action chunk,
+trained with full fine-tuning like OpenVLA), ``HierarchicalPolicy(representation='tokens')``
+(VLM2VLA-AT), ``ExpertPolicy`` (the scripted expert, an upper bound) and ``RandomPolicy`` (a lower
+bound). Verifiers: ``OracleVerifier`` (the simulator's ground truth), ``LLMVerifier`` (App. C.5's
+prompt and JSON answer, any backend) and ``ModelVerifier`` (the fine-tuned model answering the
+subtask-completion question it was trained on, App. A.2).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import re
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .actions import ActionParseError, TokenActionCodec, _quote, literal_list, parse_actions
+from .prompts import (ACTION_GENERATION_PROMPT, MOTION_PLANNING_PROMPT, REACTIVE_PROMPT, SUBTASK_COMPLETION_PROMPT, SUBTASK_PROMPT,
+                      VERIFIER_INSTRUCTIONS, VERIFIER_OUTPUT_EXAMPLE)
+
+
+@dataclass(frozen=True)
+class Sampling:
+    """Decoding temperatures per stage, nucleus ``top_p``; a temperature of 0 is greedy."""
+
+    subtask_in: float = 0.5  # subtasks of an in-distribution task
+    subtask_out: float = 1.0  # subtasks of an out-of-distribution task
+    motion: float = 0.1
+    action: float = 0.5
+    top_p: float = 0.95
+    retry_temperature: float = 0.7  # a greedy stage resamples at this temperature when it retries
+
+
+#: Sec. 3.1 / App. C.4: top-p 0.95; temperature 0.5 (1.0 out of distribution) for subtasks, 0.1 for
+#: motion plans, 0.5 for actions.
+PAPER_SAMPLING = Sampling()
+#: Greedy decoding everywhere (for tests and deterministic demos).
+GREEDY = Sampling(0.0, 0.0, 0.0, 0.0, 1.0)
+
+MAX_NEW_TOKENS = {"subtasks": 160, "motion": 96, "actions": 200, "verifier": 4}
+
+
+class PolicyOutputError(ValueError):
+    """Model output that cannot be used (an unparseable subtask list or verifier answer)."""
+
+
+class VerifierParseError(PolicyOutputError):
+    """A verifier's answer that is not App. C.5's JSON."""
+
+
+# --- parsing -----------------------------------------------------------------------------------
+
+def parse_subtasks(text: str) -> list[str]:
+    """A subtask list as the subtask examples write it (``['Move to the Carrot', 'Grasp the Carrot']``).
+
+    Raises:
+        PolicyOutputError: saying what is wrong, quoting the text.
+    """
+    text = text or ""
+    value = literal_list(text.strip(), text, "a subtask list", "a Python list of strings", PolicyOutputError)
+    if not isinstance(value, list) or not value:
+        raise PolicyOutputError(f"expected a non-empty list of subtask names, got {_quote(text)}")
+    if not all(isinstance(v, str) and v.strip() for v in value):
+        raise PolicyOutputError(f"every subtask must be a non-empty string: {_quote(text)}")
+    return [v.strip() for v in value]
+
+
+def parse_verifier_json(text: str) -> dict:
+    """App. C.5's verifier answer (``{"success": true, "confidence": "High", "reasoning": "..."}``),
+    also inside a Markdown fence or surrounding prose.
+
+    Raises:
+        VerifierParseError: no JSON object, invalid JSON, or ``success`` missing or not a boolean.
+    """
+    quoted = (text or "")[:200]
+    match = re.search(r"\{.*\}", text or "", re.S)
+    if not match:
+        raise VerifierParseError(f"the verifier's answer holds no JSON object: {quoted!r}")
+    try:
+        value = json.loads(match.group(0))
+    except json.JSONDecodeError as exc:
+        raise VerifierParseError(f"the verifier's JSON is invalid ({exc.msg} at character {exc.pos}): {quoted!r}") from None
+    if not isinstance(value, dict) or "success" not in value:
+        raise VerifierParseError(f"the verifier's JSON has no 'success' field: {quoted!r}")
+    if not isinstance(value["success"], bool):
+        raise VerifierParseError(f"'success' must be true or false, got {value['success']!r}: {quoted!r}")
+    return {"success": value["success"], "confidence": value.get("confidence"), "reasoning": value.get("reasoning")}
+
+
+def expand_chunk(chunk, max_delta: float = 0.03) -> list[list[float]]:
+    """Environment steps for a chunk of merged actions: an action larger than ``max_delta`` on an
+    axis (merged actions reach 5 cm, App. A.2; the kitchen moves at most 3 cm a step) is split into
+    equal steps that add up to it."""
+    steps = []
+    for row in chunk:
+        xyz = np.asarray(row[:3], float)
+        n = max(1, int(np.ceil(np.abs(xyz).max() / max_delta - 1e-9)))
+        steps += [[*(xyz / n).tolist(), float(row[3])] for _ in range(n)]
+    return steps
+
+
+# --- generation ----------------------------------------------------------------------------------
+
+class Generator:
+    """One model's text generation for the policy: a prompt with images, optionally from a cached
+    prefix and under a grammar; each call seeded."""
+
+    def __init__(self, model, processor):
+        self.model, self.processor = model, processor
+        self._texts_cache: dict = {}
+
+    def inputs(self, text: str, images: Sequence) -> dict:
+        from PIL import Image
+
+        from .models import chat_prompt, encode, is_multimodal
+
+        imgs = [Image.fromarray(np.asarray(im)) if not hasattr(im, "convert") else im for im in images] if is_multimodal(self.processor) else []
+        prompt = chat_prompt(self.processor, text, len(imgs))
+        return encode(self.processor, [prompt], [imgs] if imgs else None).to(self.model.device)
+
+    def prefix_length(self, inputs) -> int:
+        """Tokens up to and including the last image token block (0: no image)."""
+        from .models import tokenizer_of
+
+        tok = tokenizer_of(self.processor)
+        ids = inputs["input_ids"][0].tolist()
+        for marker in ("<end_of_image>", "<image>", "<image_soft_token>"):
+            tid = tok.convert_tokens_to_ids(marker)
+            if isinstance(tid, int) and tid != tok.unk_token_id and tid in ids:
+                return len(ids) - ids[::-1].index(tid)
+        return 0
+
+    def prefix_cache(self, inputs, n: int):
+        """The key/value cache of the first ``n`` tokens (image included)."""
+        import torch
+        from transformers import DynamicCache
+
+        sliced = {k: (v[:, :n] if k in ("input_ids", "attention_mask", "token_type_ids") else v) for k, v in inputs.items()}
+        cache = DynamicCache(config=self.model.config)
+        with torch.no_grad():
+            self.model(**sliced, cache=cache, use_cache=True)  # fills ``cache`` in place
+        return cache
+
+    def __call__(self, text: str, images: Sequence, temperature: float, top_p: float, seed: int, max_new_tokens: int,
+                 grammar: str | None = None, codec: TokenActionCodec | None = None, prefix=None) -> str:
+        import torch
+
+        from .constrained import grammar_processor
+        from .models import _stop_ids, tokenizer_of
+
+        tok = tokenizer_of(self.processor)
+        inputs = self.inputs(text, images)
+        gen = dict(max_new_tokens=max_new_tokens, pad_token_id=tok.pad_token_id, eos_token_id=_stop_ids(tok))
+        if grammar is not None:
+            proc = grammar_processor(self.processor, grammar, codec, cache=self._texts_cache)
+            gen["logits_processor"] = [proc]
+            gen["max_new_tokens"] = max(max_new_tokens, proc.grammar.max_length + 1)
+        if temperature > 0:
+            gen.update(do_sample=True, temperature=temperature, top_p=top_p)
+        else:
+            gen.update(do_sample=False)
+        if prefix is not None:
+            n, cache, ids = prefix
+            if inputs["input_ids"][0, :n].tolist() != ids:
+                raise RuntimeError("the prompt does not start with the cached prefix")
+            gen["cache"] = copy.deepcopy(cache)
+            inputs = {k: v for k, v in inputs.items() if k not in ("pixel_values", "token_type_ids", "pixel_attention_mask")}
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            out = self.model.generate(**inputs, **gen)
+        new = out[0, inputs["input_ids"].shape[1]:]
+        keep_special = codec is not None  # a codec's tokens may be special tokens of the tokenizer
+        text_out = tok.decode(new, skip_special_tokens=not keep_special)
+        if keep_special:
+            for t in _stop_ids(tok) + [tok.pad_token_id]:
+                s = tok.convert_ids_to_tokens(t) if t is not None else None
+                if s:
+                    text_out = text_out.replace(s, "")
+        return text_out.strip()
+
+    def shared_prefix(self, images) -> tuple:
+        """``(n, cache, ids)`` for the chat header and the images (what the motion and action prompts share)."""
+        inputs = self.inputs(" ", images)
+        n = self.prefix_length(inputs)
+        if n == 0:
+            return None
+        return n, self.prefix_cache(inputs, n), inputs["input_ids"][0, :n].tolist()
+
+
+# --- records -------------------------------------------------------------------------------------
+
+@dataclass
+class Cycle:
+    """One inference cycle: the motion plan and action chunk for a subtask, and what came of them."""
+
+    subtask: str
+    plan: str
+    actions: list
+    cycle_s: float  # wall-clock seconds of motion plan + action chunk (App. C.6's cycle)
+    motion_s: float
+    action_s: float
+    retries: int  # resamples of the action chunk because it did not parse
+    fallback: bool  # every try failed: a zero action was executed
+    steps: int = 0  # environment steps it took
+    verified: bool | None = None  # the verifier's verdict (None: no verifier)
+    oracle: bool | None = None  # the oracle's verdict, kept beside any other verifier's
+    error: str | None = None  # the last parse error when it retried
+
+
+@dataclass
+class EpisodeLog:
+    """What a policy did in one episode (the harness adds the score)."""
+
+    plan_text: str | None = None  # the planning text scored by App. C.1 / C.3 (None: not a planning policy)
+    subtasks: list = field(default_factory=list)
+    subtask_retries: int = 0
+    cycles: list = field(default_factory=list)
+    frames: list | None = None
+    overlays: list | None = None  # per frame: (subtask, plan, action) shown by the rollout viewer
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("frames"), d.pop("overlays")
+        return d
+
+
+class Rollout:
+    """Steps an environment for a policy, keeping frames and their captions when asked."""
+
+    def __init__(self, env, obs, info, record: bool = False):
+        self.env, self.obs, self.info = env, obs, info
+        self.done = False
+        self.record = record
+        self.frames = [obs["image"]] if record else None
+        self.overlays = [("", "", None)] if record else None
+
+    def step(self, action, caption=("", "")) -> bool:
+        """One environment step; False once the episode is over."""
+        if self.done:
+            return False
+        self.obs, _, terminated, truncated, self.info = self.env.step(np.asarray(action, float))
+        self.done = bool(terminated or truncated)
+        if self.record:
+            self.frames.append(self.obs["image"])
+            self.overlays.append((caption[0], caption[1], [round(float(v), 3) for v in action]))
+        return not self.done
+
+
+# --- verifiers -----------------------------------------------------------------------------------
+
+_OBJECT_NAMES = None
+
+
+def _names():
+    global _OBJECT_NAMES
+    if _OBJECT_NAMES is None:
+        from .sim.scene import CONTAINERS, OBJECTS
+
+        _OBJECT_NAMES = (sorted(OBJECTS, key=len, reverse=True), sorted(CONTAINERS, key=len, reverse=True))
+    return _OBJECT_NAMES
+
+
+def subtask_targets(subtask: str) -> tuple[str | None, str | None]:
+    """The object and the container a subtask names (``'Move the Carrot to the Yellow Plate'`` ->
+    ``('carrot', 'yellow plate')``), each None when absent."""
+    s = subtask.lower()
+    objects, containers = _names()
+    hits = [(s.find(o), o) for o in objects if re.search(rf"\b{re.escape(o)}\b", s)]
+    obj = min(hits)[1] if hits else None
+    cont = next((c for c in containers if re.search(rf"\b{re.escape(c)}\b", s)), None)
+    return obj, cont
+
+
+@dataclass
+class OracleVerifier:
+    """Ground truth from the simulator's ``info``: 'move above X' succeeds when the fingers are
+    centred above X within ``xy_tol``; 'move to' / 'move down to X' when they also reach X's grasp
+    height within ``z_tol``; 'grasp X' when X is held; 'lift X' when X is held and lifted; 'move X to
+    Y' when X is above Y; 'lower X onto Y' when X is above Y and near its surface; 'release X' when
+    nothing is held; 'retract' (and a subtask naming no object) always."""
+
+    xy_tol: float = 0.015
+    z_tol: float = 0.015
+    name: str = "oracle"
+
+    def __call__(self, subtask: str, next_subtask: str | None, before: dict, after: dict, info: dict) -> bool:
+        from .sim.scene import CONTAINERS, OBJECTS
+
+        s = subtask.lower()
+        obj, cont = subtask_targets(subtask)
+        ee = np.asarray(after["ee_pos"], float)
+        held = info.get("grasped")
+        if "retract" in s or obj is None or obj not in info["objects"]:
+            return True
+        p = np.asarray(info["objects"][obj], float)
+        if "release" in s:
+            return held is None
+        if "grasp" in s:
+            return held == obj
+        if "lift" in s:
+            return held == obj and obj in info["episode"].lifted
+        if cont is not None and cont in info["containers"]:
+            c = np.asarray(info["containers"][cont], float)
+            above = held == obj and np.hypot(*(p[:2] - c)) <= CONTAINERS[cont].radius
+            if "lower" in s:
+                return above and p[2] <= OBJECTS[obj].rest_z + CONTAINERS[cont].height + 0.05
+            return above
+        aligned = np.hypot(*(ee[:2] - p[:2])) <= self.xy_tol
+        if "above" in s:
+            return bool(aligned)
+        grasp_z = max(0.012, p[2] - OBJECTS[obj].rest_z + min(OBJECTS[obj].rest_z, 0.015))
+        return bool(aligned and abs(ee[2] - grasp_z) <= self.z_tol)
+
+
+class LLMVerifier:
+    """App. C.5's verifier: ``backend(prompt, [before, after]) -> text`` (e.g.
+    ``relabel.GoogleGenAIBackend('gemini-2.5-pro')``), answered in the paper's JSON format.
+    An answer that does not parse raises ``VerifierParseError`` (the policy counts it and retries the subtask)."""
+
+    name = "llm"
+
+    def __init__(self, backend: Callable):
+        self.backend = backend
+
+    @staticmethod
+    def prompt(subtask: str, next_subtask: str | None) -> str:
+        text = VERIFIER_INSTRUCTIONS.format(before="image 1, before", after="image 2, after", current=subtask, next=next_subtask or "none: this is the last subtask")
+        return f"{text}\n\nExpected Model Output (JSON):\n{VERIFIER_OUTPUT_EXAMPLE}"
+
+    def __call__(self, subtask, next_subtask, before, after, info) -> bool:
+        answer = self.backend(self.prompt(subtask, next_subtask), [before["image"], after["image"]])
+        return parse_verifier_json(answer)["success"]
+
+
+class ModelVerifier:
+    """The fine-tuned model answering the subtask-completion question of its training data (App. A.2:
+    the frames before and after, 'yes' or 'no'). Anything but yes/no raises ``VerifierParseError``."""
+
+    name = "model"
+
+    def __init__(self, model, processor, seed: int = 0):
+        self.generate = Generator(model, processor)
+        self.seed = seed
+
+    def __call__(self, subtask, next_subtask, before, after, info) -> bool:
+        answer = self.generate(SUBTASK_COMPLETION_PROMPT.format(subtask=subtask), [before["image"], after["image"]], 0.0, 1.0, self.seed,
+                               MAX_NEW_TOKENS["verifier"]).strip().lower().rstrip(".")
+        if answer not in ("yes", "no"):
+            raise VerifierParseError(f"expected 'yes' or 'no' from the model verifier, got {answer!r}")
+        return answer == "yes"
+
+
+# --- policies ------------------------------------------------------------------------------------
+
+class Policy:
+    """The harness's interface: ``run_episode(env, obs, info, seed)`` returns an ``EpisodeLog``."""
+
+    name = "policy"
+    planning = False  # scored with its plan text (App. C.1)
+    constrained = False
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
+        raise NotImplementedError
+
+
+class _ModelPolicy(Policy):
+    def __init__(self, model, processor, representation="language", codec=None, sampling: Sampling = PAPER_SAMPLING,
+                 constrained: bool = False, max_retries: int = 2, reuse_prefix: bool = True, name: str | None = None,
+                 max_new_tokens: dict | None = None):
+        if representation not in ("language", "tokens"):
+            raise ValueError(f"representation must be 'language' or 'tokens', got {representation!r}")
+        if representation == "tokens" and codec is None:
+            raise ValueError("representation='tokens' needs the run's codec (train.load_run returns it)")
+        self.generate = Generator(model, processor)
+        self.representation, self.codec = representation, codec if representation == "tokens" else None
+        self.sampling, self.constrained, self.max_retries, self.reuse_prefix = sampling, constrained, int(max_retries), reuse_prefix
+        self.max_new_tokens = {**MAX_NEW_TOKENS, **(max_new_tokens or {})}
+        if name:
+            self.name = name
+        self._calls = 0
+
+    def _seed(self, seed):
+        self._calls += 1
+        return seed * 100_003 + self._calls
+
+    def _chunk(self, text_prompt, image, seed, prefix, gripper) -> tuple[list, int, bool, str | None, str]:
+        """(actions, retries, fallback, last error, raw text) for one action prompt."""
+        s = self.sampling
+        error, raw = None, ""
+        for attempt in range(self.max_retries + 1):
+            temp = s.action if (attempt == 0 or s.action > 0) else s.retry_temperature
+            raw = self.generate(text_prompt, [image], temp, s.top_p, self._seed(seed), self.max_new_tokens["actions"],
+                                grammar="actions" if self.constrained else None, codec=self.codec, prefix=prefix)
+            text = self.codec.decode(raw) if self.codec is not None else raw
+            try:
+                return parse_actions(text), attempt, False, error, raw
+            except ActionParseError as exc:
+                error = str(exc)
+        return [[0.0, 0.0, 0.0, gripper]], self.max_retries, True, error, raw
+
+
+class HierarchicalPolicy(_ModelPolicy):
+    """VLM2VLA at test time (Sec. 3.1): subtasks once from o_0, then motion plan -> action chunk ->
+    verifier per cycle. ``representation='tokens'`` with the run's codec is VLM2VLA-AT.
+
+    Args:
+        model, processor: the fine-tuned VLM (``train.load_run``).
+        sampling: ``PAPER_SAMPLING`` (default) or ``GREEDY``; every call seeded from the episode seed.
+        verifier: called after every chunk; None advances after every chunk (open loop).
+        constrained: grammar-constrained decoding of the subtask list and the action chunks.
+        max_retries: resamples of an unparseable output before the safe fallback.
+        max_attempts: cycles spent on one subtask before moving on even if the verifier says no.
+        reuse_prefix: share the image prefix's key/value cache between the motion and action prompts.
+        in_distribution: picks the subtask temperature; None asks the task (``Task.in_distribution``).
+        shadow_oracle: also record the oracle's verdict, to measure a verifier's agreement with it.
+    """
+
+    name = "VLM2VLA"
+    planning = True
+
+    def __init__(self, model, processor, representation: str = "language", codec: TokenActionCodec | None = None,
+                 sampling: Sampling = PAPER_SAMPLING, verifier=None, constrained: bool = False, max_retries: int = 2,
+                 max_attempts: int = 3, reuse_prefix: bool = True, shadow_oracle: bool = True, name: str | None = None,
+                 max_new_tokens: dict | None = None):
+        super().__init__(model, processor, representation, codec, sampling, constrained, max_retries, reuse_prefix, name, max_new_tokens)
+        self.verifier, self.max_attempts, self.shadow_oracle = verifier, int(max_attempts), shadow_oracle
+        self._oracle = OracleVerifier()
+
+    def predict_subtasks(self, image, instruction: str, seed: int, in_distribution: bool = True) -> tuple[list[str], int, str]:
+        """(subtasks, retries, raw text); the instruction alone when no try parses."""
+        s = self.sampling
+        t0 = s.subtask_in if in_distribution else s.subtask_out
+        raw = ""
+        for attempt in range(self.max_retries + 1):
+            temp = t0 if (attempt == 0 or t0 > 0) else s.retry_temperature
+            raw = self.generate(SUBTASK_PROMPT.format(task=instruction), [image], temp, s.top_p, self._seed(seed), self.max_new_tokens["subtasks"],
+                                grammar="subtasks" if self.constrained else None)
+            try:
+                return parse_subtasks(raw), attempt, raw
+            except PolicyOutputError:
+                continue
+        return [instruction], self.max_retries, raw
+
+    def cycle(self, image, subtask: str, seed: int, gripper: float = 1.0) -> Cycle:
+        """One inference cycle: the motion plan, then the action chunk conditioned on it."""
+        t0 = time.perf_counter()
+        prefix = self.generate.shared_prefix([image]) if self.reuse_prefix else None
+        plan = self.generate(MOTION_PLANNING_PROMPT.format(subtask=subtask), [image], self.sampling.motion, self.sampling.top_p,
+                             self._seed(seed), self.max_new_tokens["motion"], prefix=prefix)
+        t1 = time.perf_counter()
+        actions, retries, fallback, error, _ = self._chunk(ACTION_GENERATION_PROMPT.format(subtask=subtask, reasoning=plan), image, seed, prefix, gripper)
+        t2 = time.perf_counter()
+        return Cycle(subtask, plan, actions, t2 - t0, t1 - t0, t2 - t1, retries, fallback, error=error)
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False, in_distribution: bool | None = None) -> EpisodeLog:
+        self._calls = 0
+        if in_distribution is None:
+            in_distribution = env.task.in_distribution
+        subtasks, sub_retries, raw = self.predict_subtasks(obs["image"], info["instruction"], seed, in_distribution)
+        log = EpisodeLog(plan_text=raw, subtasks=subtasks, subtask_retries=sub_retries)
+        roll = Rollout(env, obs, info, record)
+        i, attempts, gripper = 0, 0, 1.0
+        while i < len(subtasks) and not roll.done:
+            before = roll.obs
+            cyc = self.cycle(before["image"], subtasks[i], seed, gripper)
+            for a in expand_chunk(cyc.actions):
+                cyc.steps += 1
+                gripper = float(a[3] >= 0.5)
+                if not roll.step(a, (subtasks[i], cyc.plan)):
+                    break
+            nxt = subtasks[i + 1] if i + 1 < len(subtasks) else None
+            if self.shadow_oracle or isinstance(self.verifier, OracleVerifier):
+                cyc.oracle = self._oracle(subtasks[i], nxt, before, roll.obs, roll.info)
+            if self.verifier is None:
+                cyc.verified = None
+                ok = True
+            elif isinstance(self.verifier, OracleVerifier):
+                cyc.verified = ok = bool(self.verifier(subtasks[i], nxt, before, roll.obs, roll.info))
+            else:
+                try:
+                    cyc.verified = ok = bool(self.verifier(subtasks[i], nxt, before, roll.obs, roll.info))
+                except VerifierParseError as exc:
+                    cyc.verified, ok, cyc.error = None, False, f"verifier: {exc}"
+            log.cycles.append(cyc)
+            attempts += 1
+            if ok or attempts >= self.max_attempts:
+                i, attempts = i + 1, 0
+        log.frames, log.overlays = roll.frames, roll.overlays
+        return log
+
+
+class ReactivePolicy(_ModelPolicy):
+    """No planning: the instruction and the image straight to an action chunk (``REACTIVE_PROMPT``),
+    repeated until the episode ends; the OpenVLA-style baseline when the model was fully fine-tuned
+    on ``sft.build_examples(kinds=('reactive',))``."""
+
+    name = "reactive"
+    planning = False
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
+        self._calls = 0
+        log = EpisodeLog(plan_text=None)
+        roll = Rollout(env, obs, info, record)
+        gripper = 1.0
+        prompt = REACTIVE_PROMPT.format(instruction=info["instruction"])
+        while not roll.done:
+            t0 = time.perf_counter()
+            actions, retries, fallback, error, _ = self._chunk(prompt, roll.obs["image"], seed, None, gripper)
+            dt = time.perf_counter() - t0
+            cyc = Cycle(info["instruction"], "", actions, dt, 0.0, dt, retries, fallback, error=error)
+            for a in expand_chunk(actions):
+                cyc.steps += 1
+                gripper = float(a[3] >= 0.5)
+                if not roll.step(a, (info["instruction"], "")):
+                    break
+            log.cycles.append(cyc)
+        log.frames, log.overlays = roll.frames, roll.overlays
+        return log
+
+
+class ExpertPolicy(Policy):
+    """The scripted expert (``sim.expert.ScriptedExpert``) reading the true state: the upper bound."""
+
+    name = "expert"
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
+        from .sim.expert import ScriptedExpert
+
+        expert = ScriptedExpert(seed=seed)
+        expert.run(env, obs, info)
+        log = EpisodeLog(plan_text=None, subtasks=[p for p in dict.fromkeys(expert.phases) if p])
+        if record:
+            log.frames = expert.frames + [expert._obs["image"]]
+            log.overlays = [("", "", None)] + [(p or "", "", [round(float(v), 3) for v in a]) for p, a in zip(expert.phases, expert.actions)]
+        return log
+
+
+class RandomPolicy(Policy):
+    """Uniform random displacements (up to 3 cm per axis) and a random gripper command each step: the lower bound."""
+
+    name = "random"
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
+        rng = np.random.default_rng(seed)
+        roll = Rollout(env, obs, info, record)
+        while roll.step([*rng.uniform(-0.03, 0.03, 3), float(rng.random() < 0.5)]):
+            pass
+        log = EpisodeLog(plan_text=None)
+        log.frames, log.overlays = roll.frames, roll.overlays
+        return log
