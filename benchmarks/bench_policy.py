@@ -10,7 +10,7 @@
 - ``run_suite`` episodes/s of the hierarchical policy (constrained, oracle verifier) on
   ``pick_up_carrot`` with 1 and 2 worker processes.
 
-Run: ``python benchmarks/bench_policy.py [--run runs/finetune/...] [--cycles 12] [--episodes 4]``.
+Run: ``python benchmarks/bench_policy.py [--run runs/finetune/...] [--cycles 12] [--episodes 12]``.
 """
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--run", default="runs/finetune/micro_lora_language_teach_s0")
     ap.add_argument("--cycles", type=int, default=12)
-    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=12)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -69,10 +69,13 @@ def main():
     big, big_proc = build_micro(base_proc.tokenizer, MicroConfig(image_size=64, patch_size=4, mm_tokens_per_image=256), seed=0)
     big.eval()
     cap = {"motion": 48, "actions": 64}
-    for tag, (m, p) in {"16 image tokens": (model, processor), "256 image tokens": (big, big_proc)}.items():
+    short = {"motion": 8, "actions": 8}  # the prefix dominates: long prompt, short answers
+    settings = {"16 image tokens, 48 + 64 new tokens": (model, processor, cap), "256 image tokens, 48 + 64 new tokens": (big, big_proc, cap),
+                "256 image tokens, 8 + 8 new tokens": (big, big_proc, short)}
+    for tag, (m, p, c) in settings.items():
         res = {}
         for reuse in (False, True):
-            pol = HierarchicalPolicy(m, p, sampling=GREEDY, reuse_prefix=reuse, max_new_tokens=cap)
+            pol = HierarchicalPolicy(m, p, sampling=GREEDY, reuse_prefix=reuse, max_new_tokens=c)
             pol.cycle(frames[0], "Move to the Carrot", seed=0)  # warm-up
             res[reuse] = _latency(pol, frames)[0]
         print(f"cycle latency, {tag}: no reuse {res[False]:.3f} s, prefix reuse {res[True]:.3f} s ({res[False] / res[True]:.2f}x)")
@@ -87,7 +90,8 @@ def main():
             t0 = time.perf_counter()
             run_suite({"VLM2VLA": spec}, ["pick_up_carrot"], trials=a.episodes, seed=500 + 10 * workers, workers=workers, progress=False)
             dt = time.perf_counter() - t0
-            print(f"run_suite, {workers} worker(s): {a.episodes} episodes in {dt:.1f} s = {a.episodes / dt:.3f} episodes/s")
+            print(f"run_suite, {workers} worker(s): {a.episodes} episodes in {dt:.1f} s = {a.episodes / dt:.3f} episodes/s "
+                  "(with the workers' start-up: loading torch and the model)")
 
 
 if __name__ == "__main__":

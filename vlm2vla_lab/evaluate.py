@@ -173,7 +173,9 @@ def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 3
     from tqdm.auto import tqdm
 
     tasks = [get_task(t).name for t in tasks]
-    jobs = [(name, task, i, seed + i) for name in policies for task in tasks for i in range(trials_for(task, trials))]
+    # trial-major order, so that a suite stopped early has covered every policy and task alike
+    most = max(trials_for(t, trials) for t in tasks)
+    jobs = [(name, task, i, seed + i) for i in range(most) for task in tasks if i < trials_for(task, trials) for name in policies]
     path = Path(out) if out is not None else None
     done = {}
     if path is not None:
@@ -207,8 +209,9 @@ def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 3
             for f in as_completed(futures):
                 keep(f.result())
     bar.close()
-    rows = [done[j[0], j[1], j[3]] for j in jobs]
-    return pd.DataFrame(rows)
+    order = {name: k for k, name in enumerate(policies)}
+    jobs.sort(key=lambda j: (order[j[0]], tasks.index(j[1]), j[2]))  # rows grouped by policy, then task, then trial
+    return pd.DataFrame([done[j[0], j[1], j[3]] for j in jobs])
 
 
 # --- tables ------------------------------------------------------------------------------------

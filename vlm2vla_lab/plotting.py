@@ -160,6 +160,37 @@ def plot_success_rates(df, x: str = "task", y: str = "success", hue: str | None 
     return fig
 
 
+def plot_rates(table, value: str = "success_rate", low: str = "ci_low", high: str = "ci_high", x: str = "task", hue: str = "policy",
+               title: str = "", ylabel: str = "full success rate", points: str | None = None):
+    """Grouped bars of a rate per ``x`` and ``hue`` from a summary table (``evaluate.success_table``),
+    with its interval (Wilson, from ``low`` / ``high``) as error bars and, with ``points``, a second
+    value (e.g. the partial-credit mean) as a dot on each bar."""
+    import matplotlib.pyplot as plt
+
+    _style()
+    xs = list(dict.fromkeys(table[x]))
+    hues = list(dict.fromkeys(table[hue]))
+    width = 0.8 / len(hues)
+    colours = plt.get_cmap("tab10")
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.5 * len(xs) * max(1.0, len(hues) / 4)), 3.2))
+    for j, h in enumerate(hues):
+        sub = table[table[hue] == h].set_index(x).reindex(xs)
+        pos = np.arange(len(xs)) - 0.4 + width * (j + 0.5)
+        v = sub[value].to_numpy(float)
+        err = np.vstack([v - sub[low].to_numpy(float), sub[high].to_numpy(float) - v])
+        ax.bar(pos, v, width, yerr=err, capsize=2, color=colours(j), label=h, error_kw={"lw": 0.8})
+        if points:
+            ax.plot(pos, sub[points].to_numpy(float), "o", ms=3, color="black", label="partial credit (mean)" if j == 0 else None)
+    ax.set_xticks(np.arange(len(xs)), [t.replace("_", " ") for t in xs], rotation=15, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=7, ncol=2, loc="upper right")
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
 def plot_retention(retention, threshold: float | None = 0.85, title: str = "Retention relative to the base model"):
     """Grouped bars of retention (score / base score) per benchmark, one bar per model row."""
     _style()

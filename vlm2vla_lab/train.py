@@ -478,6 +478,20 @@ def compare_variants(base, dlan, preset: str = "teach", seed: int = 0, root: str
     return runs, best, pd.concat(sweeps, ignore_index=True)
 
 
+def train_reactive(base, dlan, preset: str | TrainConfig = "teach", seed: int = 0, lr: float | None = None, root: str | os.PathLike = "runs",
+                   progress: bool = True) -> Path:
+    """The reactive baseline (OpenVLA-style, ``policy.ReactivePolicy``): full fine-tuning on the
+    ``reactive`` rows of the same D_lan (o_i and the instruction -> the step's action chunk, no
+    subtasks or plans), one epoch as the preset says, at ``lr`` or, if None, the rate the same small
+    sweep picks on these rows (``sweep_lr``). Returns the run folder (reused when finished)."""
+    cfg = PRESETS[preset] if isinstance(preset, str) else preset
+    cfg = replace(cfg, kinds=("reactive",), name=f"{cfg.name}-reactive")
+    if lr is None:
+        lr, _ = sweep_lr(base, dlan, "full", "language", cfg, seed, out_root=Path(root) / "sweep")
+    return finetune(base, dlan, "full", "language", cfg, seed, lr=lr, progress=progress,
+                    out_dir=run_dir(base, "full", "language", cfg, seed, root=Path(root) / "finetune"))
+
+
 def checkpoints(run: str | os.PathLike) -> list[tuple[int, Path]]:
     """The trainer checkpoints of a run, ``[(step, folder)]`` in step order."""
     found = [(int(p.name.split("-")[1]), p) for p in (Path(run) / "trainer").glob("checkpoint-*") if p.name.split("-")[1].isdigit()]
