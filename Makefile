@@ -46,6 +46,7 @@ bench: setup
 	$(BIN)/python benchmarks/bench_relabel.py
 	$(BIN)/python benchmarks/bench_sim.py
 	$(BIN)/python benchmarks/bench_pretrain.py
+	$(BIN)/python benchmarks/bench_policy.py
 	$(BIN)/python benchmarks/bench_train.py
 
 clean-venv:

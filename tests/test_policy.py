@@ -166,6 +166,7 @@ def test_oracle_verifier_follows_the_expert():
     ov = OracleVerifier()
     assert not ov("Grasp the Carrot", None, obs, obs, info) and not ov("Move Down to the Carrot", None, obs, obs, info)
     assert ov("Release the Carrot", None, obs, obs, info) and ov("Retract", None, obs, obs, info)
+    assert ov("Grasp the Banana", None, obs, obs, info) is None and ov("Open the door", None, obs, obs, info) is None  # not judgeable
     log = ExpertPolicy().run_episode(env, obs, info, seed=0)
     assert "Grasp the Carrot" in log.subtasks and env.episode.placed_in.get("carrot") == "yellow plate"
     o2, info2 = env._observe()

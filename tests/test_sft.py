@@ -47,6 +47,17 @@ def test_action_targets_are_merged_chunks(pot):
     assert len(parse_actions(text_of(rows[0], "completion"))) < 9
 
 
+def test_reactive_rows_are_instruction_to_chunk_and_never_in_the_default_kinds(pot):
+    from vlm2vla_lab.prompts import REACTIVE_PROMPT
+
+    rows = build_examples([pot], kinds=("reactive",))
+    act = build_examples([pot], kinds=("action",))
+    assert len(rows) == 6 and all(r["kind"] == "reactive" for r in rows)
+    assert {text_of(r, "prompt") for r in rows} == {REACTIVE_PROMPT.format(instruction="open the silver pot")}
+    assert [text_of(r, "completion") for r in rows] == [text_of(r, "completion") for r in act]  # the same merged chunks
+    assert "reactive" not in KINDS and not any(r["kind"] == "reactive" for r in build_examples([pot]))
+
+
 def test_pepper_step_with_the_appendix_prompt_in_both_representations():
     traj = trajectory_from_steps([PEPPER_RAW], "pick up the yellow pepper")
     step = validate_annotation(parse_annotation('[{"step_description": "%s", "actions": %s}]' % (PEPPER_SUBTASK, PEPPER_RAW)), traj)

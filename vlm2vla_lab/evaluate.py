@@ -159,7 +159,9 @@ def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 3
         tasks: task names (default: the paper's five).
         trials: episodes per task (the multilingual task runs ``3 x trials``, one third per language).
         seed: episode i of a task is seeded ``seed + i``.
-        workers: parallel processes (1: in this process).
+        workers: parallel processes (1: in this process). They are spawned, so a script that
+            calls ``run_suite`` with ``workers > 1`` must guard its entry point with
+            ``if __name__ == '__main__':`` (notebooks need nothing).
         out: a ``.jsonl`` file the rows are appended to as they finish; rows already there are
             reused, so an interrupted suite resumes.
         image_size: camera resolution (the micro model's D_lan is rendered at 64 px).

@@ -177,7 +177,7 @@ def plot_rates(table, value: str = "success_rate", low: str = "ci_low", high: st
         sub = table[table[hue] == h].set_index(x).reindex(xs)
         pos = np.arange(len(xs)) - 0.4 + width * (j + 0.5)
         v = sub[value].to_numpy(float)
-        err = np.vstack([v - sub[low].to_numpy(float), sub[high].to_numpy(float) - v])
+        err = np.clip(np.vstack([v - sub[low].to_numpy(float), sub[high].to_numpy(float) - v]), 0, None)  # float noise at 0 and 1
         ax.bar(pos, v, width, yerr=err, capsize=2, color=colours(j), label=h, error_kw={"lw": 0.8})
         if points:
             ax.plot(pos, sub[points].to_numpy(float), "o", ms=3, color="black", label="partial credit (mean)" if j == 0 else None)

@@ -227,7 +227,7 @@ class Cycle:
     fallback: bool  # every try failed: a zero action was executed
     steps: int = 0  # environment steps it took
     verified: bool | None = None  # the verifier's verdict (None: no verifier)
-    oracle: bool | None = None  # the oracle's verdict, kept beside any other verifier's
+    oracle: bool | None = None  # the oracle's verdict, kept beside any other verifier's (None: not judgeable)
     error: str | None = None  # the last parse error when it retried
 
 
@@ -301,21 +301,24 @@ class OracleVerifier:
     centred above X within ``xy_tol``; 'move to' / 'move down to X' when they also reach X's grasp
     height within ``z_tol``; 'grasp X' when X is held; 'lift X' when X is held and lifted; 'move X to
     Y' when X is above Y; 'lower X onto Y' when X is above Y and near its surface; 'release X' when
-    nothing is held; 'retract' (and a subtask naming no object) always."""
+    nothing is held; 'retract' always. A subtask that names no object of the scene cannot be judged:
+    the verdict is None (the policy moves on, and agreement statistics leave it out)."""
 
     xy_tol: float = 0.015
     z_tol: float = 0.015
     name: str = "oracle"
 
-    def __call__(self, subtask: str, next_subtask: str | None, before: dict, after: dict, info: dict) -> bool:
+    def __call__(self, subtask: str, next_subtask: str | None, before: dict, after: dict, info: dict) -> bool | None:
         from .sim.scene import CONTAINERS, OBJECTS
 
         s = subtask.lower()
         obj, cont = subtask_targets(subtask)
         ee = np.asarray(after["ee_pos"], float)
         held = info.get("grasped")
-        if "retract" in s or obj is None or obj not in info["objects"]:
+        if "retract" in s:
             return True
+        if obj is None or obj not in info["objects"]:
+            return None
         p = np.asarray(info["objects"][obj], float)
         if "release" in s:
             return held is None
@@ -499,7 +502,8 @@ class HierarchicalPolicy(_ModelPolicy):
                 cyc.verified = None
                 ok = True
             elif isinstance(self.verifier, OracleVerifier):
-                cyc.verified = ok = bool(self.verifier(subtasks[i], nxt, before, roll.obs, roll.info))
+                cyc.verified = self.verifier(subtasks[i], nxt, before, roll.obs, roll.info)
+                ok = cyc.verified is not False  # None: the subtask cannot be judged, so move on
             else:
                 try:
                     cyc.verified = ok = bool(self.verifier(subtasks[i], nxt, before, roll.obs, roll.info))
