@@ -102,6 +102,19 @@ def test_constrained_decoding_never_fails_to_parse(tiny, codec):
     env.close()
 
 
+def test_grammar_masks_are_kept_between_generations(tiny):
+    model, processor = tiny
+    env, obs, _ = _env()
+    pol = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, constrained=True, max_new_tokens={"motion": 4})
+    pol.cycle(obs["image"], "Move to the Carrot", 0)
+    (proc,) = pol.generate._grammars.values()
+    seen = len(proc._masks)
+    assert seen > 0
+    cyc = pol.cycle(obs["image"], "Move to the Carrot", 1)  # a second generation reuses the processor after reset()
+    assert pol.generate._grammars[("actions", None)] is proc and len(proc._masks) >= seen and not cyc.fallback
+    env.close()
+
+
 def test_garbage_output_is_retried_counted_and_falls_back_to_a_zero_action(tiny):
     model, processor = tiny
     env, obs, info = _env(max_steps=6)
@@ -120,6 +133,8 @@ def test_prefix_cache_reuse_gives_the_same_greedy_output(tiny):
     env, obs, _ = _env()
     a = HierarchicalPolicy(model, processor, sampling=GREEDY, reuse_prefix=True, max_new_tokens={"actions": 16, "motion": 16})
     b = HierarchicalPolicy(model, processor, sampling=GREEDY, reuse_prefix=False, max_new_tokens={"actions": 16, "motion": 16})
+    n, _, ids = a.generate.shared_prefix([obs["image"]])
+    assert n > 16 and ids.count(processor.tokenizer.convert_tokens_to_ids("<image_soft_token>")) == 16  # the header and all image tokens
     ca, cb = a.cycle(obs["image"], "Grasp the Carrot", 0), b.cycle(obs["image"], "Grasp the Carrot", 0)
     assert ca.plan == cb.plan and ca.plan
     env.close()

@@ -211,6 +211,8 @@ class GrammarLogitsProcessor:
         grammar: the ``CharGrammar``.
         texts: ``token_texts(tokenizer, codec)``, one entry per token id.
         stop_ids: end-of-turn / end-of-sequence ids, allowed (alone) once a sentence is complete.
+
+    Call ``reset()`` before each generation; the allowed-token masks are kept across generations.
     """
 
     def __init__(self, grammar: CharGrammar, texts: Sequence[str | None], stop_ids: Sequence[int]):
@@ -260,22 +262,17 @@ class GrammarLogitsProcessor:
         return scores
 
 
-def grammar_processor(processor, kind: str, codec: TokenActionCodec | None = None, cache: dict | None = None, **grammar_kw) -> GrammarLogitsProcessor:
+def grammar_processor(processor, kind: str, codec: TokenActionCodec | None = None, **grammar_kw) -> GrammarLogitsProcessor:
     """A ``GrammarLogitsProcessor`` for ``kind`` 'actions' or 'subtasks' and a model's processor
-    (token texts are computed once per tokenizer and codec when ``cache`` is given)."""
+    (the codec applies to 'actions' only). Keep it and ``reset()`` it before each generation, so
+    its per-state masks are computed once."""
     from .models import _stop_ids, tokenizer_of
 
     tok = tokenizer_of(processor)
     grammar = ActionChunkGrammar(**grammar_kw) if kind == "actions" else SubtaskListGrammar(**grammar_kw) if kind == "subtasks" else None
     if grammar is None:
         raise ValueError(f"kind must be 'actions' or 'subtasks', got {kind!r}")
-    key = (id(tok), codec.to_json() if (codec is not None and kind == "actions") else None)
-    texts = cache.get(key) if cache is not None else None
-    if texts is None:
-        texts = token_texts(tok, codec if kind == "actions" else None)
-        if cache is not None:
-            cache[key] = texts
-    return GrammarLogitsProcessor(grammar, texts, _stop_ids(tok))
+    return GrammarLogitsProcessor(grammar, token_texts(tok, codec if kind == "actions" else None), _stop_ids(tok))
 
 
 def sample_sentence(grammar: CharGrammar, rng: np.random.Generator, alphabet: str) -> str:

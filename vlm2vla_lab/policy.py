@@ -30,11 +30,12 @@ subtask-completion question it was trained on, App. A.2).
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import re
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -131,7 +132,7 @@ class Generator:
 
     def __init__(self, model, processor):
         self.model, self.processor = model, processor
-        self._texts_cache: dict = {}
+        self._grammars: dict = {}  # (kind, codec) -> GrammarLogitsProcessor, whose per-state masks carry over between calls
 
     def inputs(self, text: str, images: Sequence) -> dict:
         from PIL import Image
@@ -176,7 +177,11 @@ class Generator:
         inputs = self.inputs(text, images)
         gen = dict(max_new_tokens=max_new_tokens, pad_token_id=tok.pad_token_id, eos_token_id=_stop_ids(tok))
         if grammar is not None:
-            proc = grammar_processor(self.processor, grammar, codec, cache=self._texts_cache)
+            key = (grammar, codec.to_json() if codec is not None else None)
+            if key not in self._grammars:
+                self._grammars[key] = grammar_processor(self.processor, grammar, codec)
+            proc = self._grammars[key]
+            proc.reset()
             gen["logits_processor"] = [proc]
             gen["max_new_tokens"] = max(max_new_tokens, proc.grammar.max_length + 1)
         if temperature > 0:
@@ -242,11 +247,6 @@ class EpisodeLog:
     frames: list | None = None
     overlays: list | None = None  # per frame: (subtask, plan, action) shown by the rollout viewer
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d.pop("frames"), d.pop("overlays")
-        return d
-
 
 class Rollout:
     """Steps an environment for a policy, keeping frames and their captions when asked."""
@@ -272,16 +272,11 @@ class Rollout:
 
 # --- verifiers -----------------------------------------------------------------------------------
 
-_OBJECT_NAMES = None
-
-
+@functools.lru_cache(maxsize=1)
 def _names():
-    global _OBJECT_NAMES
-    if _OBJECT_NAMES is None:
-        from .sim.scene import CONTAINERS, OBJECTS
+    from .sim.scene import CONTAINERS, OBJECTS
 
-        _OBJECT_NAMES = (sorted(OBJECTS, key=len, reverse=True), sorted(CONTAINERS, key=len, reverse=True))
-    return _OBJECT_NAMES
+    return sorted(OBJECTS, key=len, reverse=True), sorted(CONTAINERS, key=len, reverse=True)
 
 
 def subtask_targets(subtask: str) -> tuple[str | None, str | None]:
@@ -406,6 +401,10 @@ class _ModelPolicy(Policy):
             self.name = name
         self._calls = 0
 
+    def _temperature(self, first: float, attempt: int) -> float:
+        """A greedy stage resamples its retries at ``retry_temperature`` (greedy would repeat itself)."""
+        return first if (attempt == 0 or first > 0) else self.sampling.retry_temperature
+
     def _seed(self, seed):
         self._calls += 1
         return seed * 100_003 + self._calls
@@ -415,8 +414,7 @@ class _ModelPolicy(Policy):
         s = self.sampling
         error, raw = None, ""
         for attempt in range(self.max_retries + 1):
-            temp = s.action if (attempt == 0 or s.action > 0) else s.retry_temperature
-            raw = self.generate(text_prompt, [image], temp, s.top_p, self._seed(seed), self.max_new_tokens["actions"],
+            raw = self.generate(text_prompt, [image], self._temperature(s.action, attempt), s.top_p, self._seed(seed), self.max_new_tokens["actions"],
                                 grammar="actions" if self.constrained else None, codec=self.codec, prefix=prefix)
             text = self.codec.decode(raw) if self.codec is not None else raw
             try:
@@ -459,8 +457,7 @@ class HierarchicalPolicy(_ModelPolicy):
         t0 = s.subtask_in if in_distribution else s.subtask_out
         raw = ""
         for attempt in range(self.max_retries + 1):
-            temp = t0 if (attempt == 0 or t0 > 0) else s.retry_temperature
-            raw = self.generate(SUBTASK_PROMPT.format(task=instruction), [image], temp, s.top_p, self._seed(seed), self.max_new_tokens["subtasks"],
+            raw = self.generate(SUBTASK_PROMPT.format(task=instruction), [image], self._temperature(t0, attempt), s.top_p, self._seed(seed), self.max_new_tokens["subtasks"],
                                 grammar="subtasks" if self.constrained else None)
             try:
                 return parse_subtasks(raw), attempt, raw
@@ -496,19 +493,18 @@ class HierarchicalPolicy(_ModelPolicy):
                 if not roll.step(a, (subtasks[i], cyc.plan)):
                     break
             nxt = subtasks[i + 1] if i + 1 < len(subtasks) else None
-            if self.shadow_oracle or isinstance(self.verifier, OracleVerifier):
-                cyc.oracle = self._oracle(subtasks[i], nxt, before, roll.obs, roll.info)
-            if self.verifier is None:
-                cyc.verified = None
-                ok = True
-            elif isinstance(self.verifier, OracleVerifier):
-                cyc.verified = self.verifier(subtasks[i], nxt, before, roll.obs, roll.info)
+            judge = (subtasks[i], nxt, before, roll.obs, roll.info)
+            if isinstance(self.verifier, OracleVerifier):
+                cyc.verified = cyc.oracle = self.verifier(*judge)
                 ok = cyc.verified is not False  # None: the subtask cannot be judged, so move on
             else:
-                try:
-                    cyc.verified = ok = bool(self.verifier(subtasks[i], nxt, before, roll.obs, roll.info))
-                except VerifierParseError as exc:
-                    cyc.verified, ok, cyc.error = None, False, f"verifier: {exc}"
+                cyc.oracle = self._oracle(*judge) if self.shadow_oracle else None
+                ok = True  # no verifier: advance after every chunk
+                if self.verifier is not None:
+                    try:
+                        cyc.verified = ok = bool(self.verifier(*judge))
+                    except VerifierParseError as exc:
+                        cyc.verified, ok, cyc.error = None, False, f"verifier: {exc}"
             log.cycles.append(cyc)
             attempts += 1
             if ok or attempts >= self.max_attempts:
