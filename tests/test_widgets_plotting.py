@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from vlm2vla_lab import plotting
 from vlm2vla_lab.paper_examples import PEPPER_RAW
@@ -55,3 +56,58 @@ def test_logprob_figure_and_list_cells_in_data(tmp_path):
     assert np.allclose(means, sorted(df[df.model == "a"].groupby("representation")["logprob_per_token"].mean()))
     path = plotting.save_data(pd.DataFrame({"ci": [[0.1, 0.2]], "x": [1]}), "t", tmp_path)
     assert path == tmp_path / "data" / "t.csv" and json.loads(pd.read_csv(path)["ci"][0]) == [0.1, 0.2]
+
+
+def test_chunk_explorer_recounts_when_the_cap_or_subtask_changes(small_trajectories):
+    from vlm2vla_lab.actions import merge_chunk
+    from vlm2vla_lab.annotation import Step
+    from vlm2vla_lab.widgets import chunk_explorer
+
+    pepper = [Step("Grasp the Yellow Pepper", "", "", [list(a) for a in PEPPER_RAW])]
+    w = chunk_explorer(small_trajectories[0], pepper)
+    assert "<b>10</b> raw actions -> <b>4</b> merged" in w.summary.value
+    drawn = w.plot.value
+    assert drawn[:4] == b"\x89PNG"
+    w.cap.value = 0.02
+    assert w.plot.value != drawn
+    assert f"-> <b>{len(merge_chunk(PEPPER_RAW, cap=0.02))}</b> merged at cap 0.020" in w.summary.value
+    w.cap.value = 0.1
+    assert f"-> <b>{len(merge_chunk(PEPPER_RAW, cap=0.1))}</b> merged" in w.summary.value
+    steps = RuleAnnotator().annotate(small_trajectories[0])
+    w = chunk_explorer(small_trajectories[0], steps)
+    w.subtask.value = 2
+    assert f"<b>{len(steps[2].actions)}</b> raw actions" in w.summary.value
+
+
+def test_logprob_explorer_scores_both_representations_and_rejects_garbage():
+    from vlm2vla_lab.logprobs import completion_logprobs, last_ids_codec
+    from vlm2vla_lab.models import load
+    from vlm2vla_lab.paper_examples import PEPPER_MERGED_TEXT
+    from vlm2vla_lab.widgets import logprob_explorer
+
+    model, processor = load("micro")
+    codec = last_ids_codec(processor)
+    w = logprob_explorer(model, processor, codec, "Predict the actions.", image=np.zeros((32, 32, 3), np.uint8))
+    first = dict(w.result.scores)
+    want = completion_logprobs(model, processor, ["Predict the actions."], [PEPPER_MERGED_TEXT], [[np.zeros((32, 32, 3), np.uint8)]])
+    assert first["language"] == pytest.approx(want[0]["logprob_per_token"], abs=1e-5)
+    assert first["tokens"] < 0 and "gap" in w.result.value
+    w.text.value = "[[0.1, 0.0, 0.0, 1.0]]"
+    assert w.result.scores["language"] != first["language"]
+    w.text.value = "move left a bit"
+    assert w.result.scores == {} and "not an action chunk" in w.result.value
+
+
+def test_rollout_player_steps_through_frames_and_overlays():
+    from vlm2vla_lab import evaluate
+    from vlm2vla_lab.policy import ExpertPolicy
+    from vlm2vla_lab.widgets import rollout_player
+
+    row = evaluate.run_episode(ExpertPolicy(), "pick_up_carrot", 0, 0, image_size=32, record=True, max_steps=12)
+    w = rollout_player(row)
+    assert w.slider.max == len(row["frames"]) - 1 and "pick_up_carrot" in w.label.value
+    first, text = w.image.value, w.label.value
+    w.slider.value = w.slider.max
+    assert w.image.value != first and w.label.value != text and f"frame {w.slider.max}" in w.label.value
+    with pytest.raises(ValueError, match="record=True"):
+        rollout_player({"frames": None})
