@@ -26,14 +26,11 @@ $(STAMP): pyproject.toml $(CONSTRAINTS)
 	@! $(BIN)/python -c "import torchvision" 2>/dev/null || (echo "torchvision must not be installed (it breaks transformers.image_utils beside this torch)"; exit 1)
 	touch $(STAMP)
 
+# Executes every numbered notebook with nbconvert's ExecutePreprocessor (as nbconvert --execute) and a progress bar per
+# notebook; the executed copies go to build/notebooks, the figures and their data to figures/.
 figures: setup
 	@mkdir -p build/notebooks figures
-	@for nb in notebooks/[0-9]*.ipynb; do \
-		echo "== $$nb (preset $(PRESET))"; \
-		VLM2VLA_PRESET=$(PRESET) $(BIN)/jupyter nbconvert --to notebook --execute \
-			--ExecutePreprocessor.timeout=-1 --output-dir build/notebooks "$$nb" || exit 1; \
-	done
-	@echo "figures written to figures/"
+	$(BIN)/python -m vlm2vla_lab.cli figures --preset $(PRESET) --out-dir build/notebooks
 
 test: setup
 	$(BIN)/python -m pytest

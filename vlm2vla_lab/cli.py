@@ -165,15 +165,22 @@ def finetune(
 
 
 @app.command()
-def figures(preset: str = typer.Option("teach", help="quick | teach | paper"), root: Path = Path("."), only: Optional[str] = None):
-    """Execute the numbered notebooks (as 'make figures' does) and write figures/."""
+def figures(preset: str = typer.Option("teach", help="quick | teach | paper"), root: Path = Path("."), only: Optional[str] = None,
+            out_dir: Path = typer.Option(Path("build/notebooks"), help="where the executed notebooks are written")):
+    """Execute the numbered notebooks (what 'make figures' runs) with a progress bar, and write figures/."""
+    import time
+
     from .notebooks import execute_notebook, notebook_paths
 
+    start = time.time()
     for nb in notebook_paths(root):
         if only and only not in nb.name:
             continue
-        typer.echo(f"executing {nb} ({preset})")
-        execute_notebook(nb, preset)
+        t = time.time()
+        typer.echo(f"== {nb} (preset {preset})")
+        execute_notebook(nb, preset, timeout=None, progress=True, out_dir=Path(root) / out_dir)
+        typer.echo(f"   {nb.name}: {time.time() - t:.0f} s")
+    typer.echo(f"figures written to {Path(root) / 'figures'} in {(time.time() - start) / 60:.1f} min")
 
 
 if __name__ == "__main__":

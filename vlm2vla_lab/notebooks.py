@@ -12,17 +12,19 @@ def notebook_paths(root: str | os.PathLike = ".") -> list[Path]:
     return sorted(Path(root, "notebooks").glob("[0-9][0-9]*.ipynb"))
 
 
-def execute_notebook(path: str | os.PathLike, preset: str = "quick", figures_dir: str | os.PathLike | None = None, timeout: int = 1800,
-                     runs_dir: str | os.PathLike | None = None):
+def execute_notebook(path: str | os.PathLike, preset: str = "quick", figures_dir: str | os.PathLike | None = None, timeout: int | None = 1800,
+                     runs_dir: str | os.PathLike | None = None, progress: bool = False, out_dir: str | os.PathLike | None = None):
     """Execute a notebook top to bottom in its own folder and return the executed ``nbformat`` node.
 
     The preset reaches the notebook's CONFIG cell through ``$VLM2VLA_PRESET``; figures go to
     ``figures_dir`` through ``$VLM2VLA_FIGURES_DIR`` and run outputs to ``runs_dir`` through
-    ``$VLM2VLA_RUNS_DIR`` when given. Raises
+    ``$VLM2VLA_RUNS_DIR`` when given. ``timeout``: seconds per cell (None: no limit).
+    ``progress``: a bar over the code cells, with the section being run. ``out_dir``: where the
+    executed notebook is written (as ``make figures`` keeps them in ``build/notebooks``). Raises
     ``nbclient.exceptions.CellExecutionError`` (with the failing cell's traceback) on failure.
     """
     import nbformat
-    from nbclient import NotebookClient
+    from nbconvert.preprocessors import ExecutePreprocessor  # nbconvert --execute, with its hooks
 
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
@@ -34,14 +36,38 @@ def execute_notebook(path: str | os.PathLike, preset: str = "quick", figures_dir
         os.environ["VLM2VLA_FIGURES_DIR"] = str(figures_dir)
     if runs_dir is not None:
         os.environ["VLM2VLA_RUNS_DIR"] = str(runs_dir)
+    hooks, bar = {}, None
+    if progress:
+        from tqdm.auto import tqdm
+
+        code_cells = [c for c in nb.cells if c.cell_type == "code"]
+        bar = tqdm(total=len(code_cells), desc=path.stem, unit="cell")
+        section = {"title": ""}
+
+        def started(cell, cell_index, **_):
+            for c in nb.cells[: cell_index + 1]:  # the last heading above this cell
+                if c.cell_type == "markdown" and c.source.lstrip().startswith("#"):
+                    section["title"] = c.source.lstrip().splitlines()[0].lstrip("# ")[:40]
+            bar.set_postfix_str(section["title"])
+
+        def executed(cell, cell_index, **_):
+            if cell.cell_type == "code":
+                bar.update(1)
+
+        hooks = {"on_cell_start": started, "on_cell_executed": executed}
     try:
-        NotebookClient(nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}).execute()
+        ExecutePreprocessor(timeout=timeout, kernel_name="python3", **hooks).preprocess(nb, {"metadata": {"path": str(path.parent)}})
     finally:
+        if bar is not None:
+            bar.close()
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        nbformat.write(nb, str(Path(out_dir) / path.name))
     return nb
 
 
