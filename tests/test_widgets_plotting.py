@@ -111,3 +111,25 @@ def test_rollout_player_steps_through_frames_and_overlays():
     assert w.image.value != first and w.label.value != text and f"frame {w.slider.max}" in w.label.value
     with pytest.raises(ValueError, match="record=True"):
         rollout_player({"frames": None})
+
+
+def test_plot_rates_keeps_one_colour_per_policy_across_figures():
+    from matplotlib.colors import to_hex
+
+    def colours(policies):
+        table = pd.DataFrame([{"task": t, "policy": p, "success_rate": 0.5, "ci_low": 0.3, "ci_high": 0.7}
+                              for t in ("a", "b") for p in policies])
+        fig = plotting.plot_rates(table)
+        ax = fig.axes[0]
+        from matplotlib.container import BarContainer
+
+        return {c.get_label(): to_hex(c.patches[0].get_facecolor()) for c in ax.containers if isinstance(c, BarContainer)}
+
+    six = colours(["VLM2VLA (constrained)", "expert", "random", "VLM2VLA (unconstrained)"])
+    three = colours(["VLM2VLA (unconstrained)", "VLM2VLA (constrained)", "someone new"])
+    assert six["VLM2VLA (unconstrained)"] == three["VLM2VLA (unconstrained)"]
+    assert six["VLM2VLA (constrained)"] == three["VLM2VLA (constrained)"]
+    assert three["someone new"] not in six.values()
+    legend = [t.get_text() for t in plotting.plot_rates(pd.DataFrame([{"task": "a", "policy": "expert", "success_rate": 1.0, "ci_low": 0.9,
+                                                                        "ci_high": 1.0}])).axes[0].get_legend().get_texts()]
+    assert legend == ["expert"]

@@ -160,6 +160,11 @@ def plot_success_rates(df, x: str = "task", y: str = "success", hue: str | None 
     return fig
 
 
+#: One colour per policy in every figure (Fig. 6, Fig. 7); other names take the unused tab10 colours.
+POLICY_COLOURS = {"VLM2VLA (constrained)": "C0", "VLM2VLA-AT (constrained)": "C1", "reactive (full FT, constrained)": "C2",
+                  "expert": "C3", "random": "C4", "VLM2VLA (unconstrained)": "C5"}
+
+
 def plot_rates(table, value: str = "success_rate", low: str = "ci_low", high: str = "ci_high", x: str = "task", hue: str = "policy",
                title: str = "", ylabel: str = "full success rate", points: str | None = None):
     """Grouped bars of a rate per ``x`` and ``hue`` from a summary table (``evaluate.success_table``),
@@ -171,20 +176,21 @@ def plot_rates(table, value: str = "success_rate", low: str = "ci_low", high: st
     xs = list(dict.fromkeys(table[x]))
     hues = list(dict.fromkeys(table[hue]))
     width = 0.8 / len(hues)
-    colours = plt.get_cmap("tab10")
+    spare = iter([f"C{k}" for k in range(10) if f"C{k}" not in POLICY_COLOURS.values()] * 10)
+    colour = {h: POLICY_COLOURS.get(h) or next(spare) for h in hues}
     fig, ax = plt.subplots(figsize=(max(5.0, 1.5 * len(xs) * max(1.0, len(hues) / 4)), 3.2))
     for j, h in enumerate(hues):
         sub = table[table[hue] == h].set_index(x).reindex(xs)
         pos = np.arange(len(xs)) - 0.4 + width * (j + 0.5)
         v = sub[value].to_numpy(float)
         err = np.clip(np.vstack([v - sub[low].to_numpy(float), sub[high].to_numpy(float) - v]), 0, None)  # float noise at 0 and 1
-        ax.bar(pos, v, width, yerr=err, capsize=2, color=colours(j), label=h, error_kw={"lw": 0.8})
+        ax.bar(pos, v, width, yerr=err, capsize=2, color=colour[h], label=h, error_kw={"lw": 0.8})
         if points:
             ax.plot(pos, sub[points].to_numpy(float), "o", ms=3, color="black", label="partial credit (mean)" if j == 0 else None)
     ax.set_xticks(np.arange(len(xs)), [t.replace("_", " ") for t in xs], rotation=15, ha="right")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=7, ncol=2, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)  # outside: never over a bar
     if title:
         ax.set_title(title)
     fig.tight_layout()
