@@ -133,3 +133,13 @@ def test_plot_rates_keeps_one_colour_per_policy_across_figures():
     legend = [t.get_text() for t in plotting.plot_rates(pd.DataFrame([{"task": "a", "policy": "expert", "success_rate": 1.0, "ci_low": 0.9,
                                                                         "ci_high": 1.0}])).axes[0].get_legend().get_texts()]
     assert legend == ["expert"]
+
+
+def test_a_quick_pass_of_make_figures_never_writes_into_the_teach_figures(tmp_path):
+    from vlm2vla_lab.notebooks import figures_dir_for
+
+    assert figures_dir_for("teach", tmp_path) == tmp_path / "figures"
+    assert figures_dir_for("quick", tmp_path) == tmp_path / "build" / "figures-quick"
+    assert figures_dir_for("paper", tmp_path) == tmp_path / "build" / "figures-paper"
+    with pytest.raises(ValueError, match="preset"):
+        figures_dir_for("fast", tmp_path)

@@ -166,21 +166,23 @@ def finetune(
 
 @app.command()
 def figures(preset: str = typer.Option("teach", help="quick | teach | paper"), root: Path = Path("."), only: Optional[str] = None,
-            out_dir: Path = typer.Option(Path("build/notebooks"), help="where the executed notebooks are written")):
-    """Execute the numbered notebooks (what 'make figures' runs) with a progress bar, and write figures/."""
+            out_dir: Path = typer.Option(Path("build/notebooks"), help="where the executed notebooks are written"),
+            figures_dir: Optional[Path] = typer.Option(None, help="default: figures/ for teach, build/figures-<preset> otherwise")):
+    """Execute the numbered notebooks (what 'make figures' runs) with a progress bar, and write the figures."""
     import time
 
-    from .notebooks import execute_notebook, notebook_paths
+    from .notebooks import execute_notebook, figures_dir_for, notebook_paths
 
+    figures_dir = (figures_dir or figures_dir_for(preset, root)).resolve()
     start = time.time()
     for nb in notebook_paths(root):
         if only and only not in nb.name:
             continue
         t = time.time()
         typer.echo(f"== {nb} (preset {preset})")
-        execute_notebook(nb, preset, timeout=None, progress=True, out_dir=Path(root) / out_dir)
+        execute_notebook(nb, preset, figures_dir=figures_dir, timeout=None, progress=True, out_dir=Path(root) / out_dir)
         typer.echo(f"   {nb.name}: {time.time() - t:.0f} s")
-    typer.echo(f"figures written to {Path(root) / 'figures'} in {(time.time() - start) / 60:.1f} min")
+    typer.echo(f"figures written to {figures_dir} in {(time.time() - start) / 60:.1f} min")
 
 
 if __name__ == "__main__":

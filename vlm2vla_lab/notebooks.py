@@ -71,6 +71,14 @@ def execute_notebook(path: str | os.PathLike, preset: str = "quick", figures_dir
     return nb
 
 
+def figures_dir_for(preset: str, root: str | os.PathLike = ".") -> Path:
+    """Where ``make figures`` writes a preset's figures: ``figures/`` for ``teach`` (the gallery and the
+    cached episodes), ``build/figures-<preset>`` for the others, so a quick pass never overwrites them."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+    return Path(root) / ("figures" if preset == "teach" else f"build/figures-{preset}")
+
+
 def preset() -> str:
     """The preset a notebook should run: ``$VLM2VLA_PRESET`` or 'teach'."""
     value = os.environ.get("VLM2VLA_PRESET", "teach")
