@@ -93,7 +93,7 @@ def chunk_explorer(trajectory, steps=None, cap: float | None = None):
         summary.value = (f"<b>{len(raw)}</b> raw actions -> <b>{len(merged)}</b> merged at cap {cap_slider.value:.3f} m"
                          f"<br><code>{format_actions(merged)}</code>")
         fig, ax = plt.subplots(figsize=(6, 2.6))
-        ends = np.cumsum([len(raw[a:b]) for a, b in merge_spans(raw, cap=cap_slider.value)])
+        ends = [end for _, end in merge_spans(raw, cap=cap_slider.value)]  # merged action j ends after raw action end - 1
         raw_path = np.vstack([np.zeros(3), np.cumsum(np.asarray(raw)[:, :3], axis=0)]) * 100
         merged_path = np.vstack([np.zeros(3), np.cumsum(np.asarray(merged)[:, :3], axis=0)]) * 100
         for k, axis in enumerate("xyz"):  # merged action j ends where raw action ends[j] ends
