@@ -1,6 +1,7 @@
 # vlm2vla-lab: one-command setup, figures and tests.
 #   make figures   set up (if needed), then execute every notebook and write figures/ (PRESET=teach)
 #   make test      set up (if needed), then run the test suite (notebooks in the quick preset)
+#   make lab       set up (if needed), then open JupyterLab on notebooks/ (PRESET=quick for small runs)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -10,7 +11,7 @@ CONSTRAINTS := requirements/constraints.txt
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: setup figures test bench base-model clean-venv
+.PHONY: setup figures test lab bench base-model clean-venv
 
 setup: $(STAMP)
 
@@ -34,6 +35,10 @@ figures: setup
 
 test: setup
 	$(BIN)/python -m pytest
+
+# The notebooks in a browser, for the explorers and the exercises; the kernel is this .venv's Python.
+lab: setup
+	VLM2VLA_PRESET=$(PRESET) $(BIN)/jupyter lab --notebook-dir=notebooks
 
 # Pretrain the base VLM from scratch and ship it to data_samples/micro_base (about 75 minutes here).
 base-model: setup

@@ -96,3 +96,18 @@ def test_rollout_gif(tmp_path):
     from PIL import Image
 
     assert Image.open(path).n_frames == 5
+
+
+def test_rollout_table_holds_what_each_gif_frame_shows():
+    from vlm2vla_lab.evaluate import rollout_table
+    from vlm2vla_lab.policy import ExpertPolicy
+
+    row = run_episode(ExpertPolicy(), "pick_up_carrot", 0, 0, record=True)
+    table = rollout_table(row)
+    assert list(table.frame) == list(range(len(row["overlays"]))) and len(table) == len(row["frames"])
+    assert table.score.unique().tolist() == [row["score"]] and table.policy.unique().tolist() == [row["policy"]]
+    first = next(o for o in row["overlays"] if o[2] is not None)
+    got = table.loc[table.action.notna()].iloc[0]
+    assert (got.subtask, got.plan, got.action) == (first[0], first[1], first[2])
+    with pytest.raises(ValueError, match="record=True"):
+        rollout_table({k: v for k, v in row.items() if k != "overlays"})

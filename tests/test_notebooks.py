@@ -1,9 +1,20 @@
 """Every numbered notebook executes top to bottom in the quick preset (as d2l's CI does)."""
+import re
+from pathlib import Path
+
 import pytest
 
 from vlm2vla_lab.notebooks import execute_notebook, notebook_paths
 
-NOTEBOOKS = notebook_paths(__import__("pathlib").Path(__file__).parents[1])
+ROOT = Path(__file__).parents[1]
+NOTEBOOKS = notebook_paths(ROOT)
+IMAGES = ("*.png", "*.gif")
+WRITTEN: dict[str, set[str]] = {}  # notebook -> the images it wrote (filled by the runs below)
+
+
+def gallery() -> set[str]:
+    """The images the README's figure gallery shows."""
+    return set(re.findall(r'<img src="figures/([^"]+)"', (ROOT / "README.md").read_text()))
 
 
 @pytest.mark.notebook
@@ -12,11 +23,65 @@ def test_notebook_runs_in_quick_preset(path, tmp_path):
     nb = execute_notebook(path, preset="quick", figures_dir=tmp_path, runs_dir=tmp_path / "runs")
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
     assert errors == []
-    assert list(tmp_path.glob("*.png")), "the notebook wrote no figure"
-    for png in tmp_path.glob("*.png"):  # every figure has its data file in figures/data/
-        data = tmp_path / "data" / png.stem
-        assert data.with_suffix(".csv").exists() or data.with_suffix(".json").exists(), png.name
+    images = [p for pattern in IMAGES for p in tmp_path.glob(pattern)]
+    assert images, "the notebook wrote no figure"
+    for image in images:  # every figure has its data file in figures/data/
+        data = tmp_path / "data" / image.stem
+        assert data.with_suffix(".csv").exists() or data.with_suffix(".json").exists(), image.name
+    WRITTEN[path.stem] = {p.name for p in images}
+    missing = WRITTEN[path.stem] - gallery()
+    assert not missing, f"{path.name} writes {sorted(missing)}, which the README's gallery does not show"
+
+
+@pytest.mark.notebook
+def test_the_gallery_shows_exactly_the_images_the_notebooks_write():
+    """No hand-made image in the gallery: each one is written by a notebook (and committed in figures/)."""
+    if set(WRITTEN) != {p.stem for p in NOTEBOOKS}:
+        pytest.skip("runs only after every notebook ran in this session (run the whole file)")
+    written = set().union(*WRITTEN.values())
+    assert gallery() == written, (sorted(gallery() - written), sorted(written - gallery()))
+    committed = {p.name for pattern in IMAGES for p in (ROOT / "figures").glob(pattern)}
+    assert committed == written, (sorted(committed - written), sorted(written - committed))
 
 
 def test_there_is_a_notebook_to_run():
     assert any(p.name == "02_relabeling_walkthrough.ipynb" for p in NOTEBOOKS)
+
+
+def test_inner_progress_reads_tqdm_as_a_widget_and_as_a_stream():
+    from vlm2vla_lab.notebooks import inner_progress_text
+
+    left = {"msg_type": "comm_msg", "content": {"data": {"method": "update", "state": {"value": "finetune\u2007lora:\u2007\u200745%"}}}}
+    right = {"msg_type": "comm_msg", "content": {"data": {"method": "update", "state": {"value": "\u200783/184\u2007[00:10&lt;00:12,\u2007\u20078.1it/s]"}}}}
+    line, prev = inner_progress_text(left, "")
+    assert line is None and prev == "finetune lora:  45%"
+    line, prev = inner_progress_text(right, prev)
+    assert line == "finetune lora:  45% 83/184 [00:10<00:12,  8.1it/s]"
+    stream = {"msg_type": "stream", "content": {"name": "stderr", "text": "episodes:  10%|#  | 1/10 [00:01<00:09]\repisodes:  20%|## | 2/10 [00:02<00:08]"}}
+    assert inner_progress_text(stream)[0] == "episodes:  20% 2/10 [00:02<00:08]"
+    assert inner_progress_text({"msg_type": "stream", "content": {"name": "stdout", "text": "1/2 [x]"}})[0] is None
+    assert inner_progress_text({"msg_type": "comm_msg", "content": {"data": {"state": {"value": 3}}}}, "kept") == (None, "kept")
+
+
+def test_make_figures_bar_shows_the_progress_bar_running_inside_a_cell(tmp_path, monkeypatch):
+    """A long cell (a training run) is not a frozen bar: what its own tqdm says is shown beside the section."""
+    import nbformat
+    import tqdm.auto
+
+    seen = []
+
+    class Recording(tqdm.auto.tqdm):
+        def set_postfix_str(self, s="", refresh=True):
+            seen.append(s)
+            return super().set_postfix_str(s, refresh)
+
+    monkeypatch.setattr(tqdm.auto, "tqdm", Recording)
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_markdown_cell("## 1. Training"),
+                nbformat.v4.new_code_cell("import time\nfrom tqdm.auto import tqdm\nfor _ in tqdm(range(20), desc='steps', mininterval=0):\n    time.sleep(0.02)")]
+    path = tmp_path / "t.ipynb"
+    nbformat.write(nb, str(path))
+    execute_notebook(path, preset="quick", progress=True, figures_dir=tmp_path)
+    inner = [s for s in seen if s.startswith("1. Training · ")]
+    assert inner, seen
+    assert inner[-1].startswith("1. Training · steps: 100%") and "20/20 [" in inner[-1], inner[-1]

@@ -143,3 +143,16 @@ def test_a_quick_pass_of_make_figures_never_writes_into_the_teach_figures(tmp_pa
     assert figures_dir_for("paper", tmp_path) == tmp_path / "build" / "figures-paper"
     with pytest.raises(ValueError, match="preset"):
         figures_dir_for("fast", tmp_path)
+
+
+def test_a_notebook_opened_in_the_quick_preset_keeps_out_of_the_teach_figures(tmp_path, monkeypatch):
+    """As in `make lab PRESET=quick`: no VLM2VLA_FIGURES_DIR, only the preset; the notebooks ask for ../figures."""
+    monkeypatch.delenv("VLM2VLA_FIGURES_DIR", raising=False)
+    (tmp_path / "notebooks").mkdir()
+    monkeypatch.chdir(tmp_path / "notebooks")
+    monkeypatch.setenv("VLM2VLA_PRESET", "quick")
+    assert plotting.figures_dir("../figures").resolve() == (tmp_path / "build" / "figures-quick").resolve()
+    assert not (tmp_path / "figures").exists()
+    monkeypatch.setenv("VLM2VLA_PRESET", "teach")
+    assert plotting.figures_dir("../figures").resolve() == (tmp_path / "figures").resolve()
+    assert plotting.figures_dir("../elsewhere").resolve() == (tmp_path / "elsewhere").resolve()  # only the gallery's folder moves

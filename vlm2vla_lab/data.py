@@ -163,7 +163,7 @@ def read_bridge_trajectory(folder: str | os.PathLike, camera: str = "images0", t
     """
     from PIL import Image
 
-    folder = Path(folder)
+    folder = Path(folder).expanduser()
     tid = trajectory_id or folder.name
     if not folder.is_dir():
         raise TrajectoryError(f"{folder} is not a directory")
@@ -238,8 +238,14 @@ class BridgeFolder:
 
 
 def bridge_folders(root: str | os.PathLike, camera: str = "images0") -> list[BridgeFolder]:
-    """Every Bridge raw trajectory under ``root`` (any folder holding ``policy_out.pkl``), unread."""
-    root = Path(root)
+    """Every Bridge raw trajectory under ``root`` (any folder holding ``policy_out.pkl``), unread.
+
+    ``~`` is expanded. Raises ``FileNotFoundError`` when ``root`` is not a folder (a mistyped path
+    would otherwise give an empty list).
+    """
+    root = Path(root).expanduser()
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root} is not a folder: pass the folder that holds the Bridge V2 raw trajectories")
     return [
         BridgeFolder(pkl.parent, str(pkl.parent.relative_to(root)).replace(os.sep, "__") if pkl.parent != root else root.name, camera)
         for pkl in sorted(root.rglob("policy_out.pkl"))
@@ -303,7 +309,7 @@ def load_trajectories(path: str | os.PathLike) -> list[Trajectory]:
     """Read trajectories written by ``save_trajectories`` (a parquet file or a folder of them)."""
     import datasets
 
-    path = Path(path)
+    path = Path(path).expanduser()
     files = sorted(str(p) for p in path.glob("*.parquet")) if path.is_dir() else [str(path)]
     if not files or not all(Path(f).exists() for f in files):
         raise FileNotFoundError(f"no trajectory parquet file at {path}")

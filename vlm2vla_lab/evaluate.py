@@ -312,6 +312,23 @@ def annotate_frames(frames, overlays, scale: int = 4) -> list[np.ndarray]:
     return out
 
 
+def rollout_table(row: dict):
+    """The data behind a rollout GIF: one row per frame with what ``annotate_frames`` writes on it
+    (subtask, motion plan, action), and the episode's task, policy, seed and score."""
+    import pandas as pd
+
+    if "overlays" not in row:
+        raise ValueError("this episode row was not recorded: run it with run_episode(..., record=True)")
+    table = pd.DataFrame(
+        [(i, subtask, plan, None if action is None else [float(v) for v in action]) for i, (subtask, plan, action) in enumerate(row["overlays"])],
+        columns=["frame", "subtask", "plan", "action"],
+    )
+    for key in ("task", "policy", "seed", "score"):
+        if key in row:
+            table.insert(len(table.columns), key, row[key])
+    return table
+
+
 def save_rollout_gif(frames, overlays, path: str | os.PathLike, fps: int = 8, scale: int = 4) -> Path:
     """The rollout viewer as a GIF (``annotate_frames``), written atomically."""
     from PIL import Image

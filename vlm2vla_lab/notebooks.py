@@ -1,7 +1,9 @@
 """Executing the numbered notebooks (what ``make figures`` and the test suite do)."""
 from __future__ import annotations
 
+import html
 import os
+import re
 from pathlib import Path
 
 PRESETS = ("quick", "teach", "paper")
@@ -10,6 +12,54 @@ PRESETS = ("quick", "teach", "paper")
 def notebook_paths(root: str | os.PathLike = ".") -> list[Path]:
     """The numbered notebooks under ``<root>/notebooks``, in order."""
     return sorted(Path(root, "notebooks").glob("[0-9][0-9]*.ipynb"))
+
+
+_TQDM_STATS = re.compile(r"(\d+(?:\.\d+)?[kM]?/\d+(?:\.\d+)?[kM]?\s*\[[^\]]*\])")
+
+
+def inner_progress_text(msg: dict, previous: str = "") -> tuple[str | None, str]:
+    """What a kernel message says about a progress bar running inside a cell, as one short line.
+
+    tqdm in a kernel (``tqdm.auto``) is a widget: each refresh sends the left text (``desc: 45%``)
+    and then the right text (``83/184 [00:10<00:12, 8.1it/s]``) as widget updates; tqdm on a plain
+    stream writes ``\r``-separated lines to stderr. Returns ``(line or None, previous)``, where
+    ``previous`` is the last widget text seen (the left text that belongs to the next right text).
+    """
+    content = msg.get("content", {})
+    kind = msg.get("msg_type", "")
+    if kind == "stream" and content.get("name") == "stderr":
+        parts = [p.strip() for p in re.split(r"[\r\n]", content.get("text", "")) if p.strip()]
+        line = parts[-1] if parts else ""
+        match = _TQDM_STATS.search(line)
+        if match:
+            head = line[: match.start()].split("|")[0].strip()
+            return f"{head} {match.group(1)}".strip()[:70], previous
+        return None, previous
+    if kind in ("comm_msg", "comm_open"):
+        value = content.get("data", {}).get("state", {}).get("value")
+        if not isinstance(value, str):
+            return None, previous
+        value = html.unescape(re.sub(r"<[^>]+>", "", value)).replace("\u2007", " ").strip()
+        match = _TQDM_STATS.search(value)
+        if match:
+            return f"{previous.split('|')[0].strip()} {match.group(1)}".strip()[:70], previous
+        return None, value
+    return None, previous
+
+
+def _with_inner_progress(base, report):
+    """``base`` (an nbclient executor) that passes what progress bars inside cells say to ``report``."""
+
+    class Executor(base):
+        _inner_previous = ""
+
+        def process_message(self, msg, cell, cell_index):
+            line, self._inner_previous = inner_progress_text(msg, self._inner_previous)
+            if line:
+                report(line)
+            return super().process_message(msg, cell, cell_index)
+
+    return Executor
 
 
 def execute_notebook(path: str | os.PathLike, preset: str = "quick", figures_dir: str | os.PathLike | None = None, timeout: int | None = 1800,
@@ -36,7 +86,7 @@ def execute_notebook(path: str | os.PathLike, preset: str = "quick", figures_dir
         os.environ["VLM2VLA_FIGURES_DIR"] = str(figures_dir)
     if runs_dir is not None:
         os.environ["VLM2VLA_RUNS_DIR"] = str(runs_dir)
-    hooks, bar = {}, None
+    hooks, bar, preprocessor = {}, None, ExecutePreprocessor
     if progress:
         from tqdm.auto import tqdm
 
@@ -50,13 +100,18 @@ def execute_notebook(path: str | os.PathLike, preset: str = "quick", figures_dir
                     section["title"] = c.source.lstrip().splitlines()[0].lstrip("# ")[:40]
             bar.set_postfix_str(section["title"])
 
+        def inner(text: str):  # a progress bar inside the cell (a training run, an evaluation): shown beside the section
+            bar.set_postfix_str(f"{section['title']} · {text}" if text else section["title"])
+
+        preprocessor = _with_inner_progress(ExecutePreprocessor, inner)
+
         def executed(cell, cell_index, **_):
             if cell.cell_type == "code":
                 bar.update(1)
 
         hooks = {"on_cell_start": started, "on_cell_executed": executed}
     try:
-        ExecutePreprocessor(timeout=timeout, kernel_name="python3", **hooks).preprocess(nb, {"metadata": {"path": str(path.parent)}})
+        preprocessor(timeout=timeout, kernel_name="python3", **hooks).preprocess(nb, {"metadata": {"path": str(path.parent)}})
     finally:
         if bar is not None:
             bar.close()

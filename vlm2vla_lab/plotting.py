@@ -18,8 +18,21 @@ PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#7f7f7f")
 
 
 def figures_dir(default: str | os.PathLike = "figures") -> Path:
-    """Where figures go: ``$VLM2VLA_FIGURES_DIR`` if set (tests point it at a temporary folder), else ``default``."""
-    path = Path(os.environ.get("VLM2VLA_FIGURES_DIR", default))
+    """Where figures go: ``$VLM2VLA_FIGURES_DIR`` if set (tests point it at a temporary folder), else ``default``.
+
+    A ``default`` named ``figures`` is the gallery's folder, which holds the ``teach`` preset's
+    figures: in any other preset (``$VLM2VLA_PRESET``, as in a notebook opened with ``make lab
+    PRESET=quick``) they go to ``build/figures-<preset>`` beside it instead, as ``make figures`` does.
+    """
+    env = os.environ.get("VLM2VLA_FIGURES_DIR")
+    if env:
+        path = Path(env)
+    elif Path(default).name == "figures":
+        from .notebooks import figures_dir_for, preset
+
+        path = figures_dir_for(preset(), Path(default).parent)
+    else:
+        path = Path(default)
     path.mkdir(parents=True, exist_ok=True)
     return path
 

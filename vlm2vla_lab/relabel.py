@@ -469,7 +469,7 @@ def relabel(
     """
     from tqdm.auto import tqdm
 
-    out = Path(out_dir)
+    out = Path(out_dir).expanduser()
     data_dir = out / "data"
     data_dir.mkdir(parents=True, exist_ok=True)
     for tmp in data_dir.glob("*.tmp"):
@@ -542,9 +542,10 @@ def load_dlan(out_dir: str | os.PathLike) -> list[AnnotatedTrajectory]:
     """Read D_lan written by ``relabel`` into ``AnnotatedTrajectory`` objects."""
     import datasets
 
-    files = sorted(str(p) for p in (Path(out_dir) / "data").glob("shard-*.parquet"))
+    out_dir = Path(out_dir).expanduser()
+    files = sorted(str(p) for p in (out_dir / "data").glob("shard-*.parquet"))
     if not files:
-        raise FileNotFoundError(f"no D_lan shards under {Path(out_dir) / 'data'}; run relabel() first")
+        raise FileNotFoundError(f"no D_lan shards under {out_dir / 'data'}; run relabel() first")
     ds = datasets.load_dataset("parquet", data_files=files, split="train")
     result = []
     for row in ds:

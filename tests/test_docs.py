@@ -1,0 +1,115 @@
+"""The README and the guides in docs/ say what the code does: their examples run and their commands parse."""
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _code_blocks(path: Path, lang: str | None = None) -> list[str]:
+    pattern = r"```(\w*)\n(.*?)```"
+    return [body for tag, body in re.findall(pattern, path.read_text(), re.S) if lang is None or tag == lang]
+
+
+def _documented_commands() -> list[tuple[str, str]]:
+    """Every ``vlm2vla-lab ...`` or ``-m vlm2vla_lab.cli ...`` line in a code block (continuations joined)."""
+    found = []
+    for path in DOCS:
+        for block in _code_blocks(path):
+            text = block.replace("\\\n", " ")
+            for line in text.splitlines():
+                line = line.split("  #", 1)[0].strip()
+                m = re.search(r"(?:^vlm2vla-lab|-m vlm2vla_lab\.cli)\s+(.*)$", line)
+                if m:
+                    found.append((path.name, m.group(1)))
+    return found
+
+
+def test_the_docs_name_commands_at_all():
+    names = {args.split()[0] for _, args in _documented_commands()}
+    assert {"demos", "samples", "relabel", "sft", "finetune", "figures"} <= names
+
+
+@pytest.mark.parametrize("where, args", _documented_commands(), ids=lambda v: v if isinstance(v, str) and len(v) < 20 else None)
+def test_every_documented_command_parses_against_the_cli(where, args):
+    """Each documented subcommand exists and takes the options and arguments written (parsed, not run)."""
+    import click
+    import typer
+
+    from vlm2vla_lab.cli import app
+
+    group = typer.main.get_command(app)
+    words = shlex.split(args)
+    command = group.get_command(click.Context(group), words[0])
+    assert command is not None, f"{where}: `vlm2vla-lab {words[0]}` is not a subcommand"
+    try:
+        command.make_context(words[0], words[1:])
+    except click.UsageError as exc:  # an unknown option, a missing argument, a bad value
+        pytest.fail(f"{where}: `vlm2vla-lab {args}` does not parse: {exc.format_message()}")
+
+
+def test_the_readme_python_example_gives_what_its_comments_say():
+    block = next(b for b in _code_blocks(ROOT / "README.md", "python") if "PEPPER_RAW" in b)
+    lines = block.splitlines()
+    env: dict = {}
+    checked = 0
+    for i, line in enumerate(lines):
+        if line.startswith("# '"):  # the value of the line above
+            expected = line[2:].strip().strip("'")
+            target = lines[i - 1].split("=")[0].strip()
+            assert str(env[target]) == expected
+            checked += 1
+        elif "   # '" in line:  # an expression and the start of its value
+            expr, comment = line.split("   # ", 1)
+            value = eval(expr.strip(), env)
+            prefix = comment.strip().strip("'").removesuffix("...").rstrip(", ")
+            assert str(value).startswith(prefix), (str(value)[:80], prefix)
+            checked += 1
+        else:
+            exec(line, env)
+    assert checked == 2
+
+
+def test_the_retention_table_recipe_of_real_vqa_md_runs_on_the_paper_table():
+    import pandas as pd
+
+    from vlm2vla_lab.vqa import retention_table
+
+    guide = (ROOT / "docs" / "real_vqa.md").read_text()
+    assert 'retention_table(scores, base="Gemma-3-12B-IT")' in guide and 'index_col="model"' in guide
+    scores = pd.read_csv(ROOT / "data_samples" / "paper_table1.csv", index_col="model")
+    table = retention_table(scores, base="Gemma-3-12B-IT")
+    markdown = table.to_markdown()
+    assert "VLM2VLA" in markdown and "**" in markdown
+    worst = table.min_retention("VLM2VLA")
+    assert 0.5 < worst < 1.0
+
+
+def test_the_bridge_readers_of_real_data_md_expand_the_home_folder(tmp_path, monkeypatch, small_trajectories):
+    """docs/real_data.md writes ``bridge_folders("~/data/bridge_raw")``: '~' must mean the home folder."""
+    from vlm2vla_lab.data import bridge_folders, read_bridge_trajectory, write_bridge_trajectory
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    write_bridge_trajectory(small_trajectories[0], tmp_path / "data" / "bridge_raw" / "t0")
+    folders = bridge_folders("~/data/bridge_raw")
+    assert [f.trajectory_id for f in folders] == ["t0"]
+    traj = folders[0].load()
+    assert traj.instruction == small_trajectories[0].instruction
+    assert read_bridge_trajectory("~/data/bridge_raw/t0").num_steps == small_trajectories[0].num_steps
+    with pytest.raises(FileNotFoundError, match="not a folder"):
+        bridge_folders("~/data/bridge_raw_typo")
+
+
+def test_every_committed_data_file_belongs_to_a_figure_or_a_listed_table():
+    readme = (ROOT / "README.md").read_text()
+    images = set(re.findall(r'<img src="figures/([^".]+)\.\w+"', readme))
+    listed = set(re.findall(r"`([\w.]+\.(?:csv|json|jsonl))`", readme.split("## Figure gallery", 1)[1].split("\n## ", 1)[0]))
+    for path in sorted((ROOT / "figures" / "data").iterdir()):
+        assert path.stem in images or path.name in listed, f"figures/data/{path.name}: neither beside a gallery image nor in the README's list of tables"
+    for name in listed:
+        assert (ROOT / "figures" / "data" / name).exists(), f"the README lists {name}, which figures/data/ does not hold"
+    for stem in images:
+        assert any((ROOT / "figures" / "data" / f"{stem}{ext}").exists() for ext in (".csv", ".json")), f"{stem}: no data file beside it"
