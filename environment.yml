@@ -54,6 +54,7 @@ dependencies:
       - ipywidgets>=8
       - ipykernel>=6
       - nbconvert>=7
+      - jupyterlab>=4
       - nbclient>=0.10
       - nbformat>=5.9
       # dev

@@ -36,19 +36,25 @@ def test_the_docs_name_commands_at_all():
 @pytest.mark.parametrize("where, args", _documented_commands(), ids=lambda v: v if isinstance(v, str) and len(v) < 20 else None)
 def test_every_documented_command_parses_against_the_cli(where, args):
     """Each documented subcommand exists and takes the options and arguments written (parsed, not run)."""
-    import click
     import typer
 
     from vlm2vla_lab.cli import app
 
     group = typer.main.get_command(app)
     words = shlex.split(args)
-    command = group.get_command(click.Context(group), words[0])
-    assert command is not None, f"{where}: `vlm2vla-lab {words[0]}` is not a subcommand"
+    command = group.commands.get(words[0])
+    assert command is not None, f"{where}: `vlm2vla-lab {words[0]}` is not a subcommand (there are {sorted(group.commands)})"
     try:
         command.make_context(words[0], words[1:])
-    except click.UsageError as exc:  # an unknown option, a missing argument, a bad value
-        pytest.fail(f"{where}: `vlm2vla-lab {args}` does not parse: {exc.format_message()}")
+    except Exception as exc:  # click's UsageError (typer vendors click): an unknown option, a missing argument, a bad value
+        message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        pytest.fail(f"{where}: `vlm2vla-lab {args}` does not parse: {message}")
+
+
+def test_the_command_check_fails_on_a_misspelt_option_or_a_missing_argument():
+    for bad in ("finetune dlan/ --methd lora", "relabel only_one_argument", "plot figures"):
+        with pytest.raises((pytest.fail.Exception, AssertionError)):
+            test_every_documented_command_parses_against_the_cli("here", bad)
 
 
 def test_the_readme_python_example_gives_what_its_comments_say():
@@ -81,7 +87,8 @@ def test_the_retention_table_recipe_of_real_vqa_md_runs_on_the_paper_table():
     guide = (ROOT / "docs" / "real_vqa.md").read_text()
     assert 'retention_table(scores, base="Gemma-3-12B-IT")' in guide and 'index_col="model"' in guide
     scores = pd.read_csv(ROOT / "data_samples" / "paper_table1.csv", index_col="model")
-    table = retention_table(scores, base="Gemma-3-12B-IT")
+    table = retention_table(scores, base="Gemma-3-12B-IT")  # with its 'params' column, as the guide says
+    assert table.dropped == ["params"] and "MMMU" in table.scores.columns and len(table.scores.columns) == 12
     markdown = table.to_markdown()
     assert "VLM2VLA" in markdown and "**" in markdown
     worst = table.min_retention("VLM2VLA")
@@ -113,3 +120,13 @@ def test_every_committed_data_file_belongs_to_a_figure_or_a_listed_table():
         assert (ROOT / "figures" / "data" / name).exists(), f"the README lists {name}, which figures/data/ does not hold"
     for stem in images:
         assert any((ROOT / "figures" / "data" / f"{stem}{ext}").exists() for ext in (".csv", ".json")), f"{stem}: no data file beside it"
+
+
+def test_a_score_column_with_text_in_it_is_named_not_dropped():
+    import pandas as pd
+
+    from vlm2vla_lab.vqa import retention_table
+
+    scores = pd.DataFrame({"MMMU": [50.0, "45,2"], "params": ["4b", "4b"]}, index=["base", "vla"])
+    with pytest.raises(ValueError, match=r"'MMMU' mixes numbers and text: \{'vla': '45,2'\}"):
+        retention_table(scores, base="base")

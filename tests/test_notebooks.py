@@ -85,3 +85,14 @@ def test_make_figures_bar_shows_the_progress_bar_running_inside_a_cell(tmp_path,
     inner = [s for s in seen if s.startswith("1. Training · ")]
     assert inner, seen
     assert inner[-1].startswith("1. Training · steps: 100%") and "20/20 [" in inner[-1], inner[-1]
+
+
+def test_inner_progress_reads_the_trainers_html_bar():
+    from transformers.utils.notebook import html_progress_bar
+
+    from vlm2vla_lab.notebooks import inner_progress_text
+
+    page = html_progress_bar(45, 184, "", "[ 45/184 00:10 < 00:12, 3.90 it/s, Epoch 0.73/3]") + "<table><tr><td>Step 40</td></tr></table>"
+    msg = {"msg_type": "update_display_data", "content": {"data": {"text/html": page}}}
+    assert inner_progress_text(msg)[0] == "[ 45/184 00:10 < 00:12, 3.90 it/s, Epoch 0.73/3]"
+    assert inner_progress_text({"msg_type": "display_data", "content": {"data": {"text/html": "<b>[1/2]</b>"}}})[0] is None

@@ -105,10 +105,17 @@ def test_the_pinned_stack_is_what_is_installed():
     from importlib.metadata import version
 
     pins = dict(line.split("==") for line in (ROOT / "requirements" / "constraints.txt").read_text().splitlines() if "==" in line)
-    for pkg in ("transformers", "trl", "peft", "datasets", "mujoco", "lmms_eval", "filelock", "accelerate"):
+    for pkg in ("transformers", "trl", "peft", "datasets", "mujoco", "lmms_eval", "filelock", "accelerate", "jupyterlab", "ipywidgets"):
         key = next(k for k in pins if k.lower().replace("_", "-") == pkg.replace("_", "-"))
         assert version(key) == pins[key], pkg
     import lmms_eval.evaluator  # noqa: F401  (filelock 4.x would break this import)
     import mujoco
 
     assert mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>").ngeom == 1
+
+
+def test_make_lab_opens_jupyterlab_on_the_notebooks_with_the_preset():
+    dry = subprocess.run(["make", "-n", "lab", "PRESET=quick"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    assert "VLM2VLA_PRESET=quick .venv/bin/jupyter lab --notebook-dir=notebooks" in dry
+    out = subprocess.run([str(Path(sys.executable).parent / "jupyter"), "lab", "--version"], capture_output=True, text=True, check=True).stdout
+    assert out.strip().startswith("4.")

@@ -142,6 +142,8 @@ def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, 
     from .vqa import minibench_report
 
     table = minibench_report(model, limit=limit)
+    if "n" in table.columns:
+        table = table.astype({"n": int})  # a count, printed as one
     typer.echo(table.to_markdown(floatfmt=".3f") if hasattr(table, "to_markdown") else table.to_string())
     if out:
         table.to_csv(out)

@@ -22,7 +22,8 @@ def inner_progress_text(msg: dict, previous: str = "") -> tuple[str | None, str]
 
     tqdm in a kernel (``tqdm.auto``) is a widget: each refresh sends the left text (``desc: 45%``)
     and then the right text (``83/184 [00:10<00:12, 8.1it/s]``) as widget updates; tqdm on a plain
-    stream writes ``\r``-separated lines to stderr. Returns ``(line or None, previous)``, where
+    stream writes carriage-return-separated lines to stderr; transformers' ``Trainer`` displays an
+    HTML ``<progress>`` bar labelled ``[ 45/184 00:10 < 00:12, 3.9 it/s, Epoch 0.7/3]``. Returns ``(line or None, previous)``, where
     ``previous`` is the last widget text seen (the left text that belongs to the next right text).
     """
     content = msg.get("content", {})
@@ -35,11 +36,22 @@ def inner_progress_text(msg: dict, previous: str = "") -> tuple[str | None, str]
             head = line[: match.start()].split("|")[0].strip()
             return f"{head} {match.group(1)}".strip()[:70], previous
         return None, previous
+    if kind in ("display_data", "update_display_data"):  # transformers' Trainer in a kernel: an HTML <progress> bar
+        page = content.get("data", {}).get("text/html", "")
+        if isinstance(page, list):
+            page = "".join(page)
+        if "<progress" not in page:
+            return None, previous
+        text = " ".join(html.unescape(re.sub(r"</?[A-Za-z][^>]*>", " ", page.split("<table")[0])).split())
+        match = re.search(r"\[\s*\d+/\d+[^\]]*\]", text)
+        if match:
+            return f"{text[: match.start()].strip()} {match.group(0)}".strip()[:70], previous
+        return None, previous
     if kind in ("comm_msg", "comm_open"):
         value = content.get("data", {}).get("state", {}).get("value")
         if not isinstance(value, str):
             return None, previous
-        value = html.unescape(re.sub(r"<[^>]+>", "", value)).replace("\u2007", " ").strip()
+        value = html.unescape(re.sub(r"</?[A-Za-z][^>]*>", "", value)).replace("\u2007", " ").strip()
         match = _TQDM_STATS.search(value)
         if match:
             return f"{previous.split('|')[0].strip()} {match.group(1)}".strip()[:70], previous

@@ -527,7 +527,7 @@ def relabel(
             buffer.append(_dlan_row(traj, steps, name))
             if len(buffer) >= shard_size:
                 flush()
-            bar.set_postfix(written=report.written + len(buffer), failed=report.failed)
+            bar.set_postfix(written=report.written + len(buffer), failed=report.failed, refresh=False)  # shown at the next tick, with the count
     except KeyboardInterrupt:
         flush()  # keep what was annotated; the next run resumes after it
         raise

@@ -206,18 +206,37 @@ def retention_table(results, base: str, decimals: int = 1):
         ``marks`` ('best' / 'second' per benchmark column over all rows, at the shown precision, as
         the paper marks them), ``min_retention(model)``, and ``to_markdown()``, ``to_latex()``,
         ``style()`` (a pandas Styler): best in bold, second underlined.
+
+    A column with no number in it (``params`` in ``data_samples/paper_table1.csv``: '7b', '12b')
+    describes the models, not a benchmark: it is left out and named in ``dropped``. A column that
+    mixes numbers and text raises ``ValueError`` naming the cells that are not numbers.
     """
     import pandas as pd
 
     scores = results if isinstance(results, pd.DataFrame) else pd.DataFrame(results).T
     if base not in scores.index:
         raise KeyError(f"base model {base!r} is not a row of the results (rows: {list(scores.index)})")
-    return RetentionTable(scores.astype(float), base, decimals)
+    numeric, dropped = {}, []
+    for col in scores.columns:
+        values = pd.to_numeric(scores[col], errors="coerce")
+        bad = scores[col][values.isna() & scores[col].notna()]
+        if len(bad) and values.notna().any():
+            raise ValueError(f"column {col!r} mixes numbers and text: {dict(bad.head(5))}; give every score as a number (or leave it empty)")
+        if len(bad):
+            dropped.append(col)
+        else:
+            numeric[col] = values.astype(float)
+    if not numeric:
+        raise ValueError(f"no column of scores: every column ({list(scores.columns)}) holds text")
+    table = RetentionTable(pd.DataFrame(numeric, index=scores.index), base, decimals)
+    table.dropped = dropped
+    return table
 
 
 class RetentionTable:
     def __init__(self, scores, base, decimals):
         self.scores, self.base, self.decimals = scores, base, decimals
+        self.dropped: list[str] = []
         self.retention = scores / scores.loc[base]
         self.marks = self._marks()
 
