@@ -1,5 +1,6 @@
 """Project hygiene: clean notebooks, environment.yml in sync, README quick start, CLI, CI entry point."""
 import json
+import os
 import re
 import subprocess
 import sys
@@ -117,5 +118,6 @@ def test_the_pinned_stack_is_what_is_installed():
 def test_make_lab_opens_jupyterlab_on_the_notebooks_with_the_preset():
     dry = subprocess.run(["make", "-n", "lab", "PRESET=quick"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     assert "VLM2VLA_PRESET=quick .venv/bin/jupyter lab --notebook-dir=notebooks" in dry
+    assert ("--allow-root" in dry) == (os.getuid() == 0)  # Jupyter refuses root without it
     out = subprocess.run([str(Path(sys.executable).parent / "jupyter"), "lab", "--version"], capture_output=True, text=True, check=True).stdout
     assert out.strip().startswith("4.")

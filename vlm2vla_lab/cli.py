@@ -142,9 +142,8 @@ def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, 
     from .vqa import minibench_report
 
     table = minibench_report(model, limit=limit)
-    if "n" in table.columns:
-        table = table.astype({"n": int})  # a count, printed as one
-    typer.echo(table.to_markdown(floatfmt=".3f") if hasattr(table, "to_markdown") else table.to_string())
+    formats = [".0f" if col == "n" else ".3f" for col in ["", *table.columns]]  # the index first; n is a count
+    typer.echo(table.to_markdown(floatfmt=formats))
     if out:
         table.to_csv(out)
 
