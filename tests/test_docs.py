@@ -15,16 +15,27 @@ def _code_blocks(path: Path, lang: str | None = None) -> list[str]:
 
 
 def _documented_commands() -> list[tuple[str, str]]:
-    """Every ``vlm2vla-lab ...`` or ``-m vlm2vla_lab.cli ...`` line in a code block (continuations joined)."""
+    """Every ``vlm2vla-lab ...`` or ``-m vlm2vla_lab.cli ...`` line in a code block (continuations
+    joined), and every inline ```vlm2vla-lab ...``` in the README, the guides and the notebooks'
+    text (an example ending in '...' is left out)."""
+    import json
+
+    texts = [(path.name, path.read_text()) for path in DOCS]
+    for nb in sorted((ROOT / "notebooks").glob("[0-9][0-9]*.ipynb")):
+        cells = json.loads(nb.read_text())["cells"]
+        texts.append((nb.name, "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "markdown")))
     found = []
-    for path in DOCS:
-        for block in _code_blocks(path):
-            text = block.replace("\\\n", " ")
-            for line in text.splitlines():
+    for where, text in texts:
+        for _, block in re.findall(r"```(\w*)\n(.*?)```", text, re.S):
+            for line in block.replace("\\\n", " ").splitlines():
                 line = line.split("  #", 1)[0].strip()
                 m = re.search(r"(?:^vlm2vla-lab|-m vlm2vla_lab\.cli)\s+(.*)$", line)
                 if m:
-                    found.append((path.name, m.group(1)))
+                    found.append((where, m.group(1)))
+        prose = re.sub(r"```.*?```", "", text, flags=re.S)
+        for args in re.findall(r"`vlm2vla-lab ([^`]+)`", prose):
+            if not args.rstrip().endswith("..."):
+                found.append((where, args))
     return found
 
 
@@ -33,7 +44,7 @@ def test_the_docs_name_commands_at_all():
     assert {"demos", "samples", "relabel", "sft", "finetune", "figures"} <= names
 
 
-@pytest.mark.parametrize("where, args", _documented_commands(), ids=lambda v: v if isinstance(v, str) and len(v) < 20 else None)
+@pytest.mark.parametrize("where, args", _documented_commands())
 def test_every_documented_command_parses_against_the_cli(where, args):
     """Each documented subcommand exists and takes the options and arguments written (parsed, not run)."""
     import typer
@@ -44,6 +55,8 @@ def test_every_documented_command_parses_against_the_cli(where, args):
     words = shlex.split(args)
     command = group.commands.get(words[0])
     assert command is not None, f"{where}: `vlm2vla-lab {words[0]}` is not a subcommand (there are {sorted(group.commands)})"
+    if len(words) == 1:  # the subcommand named in prose (`vlm2vla-lab ladder`): that it exists is the claim
+        return
     try:
         command.make_context(words[0], words[1:])
     except Exception as exc:  # click's UsageError (typer vendors click): an unknown option, a missing argument, a bad value
@@ -52,7 +65,7 @@ def test_every_documented_command_parses_against_the_cli(where, args):
 
 
 def test_the_command_check_fails_on_a_misspelt_option_or_a_missing_argument():
-    for bad in ("finetune dlan/ --methd lora", "relabel only_one_argument", "plot figures"):
+    for bad in ("finetune dlan/ --methd lora", "relabel only_one_argument", "plot figures", "plot"):
         with pytest.raises((pytest.fail.Exception, AssertionError)):
             test_every_documented_command_parses_against_the_cli("here", bad)
 
