@@ -312,7 +312,7 @@ def load(name_or_path: str, adapter: str | os.PathLike | None = None, dtype=None
         from peft import PeftModel
 
         adapter = Path(adapter).expanduser()
-        if not (Path(adapter) / "adapter_config.json").exists():
+        if not (adapter / "adapter_config.json").exists():
             raise ModelNotFound(f"{adapter} has no adapter_config.json: not a PEFT adapter folder")
         model = PeftModel.from_pretrained(model, str(adapter))
     model.to(device or "cpu")

@@ -23,8 +23,10 @@ def inner_progress_text(msg: dict, previous: str = "") -> tuple[str | None, str]
     tqdm in a kernel (``tqdm.auto``) is a widget: each refresh sends the left text (``desc: 45%``)
     and then the right text (``83/184 [00:10<00:12, 8.1it/s]``) as widget updates; tqdm on a plain
     stream writes carriage-return-separated lines to stderr; transformers' ``Trainer`` displays an
-    HTML ``<progress>`` bar labelled ``[ 45/184 00:10 < 00:12, 3.9 it/s, Epoch 0.7/3]``. Returns ``(line or None, previous)``, where
-    ``previous`` is the last widget text seen (the left text that belongs to the next right text).
+    HTML ``<progress>`` bar labelled ``[ 45/184 00:10 < 00:12, 3.9 it/s, Epoch 0.7/3]``.
+
+    Returns ``(line or None, previous)``, where ``previous`` is the last widget text seen (the left
+    text that belongs to the next right text).
     """
     content = msg.get("content", {})
     kind = msg.get("msg_type", "")
@@ -81,7 +83,8 @@ def execute_notebook(path: str | os.PathLike, preset: str = "quick", figures_dir
     The preset reaches the notebook's CONFIG cell through ``$VLM2VLA_PRESET``; figures go to
     ``figures_dir`` through ``$VLM2VLA_FIGURES_DIR`` and run outputs to ``runs_dir`` through
     ``$VLM2VLA_RUNS_DIR`` when given. ``timeout``: seconds per cell (None: no limit).
-    ``progress``: a bar over the code cells, with the section being run. ``out_dir``: where the
+    ``progress``: a bar over the code cells, with the section being run and what a
+    progress bar inside the running cell says (``inner_progress_text``). ``out_dir``: where the
     executed notebook is written (as ``make figures`` keeps them in ``build/notebooks``). Raises
     ``nbclient.exceptions.CellExecutionError`` (with the failing cell's traceback) on failure.
     """
