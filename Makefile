@@ -38,9 +38,10 @@ test: setup
 
 # The notebooks in a browser, for the explorers and the exercises; the kernel is this .venv's Python.
 # Jupyter refuses to run as root unless told to (a container): then --allow-root is added.
-JUPYTER_ARGS ?= $(if $(filter 0,$(shell id -u)),--allow-root)
+JUPYTER_ARGS ?=
+JUPYTER_ROOT := $(if $(filter 0,$(shell id -u)),--allow-root)
 lab: setup
-	VLM2VLA_PRESET=$(PRESET) $(BIN)/jupyter lab --notebook-dir=notebooks $(JUPYTER_ARGS)
+	VLM2VLA_PRESET=$(PRESET) $(BIN)/jupyter lab --notebook-dir=notebooks $(JUPYTER_ROOT) $(JUPYTER_ARGS)
 
 # Pretrain the base VLM from scratch and ship it to data_samples/micro_base (about 75 minutes here).
 base-model: setup

@@ -119,5 +119,7 @@ def test_make_lab_opens_jupyterlab_on_the_notebooks_with_the_preset():
     dry = subprocess.run(["make", "-n", "lab", "PRESET=quick"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     assert "VLM2VLA_PRESET=quick .venv/bin/jupyter lab --notebook-dir=notebooks" in dry
     assert ("--allow-root" in dry) == (os.getuid() == 0)  # Jupyter refuses root without it
+    dry = subprocess.run(["make", "-n", "lab", "JUPYTER_ARGS=--port 8899"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    assert "--port 8899" in dry and ("--allow-root" in dry) == (os.getuid() == 0)  # options of one's own keep it
     out = subprocess.run([str(Path(sys.executable).parent / "jupyter"), "lab", "--version"], capture_output=True, text=True, check=True).stdout
     assert out.strip().startswith("4.")
