@@ -9,9 +9,8 @@ ROOT = Path(__file__).parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 
 
-def _code_blocks(path: Path, lang: str | None = None) -> list[str]:
-    pattern = r"```(\w*)\n(.*?)```"
-    return [body for tag, body in re.findall(pattern, path.read_text(), re.S) if lang is None or tag == lang]
+def _code_blocks(text: str, lang: str | None = None) -> list[str]:
+    return [body for tag, body in re.findall(r"```(\w*)\n(.*?)```", text, re.S) if lang is None or tag == lang]
 
 
 def _documented_commands() -> list[tuple[str, str]]:
@@ -26,7 +25,7 @@ def _documented_commands() -> list[tuple[str, str]]:
         texts.append((nb.name, "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "markdown")))
     found = []
     for where, text in texts:
-        for _, block in re.findall(r"```(\w*)\n(.*?)```", text, re.S):
+        for block in _code_blocks(text):
             for line in block.replace("\\\n", " ").splitlines():
                 line = line.split("  #", 1)[0].strip()
                 m = re.search(r"(?:^vlm2vla-lab|-m vlm2vla_lab\.cli)\s+(.*)$", line)
@@ -71,7 +70,7 @@ def test_the_command_check_fails_on_a_misspelt_option_or_a_missing_argument():
 
 
 def test_the_readme_python_example_gives_what_its_comments_say():
-    block = next(b for b in _code_blocks(ROOT / "README.md", "python") if "PEPPER_RAW" in b)
+    block = next(b for b in _code_blocks((ROOT / "README.md").read_text(), "python") if "PEPPER_RAW" in b)
     lines = block.splitlines()
     env: dict = {}
     checked = 0
@@ -104,8 +103,9 @@ def test_the_retention_table_recipe_of_real_vqa_md_runs_on_the_paper_table():
     assert table.dropped == ["params"] and "MMMU" in table.scores.columns and len(table.scores.columns) == 12
     markdown = table.to_markdown()
     assert "VLM2VLA" in markdown and "**" in markdown
-    worst = table.min_retention("VLM2VLA")
-    assert 0.5 < worst < 1.0
+    benchmarks = [c for c in scores.columns if c != "params"]
+    by_hand = (scores.loc["VLM2VLA", benchmarks] / scores.loc["Gemma-3-12B-IT", benchmarks]).min()
+    assert table.min_retention("VLM2VLA") == pytest.approx(by_hand) == pytest.approx(0.852, abs=5e-4)
 
 
 def test_the_bridge_readers_of_real_data_md_expand_the_home_folder(tmp_path, monkeypatch, small_trajectories):

@@ -325,7 +325,7 @@ def rollout_table(row: dict):
     )
     for key in ("task", "policy", "seed", "score"):
         if key in row:
-            table.insert(len(table.columns), key, row[key])
+            table[key] = row[key]
     return table
 
 

@@ -228,15 +228,13 @@ def retention_table(results, base: str, decimals: int = 1):
             numeric[col] = values.astype(float)
     if not numeric:
         raise ValueError(f"no column of scores: every column ({list(scores.columns)}) holds text")
-    table = RetentionTable(pd.DataFrame(numeric, index=scores.index), base, decimals)
-    table.dropped = dropped
-    return table
+    return RetentionTable(pd.DataFrame(numeric, index=scores.index), base, decimals, dropped)
 
 
 class RetentionTable:
-    def __init__(self, scores, base, decimals):
+    def __init__(self, scores, base, decimals, dropped=()):
         self.scores, self.base, self.decimals = scores, base, decimals
-        self.dropped: list[str] = []
+        self.dropped: list[str] = list(dropped)  # text columns left out (e.g. 'params')
         self.retention = scores / scores.loc[base]
         self.marks = self._marks()
 
