@@ -20,7 +20,7 @@ def test_trajectory_accepts_t_or_t_plus_one_frames():
 
 
 def test_seven_dim_bridge_actions_are_reduced_to_xyz_and_gripper():
-    a7 = np.arange(21, dtype=float).reshape(3, 7) / 100
+    a7 = np.arange(21, dtype=float).reshape(3, 7) / 1000
     a7[:, 6] = [1, 0, 1]
     t = Trajectory(frames(4), a7, "x")
     np.testing.assert_allclose(t.actions, a7[:, [0, 1, 2, 6]])

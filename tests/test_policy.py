@@ -46,14 +46,14 @@ def test_action_grammar_accepts_the_format_and_only_parseable_text():
         n = rng.integers(1, 9)
         chunk = np.c_[rng.uniform(-0.05, 0.05, (n, 3)), rng.integers(0, 2, n)]
         assert g.matches(format_actions(chunk))
-    for bad in ("[[0.1, 0.2]]", "[0.1, 0.2, 0.3, 1.0]", "[[0.1, 0.2, 0.3, 1.0]", "[[0.1,0.2,0.3,1.0]]", "[[0.1, 0.2, 0.3, 2.0]]", "hello"):
+    for bad in ("[[0.1, 0.2]]", "[0.1, 0.2, 0.3, 1.0]", "[[0.1, 0.2, 0.3, 1.0]", "[[0.1,0.2,0.3,1.0]]", "[[0.1, 0.2, 0.3, 2.0]]", "[[0.0, 0.0, 0.0, 0.5]]", "[[0.12, 0.0, 0.0, 1.0]]", "[[1.0, 0.0, 0.0, 1.0]]", "hello"):
         assert not g.matches(bad), bad
     assert g.is_prefix("[[-0.0") and not g.is_prefix("[[--")
     for _ in range(200):  # every complete sentence parses, and none is longer than max_length
         s = sample_sentence(g, rng, "0123456789.-[], ")
         assert len(s) <= g.max_length
         rows = parse_actions(s)
-        assert 1 <= len(rows) <= 8 and all(r[3] in (0.0, 1.0) or 0 <= r[3] < 2 for r in rows)
+        assert 1 <= len(rows) <= 8 and all(r[3] in (0.0, 1.0) and max(map(abs, r[:3])) < 0.1 for r in rows)
 
 
 def test_subtask_grammar_accepts_lists_that_parse():

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import UserInputError
+
 # --- paper constants (one place each) -------------------------------------------------------
 #: App. A.2: absolute cap on any translational component of a merged action (5 cm).
 MERGE_CAP = 0.05
@@ -43,7 +45,7 @@ AXIS_WORDS = {"x": ("forward", "backward"), "y": ("left", "right"), "z": ("up", 
 _MOTION_WORDS = {"x": ("forward", "backward"), "y": ("left", "right"), "z": ("upward", "downward")}
 
 
-class ActionParseError(ValueError):
+class ActionParseError(UserInputError):
     """Model or annotator text that is not a list of ``[dx, dy, dz, gripper]`` rows."""
 
 
@@ -120,8 +122,47 @@ def format_actions(chunk, decimals: int = DECIMALS) -> str:
     return "[" + ", ".join("[" + ", ".join(repr(round_value(v, decimals)) for v in r) + "]" for r in rows) + "]"
 
 
-_FENCE = re.compile(r"^\s*```[A-Za-z0-9_+-]*\s*\n?(.*?)\n?\s*```\s*$", re.S)
-_PREFIX = re.compile(r"^\s*[A-Za-z][A-Za-z0-9 _-]{0,40}:\s*")
+#: Ours (the paper's format is the guide, App. A.2): a parsed action moves at most this far on any
+#: axis (metres). Merged actions are capped at 5 cm (``MERGE_CAP``) and the kitchen moves 3 cm a
+#: step, so a larger value is malformed output, not an action; the constrained decoder
+#: (``constrained.ActionChunkGrammar``) writes only values below it.
+MAX_DISPLACEMENT = 0.1
+#: App. A.2: the gripper value of an action, 1 open and 0 closed (continuous logs are binarised
+#: when they are read, ``data.binarise_gripper``).
+GRIPPER_VALUES = (0.0, 1.0)
+
+_PREFIX = re.compile(r"[A-Za-z][A-Za-z0-9 _-]{0,40}:\s*")
+# a decimal number as Python or JSON writes one; no hex, no '_' digit groups, no nan or inf words
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+# the lexical pieces of a chunk: brackets, commas, whitespace, and any other run of characters
+_PIECE = re.compile(r"[\[\],]|\s+|[^\s\[\],]+")
+
+
+def unfence(body: str, tags: tuple[str, ...] | None = None) -> str | None:
+    """The inside of a Markdown code fence that is all of ``body`` (stripped), else None.
+
+    ``tags`` are the language tags allowed after the opening fence (None: any word). Linear in the
+    length of ``body``: a fence that is never closed is simply not a fence.
+    """
+    if len(body) < 6 or not (body.startswith("```") and body.endswith("```")):
+        return None
+    inner = body[3:-3]
+    i = 0
+    while i < len(inner) and (inner[i].isascii() and (inner[i].isalnum() or inner[i] in "_+-")):
+        i += 1
+    if i and (tags is None or inner[:i] in tags):
+        inner = inner[i:]
+    return inner.strip()
+
+
+def fenced_blocks(text: str, tags: tuple[str, ...] | None = None) -> list[str]:
+    """The insides of every closed Markdown code fence in ``text``, in order (linear time)."""
+    parts = text.split("```")
+    blocks = []
+    for k in range(1, len(parts) - 1, 2):  # odd pieces lie between an opening and a closing fence
+        block = unfence("```" + parts[k] + "```", tags)
+        blocks.append(block if block is not None else parts[k].strip())
+    return blocks
 
 
 def literal_list(body: str, text: str, name: str, kind: str, error: type = ActionParseError):
@@ -135,12 +176,71 @@ def literal_list(body: str, text: str, name: str, kind: str, error: type = Actio
         raise error(f"not {kind} ({type(exc).__name__}): {_quote(text)}") from None
 
 
-def parse_actions(text: str) -> list[list[float]]:
+def _chunk_rows(body: str, text: str) -> list[list[str]]:
+    """The number strings of a ``[[a, b, c, d], ...]`` literal, row by row (a one-pass scanner).
+
+    Accepts whitespace anywhere and a trailing comma after a value or a row; anything else that is
+    not this shape raises ``ActionParseError`` saying what was found where.
+    """
+    if not body.startswith("["):
+        raise ActionParseError(f"an action chunk must start with '[', got {_quote(text)}")
+    rows: list[list[str]] = []
+    row: list[str] | None = None
+    depth, closed, expect_value = 0, False, True  # expect_value: a value (or a closing bracket) may come next
+    for m in _PIECE.finditer(body):
+        piece = m.group(0)
+        if piece[0].isspace():
+            continue
+        if closed:
+            raise ActionParseError(f"not a Python list of lists (text after the chunk at character {m.start()}): {_quote(text)}")
+        if piece == "[":
+            if depth == 0:
+                depth = 1
+            elif depth == 1 and expect_value:
+                depth, row = 2, []
+            elif depth == 1:
+                raise ActionParseError(f"not a Python list of lists (a ',' is missing before row {len(rows)}): {_quote(text)}")
+            else:
+                raise ActionParseError(f"row {len(rows)} holds a list; a row is 4 numbers [dx, dy, dz, gripper]: {_quote(text)}")
+            expect_value = True
+        elif piece == "]":
+            if depth == 2:
+                rows.append(row)
+                depth, row, expect_value = 1, None, False
+            else:
+                depth, closed = 0, True
+        elif piece == ",":
+            if expect_value:
+                raise ActionParseError(f"not a Python list of lists (an empty value at character {m.start()}): {_quote(text)}")
+            expect_value = True
+        elif depth == 2:
+            if not expect_value:
+                raise ActionParseError(f"not a Python list of lists (a ',' is missing at character {m.start()}): {_quote(text)}")
+            row.append(piece)
+            expect_value = False
+        elif depth == 1:
+            if _NUMBER.fullmatch(piece):
+                raise ActionParseError(
+                    f"expected a list of rows, got one flat list of numbers (wrap a single action in another pair of brackets): {_quote(text)}"
+                )
+            raise ActionParseError(f"row {len(rows)} starts with {piece[:20]}, not a list [dx, dy, dz, gripper]: {_quote(text)}")
+    if not closed:
+        raise ActionParseError(f"not a Python list of lists (a ']' is missing at the end): {_quote(text)}")
+    return rows
+
+
+def parse_actions(text: str, max_displacement: float | None = MAX_DISPLACEMENT) -> list[list[float]]:
     """Parse a language action chunk back into rows of floats.
 
     Tolerant of whitespace, newlines, ints (``1`` for ``1.0``), a Markdown code fence, a trailing
-    comma and a short leading label such as ``Actions:``. Strict about shape: the result must be a
-    non-empty list of rows of exactly 4 finite numbers.
+    comma and a short leading label such as ``Actions:``. Strict about everything else (the paper's
+    format, App. A.2):
+
+    - a non-empty list of rows of exactly 4 decimal numbers (no ``0x10``, ``1_000``, ``nan``, quotes);
+    - dx, dy, dz finite and at most ``max_displacement`` metres in magnitude (None: no bound);
+    - the gripper exactly 0 or 1.
+
+    Runs in time linear in the length of ``text``.
 
     Raises:
         ActionParseError: quoting the offending text and saying what is wrong.
@@ -148,39 +248,38 @@ def parse_actions(text: str) -> list[list[float]]:
     if not isinstance(text, str):
         raise ActionParseError(f"expected the action chunk as text, got {type(text).__name__}")
     body = text.strip()
-    fence = _FENCE.match(body)
-    if fence:
-        body = fence.group(1).strip()
-    body = _PREFIX.sub("", body, count=1).strip()
-    fence = _FENCE.match(body)  # 'Actions: ```[[...]]```'
-    if fence:
-        body = fence.group(1).strip()
+    body = unfence(body) if unfence(body) is not None else body
+    label = _PREFIX.match(body)
+    if label:
+        body = body[label.end() :].strip()
+        body = unfence(body) if unfence(body) is not None else body  # 'Actions: ```[[...]]```'
     if not body:
         raise ActionParseError(f"no action chunk found in {_quote(text)}")
-    value = literal_list(body, text, "an action chunk", "a Python list of lists")
-    if not isinstance(value, list):
-        raise ActionParseError(f"expected a list of [dx, dy, dz, gripper] rows, got a {type(value).__name__}: {_quote(text)}")
-    if not value:
+    pieces = _chunk_rows(body, text)
+    if not pieces:
         raise ActionParseError(f"the action chunk is empty: {_quote(text)}")
-    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise ActionParseError(
-            f"expected a list of rows, got one flat list of {len(value)} numbers (wrap a single action "
-            f"in another pair of brackets): {_quote(text)}"
-        )
-    rows = []
-    for i, row in enumerate(value):
-        if not isinstance(row, list):
-            raise ActionParseError(f"row {i} is {row!r}, not a list [dx, dy, dz, gripper]: {_quote(text)}")
+    for i, row in enumerate(pieces):  # shape first, then numbers, then their ranges: the most basic fault is named
         if len(row) != 4:
             raise ActionParseError(f"row {i} has {len(row)} values, expected 4 [dx, dy, dz, gripper]: {_quote(text)}")
+    rows = []
+    for i, row in enumerate(pieces):
         out = []
-        for j, v in enumerate(row):
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise ActionParseError(f"row {i} value {j} is {v!r}, not a number: {_quote(text)}")
+        for j, piece in enumerate(row):
+            if not _NUMBER.fullmatch(piece):
+                raise ActionParseError(f"row {i} value {j} is {piece[:20]}, not a number: {_quote(text)}")
+            v = float(piece)
             if not math.isfinite(v):
-                raise ActionParseError(f"row {i} value {j} is {v!r}; actions must be finite: {_quote(text)}")
-            out.append(float(v))
+                raise ActionParseError(f"row {i} value {j} is {piece[:20]}; actions must be finite: {_quote(text)}")
+            out.append(v + 0.0)  # never -0.0
         rows.append(out)
+    for i, row in enumerate(rows):
+        for j, v in enumerate(row[:3]):
+            if max_displacement is not None and abs(v) > max_displacement:
+                raise ActionParseError(
+                    f"row {i} value {j} is {v!r} m; a displacement is at most {max_displacement} m in magnitude: {_quote(text)}"
+                )
+        if row[3] not in GRIPPER_VALUES:
+            raise ActionParseError(f"row {i} gripper is {row[3]!r}; it must be 0 (closed) or 1 (open): {_quote(text)}")
     return rows
 
 

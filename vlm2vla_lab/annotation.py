@@ -7,15 +7,17 @@ that step. ``AnnotatedTrajectory`` is one element of D_lan.
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .actions import DECIMALS, round_value
+from .actions import DECIMALS, fenced_blocks, round_value
+from .errors import UserInputError
 
 
-class AnnotationError(ValueError):
+class AnnotationError(UserInputError):
     """An annotation that cannot be used; the message names the step and field."""
 
 
@@ -86,8 +88,8 @@ class AnnotatedTrajectory:
             )
 
 
-_FENCE = re.compile(r"```(?:json|JSON|python)?\s*\n?(.*?)```", re.S)
 _KEYS = ("step_description", "reasoning", "main_movements", "actions")
+_FENCE_TAGS = ("json", "JSON", "python")
 
 
 def _quote(text: str, limit: int = 120) -> str:
@@ -95,8 +97,11 @@ def _quote(text: str, limit: int = 120) -> str:
 
 
 def _load_json(text: str):
-    """The first JSON value in ``text``: inside a code fence if there is one, else the first [ or {."""
-    candidates = [m.group(1) for m in _FENCE.finditer(text)] or [text]
+    """The first JSON value in ``text``: inside a code fence if there is one, else the first [ or {.
+
+    Linear in the length of ``text``; a value nested too deeply to decode is an ``AnnotationError``.
+    """
+    candidates = fenced_blocks(text, _FENCE_TAGS) or [text]
     decoder = json.JSONDecoder(strict=False)  # the paper's printed example wraps lines inside strings
     last_error = None
     for body in candidates:
@@ -108,6 +113,8 @@ def _load_json(text: str):
             return value
         except json.JSONDecodeError as exc:
             last_error = exc
+        except RecursionError:
+            raise AnnotationError(f"the annotation's JSON is nested too deeply to be a list of steps: {_quote(text)}") from None
     if last_error is not None:
         raise AnnotationError(f"the annotation is not valid JSON ({last_error.msg} at line {last_error.lineno} column {last_error.colno}): {_quote(text)}")
     raise AnnotationError(f"no JSON list of steps found in the annotation: {_quote(text)}")
@@ -166,11 +173,33 @@ def parse_annotation(text: str) -> list[Step]:
             if not isinstance(row, list) or len(row) != 4:
                 raise AnnotationError(f"{where}: field 'actions' row {j} is {row!r}; expected 4 numbers [dx, dy, dz, gripper]")
             for k, v in enumerate(row):
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-                    raise AnnotationError(f"{where}: field 'actions' row {j} value {k} is {v!r}, not a finite number")
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
+                    raise AnnotationError(f"{where}: field 'actions' row {j} value {k} is {repr(v)[:40]}, not a finite number")
             rows.append([float(v) for v in row])
         steps.append(Step(_collapse(desc), _collapse(d.get("reasoning", "")), _collapse(d.get("main_movements", "")), rows))
     return steps
+
+
+def _finite(v) -> bool:
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:  # an int too large for a float
+        return False
+
+
+def _step_array(step: Step, i: int) -> np.ndarray:
+    """A step's actions as a finite (n, 4) float array, or ``AnnotationMismatch`` saying what is wrong."""
+    where = f"step {i} ({step.step_description!r})"
+    try:
+        got = np.asarray(step.actions, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise AnnotationMismatch(f"{where}: actions are not rows of 4 numbers ({exc})") from None
+    if got.ndim != 2 or got.shape[1] != 4:
+        raise AnnotationMismatch(f"{where}: actions must be rows of 4 numbers [dx, dy, dz, gripper], got shape {got.shape}")
+    if not np.isfinite(got).all():
+        j, k = (int(x) for x in np.argwhere(~np.isfinite(got))[0])
+        raise AnnotationMismatch(f"{where}: action {j} value {k} is {got[j, k]}; actions must be finite")
+    return got
 
 
 def validate_annotation(steps: list[Step], trajectory, decimals: int = DECIMALS) -> list[Step]:
@@ -194,7 +223,7 @@ def validate_annotation(steps: list[Step], trajectory, decimals: int = DECIMALS)
             raise AnnotationMismatch(
                 f"step {i} ({step.step_description!r}) action {j} goes past the end of the trajectory: the annotation has {total} actions, {total - len(logged)} more than the {len(logged)} logged"
             )
-        got = np.asarray(step.actions, dtype=np.float64)
+        got = _step_array(step, i)
         bad = np.flatnonzero((np.abs(got - logged[t : t + n]) > tol).any(axis=1))
         if bad.size:
             j = int(bad[0])

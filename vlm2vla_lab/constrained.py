@@ -11,7 +11,8 @@ always ends in a complete sentence: a format failure cannot happen (``tests/test
 Two grammars, the two outputs the hierarchical policy must parse:
 
 - ``ActionChunkGrammar``: ``[[dx, dy, dz, gripper], ...]`` exactly as ``actions.format_actions``
-  writes it (1 to ``max_rows`` rows, ``-d.ddd`` numbers, the gripper 0 or 1 with up to 3 decimals);
+  writes it and ``actions.parse_actions`` accepts it (1 to ``max_rows`` rows; displacements
+  ``-0.0dd``, below 0.1 m, ``actions.MAX_DISPLACEMENT``; the gripper 0 or 1, as ``1.0``);
   with a ``TokenActionCodec`` the digits are the codec's tokens (actions as tokens, App. A.3).
 - ``SubtaskListGrammar``: a Python list of quoted subtask names (``['Move to the Carrot', ...]``),
   as the subtask examples' targets are written (``repr`` of a list of strings).
@@ -104,17 +105,17 @@ class ActionChunkGrammar(CharGrammar):
                 return ("int", row, 3, 1) if ch in "01" else None
             if ch == "-":
                 return ("minus", row, field, 0)
-            return ("int", row, field, 1) if ch in _DIGITS else None
+            return ("int", row, field, 1) if ch == "0" else None
         if kind == "minus":
-            return ("int", row, field, 1) if ch in _DIGITS else None
-        if kind == "int":  # one integer digit (|value| < 10 m): then the point or the end of the number
+            return ("int", row, field, 1) if ch == "0" else None
+        if kind == "int":  # the integer digit: then the point or the end of the number
             if ch == ".":
                 return ("point", row, field, 0)
             return self._number_done(row, field, ch)
-        if kind == "point":
-            return ("frac", row, field, 1) if ch in _DIGITS else None
+        if kind == "point":  # the first decimal is 0: a displacement below 0.1 m, a gripper of 0 or 1
+            return ("frac", row, field, 1) if ch == "0" else None
         if kind == "frac":
-            if ch in _DIGITS and n < self.max_decimals:
+            if n < self.max_decimals and ch in ("0" if field == 3 else _DIGITS):
                 return ("frac", row, field, n + 1)
             return self._number_done(row, field, ch)
         if kind == "space":

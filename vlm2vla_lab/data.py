@@ -7,6 +7,18 @@ A trajectory is tau = {(o_t, a_t)} with a main-task instruction L (paper Sec. 3.
   (+x forward, +y left, +z up), gripper 1 open / 0 closed. 7-D Bridge V2 actions
   [dx, dy, dz, droll, dpitch, dyaw, gripper] are reduced to columns [0, 1, 2, 6].
 
+What a ``Trajectory`` accepts (checked on construction, ``TrajectoryError`` otherwise):
+
+- real numbers only (no complex, string or boolean arrays), all finite;
+- displacements of at most ``actions.MAX_DISPLACEMENT`` (0.1 m) per action and axis: a larger one
+  is almost always a unit mix-up (centimetres, or absolute positions instead of deltas);
+- a gripper of exactly 0 or 1, the paper's format (App. A.2). A continuous gripper log, such as
+  Bridge V2's raw channel, is binarised when it is read (``binarise_gripper``, threshold
+  ``GRIPPER_THRESHOLD``) and its raw values are kept in ``metadata['raw_gripper']``; otherwise every
+  tiny change of the value would cut a merged action chunk (``actions.merge_chunk``);
+- uint8 RGB frames of at least 1 x 1 pixel. Arrays are copied, so changing the caller's array later
+  never changes the trajectory.
+
 Formats:
 
 - Bridge V2 raw folders (``images0/im_0.jpg ...``, ``policy_out.pkl``, ``lang.txt``):
@@ -27,11 +39,22 @@ from pathlib import Path
 
 import numpy as np
 
+from .actions import GRIPPER_VALUES, MAX_DISPLACEMENT
+from .errors import UserInputError
+
 #: Bridge V2 7-D action columns kept for the 4-DoF robot: dx, dy, dz, gripper (App. A.1).
 BRIDGE_ACTION_COLUMNS = (0, 1, 2, 6)
+#: Ours (the paper gives none): a continuous gripper value at or above this is open (1), below it
+#: closed (0). Bridge V2 logs the commanded opening in [0, 1], 1 open.
+GRIPPER_THRESHOLD = 0.5
 
 
-class TrajectoryError(ValueError):
+def binarise_gripper(values, threshold: float = GRIPPER_THRESHOLD) -> np.ndarray:
+    """Gripper values mapped to the paper's {0, 1}: 1.0 where ``value >= threshold``, else 0.0."""
+    return (np.asarray(values, dtype=np.float64) >= threshold).astype(np.float64)
+
+
+class TrajectoryError(UserInputError):
     """A trajectory whose arrays or files are malformed; the message says which and how."""
 
 
@@ -81,9 +104,20 @@ class Trajectory:
             bad = np.argwhere(~np.isfinite(self.actions))[0]
             raise TrajectoryError(f"trajectory {tid!r}: action {bad[0]} value {bad[1]} is {self.actions[tuple(bad)]}; actions must be finite")
         grip = self.actions[:, 3]
-        if ((grip < 0) | (grip > 1)).any():
-            i = int(np.argmax((grip < 0) | (grip > 1)))
-            raise TrajectoryError(f"trajectory {tid!r}: gripper of action {i} is {grip[i]}; it must lie in [0, 1] (1 open, 0 closed)")
+        bad_grip = ~np.isin(grip, GRIPPER_VALUES)
+        if bad_grip.any():
+            i = int(np.argmax(bad_grip))
+            raise TrajectoryError(
+                f"trajectory {tid!r}: gripper of action {i} is {grip[i]}; it must be 0 (closed) or 1 (open) "
+                f"(binarise a continuous log with data.binarise_gripper)"
+            )
+        big = np.abs(self.actions[:, :3]) > MAX_DISPLACEMENT
+        if big.any():
+            i, k = (int(x) for x in np.argwhere(big)[0])
+            raise TrajectoryError(
+                f"trajectory {tid!r}: action {i} moves {self.actions[i, k]} m along {'xyz'[k]}; one action moves at most "
+                f"{MAX_DISPLACEMENT} m (are these centimetres, or absolute positions instead of displacements?)"
+            )
         n = len(self.images)
         if n not in (t, t + 1):
             raise TrajectoryError(
@@ -114,9 +148,13 @@ def _json_default(obj):
 
 def _as_actions(actions, tid) -> np.ndarray:
     try:
-        arr = np.asarray(actions, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+        raw = np.asarray(actions)
+    except (TypeError, ValueError) as exc:  # ragged rows
         raise TrajectoryError(f"trajectory {tid!r}: actions are not a numeric array ({exc})") from None
+    if raw.dtype.kind not in "iuf" and raw.size:
+        kind = {"c": "complex", "b": "boolean", "U": "text", "S": "bytes", "O": "Python objects"}.get(raw.dtype.kind, str(raw.dtype))
+        raise TrajectoryError(f"trajectory {tid!r}: actions are not a numeric array (they hold {kind}); use real numbers")
+    arr = np.array(raw, dtype=np.float64)  # a copy: later changes to the caller's array do not reach us
     if arr.ndim == 1 and arr.size == 0:
         arr = arr.reshape(0, 4)
     if arr.ndim != 2:
@@ -131,7 +169,8 @@ def _as_actions(actions, tid) -> np.ndarray:
 
 
 def _as_images(images, tid) -> np.ndarray:
-    if isinstance(images, (list, tuple)):
+    fresh = isinstance(images, (list, tuple))  # stacked here: already our own copy
+    if fresh:
         frames = [np.asarray(im.convert("RGB")) if hasattr(im, "convert") else np.asarray(im) for im in images]
         shapes = {f.shape for f in frames}
         if len(shapes) > 1:
@@ -142,7 +181,9 @@ def _as_images(images, tid) -> np.ndarray:
         raise TrajectoryError(f"trajectory {tid!r}: images must be (N, H, W, 3) RGB, got shape {arr.shape}")
     if arr.dtype != np.uint8:
         raise TrajectoryError(f"trajectory {tid!r}: images must be uint8, got {arr.dtype}")
-    return arr
+    if len(arr) and (arr.shape[1] == 0 or arr.shape[2] == 0):
+        raise TrajectoryError(f"trajectory {tid!r}: images are {arr.shape[1]} x {arr.shape[2]} pixels; frames need at least 1 x 1")
+    return arr if fresh else arr.copy()  # the caller keeps its array; ours does not change with it
 
 
 # --- Bridge V2 raw folders -------------------------------------------------------------------
@@ -154,12 +195,19 @@ def _frame_index(path: Path) -> int:
     return int(m.group(1))
 
 
-def read_bridge_trajectory(folder: str | os.PathLike, camera: str = "images0", trajectory_id: str | None = None) -> Trajectory:
+def read_bridge_trajectory(folder: str | os.PathLike, camera: str = "images0", trajectory_id: str | None = None,
+                           gripper_threshold: float = GRIPPER_THRESHOLD) -> Trajectory:
     """Read one Bridge V2 raw trajectory folder.
 
     Expects ``<folder>/<camera>/im_0.jpg ...``, ``<folder>/policy_out.pkl`` (a list of per-step dicts
     whose ``actions`` entry has 7 floats) and ``<folder>/lang.txt`` whose first line is the
-    instruction. Actions are reduced to [dx, dy, dz, gripper].
+    instruction (UTF-8; a byte-order mark is dropped). Actions are reduced to [dx, dy, dz, gripper];
+    the continuous gripper channel is binarised at ``gripper_threshold`` (``binarise_gripper``) and
+    its raw values are kept in ``metadata['raw_gripper']``.
+
+    Raises:
+        TrajectoryError: naming the file and what is wrong with it (missing, not UTF-8, a frame
+            that cannot be decoded, steps without 7 action values, ...).
     """
     from PIL import Image
 
@@ -170,7 +218,10 @@ def read_bridge_trajectory(folder: str | os.PathLike, camera: str = "images0", t
     lang = folder / "lang.txt"
     if not lang.exists():
         raise TrajectoryError(f"{folder}: lang.txt is missing (its first line is the instruction)")
-    lines = lang.read_text(encoding="utf-8").splitlines()
+    try:
+        lines = lang.read_text(encoding="utf-8-sig").splitlines()  # -sig: a byte-order mark is not part of the instruction
+    except UnicodeDecodeError as exc:
+        raise TrajectoryError(f"{lang} is not UTF-8 text (byte {exc.start} is {exc.object[exc.start:exc.start + 1]!r}); save it as UTF-8") from None
     instruction = lines[0].strip() if lines else ""
     if not instruction:
         raise TrajectoryError(f"{lang}: the first line is empty; it must hold the instruction")
@@ -188,7 +239,10 @@ def read_bridge_trajectory(folder: str | os.PathLike, camera: str = "images0", t
     for t, step in enumerate(steps):
         if not isinstance(step, dict) or "actions" not in step:
             raise TrajectoryError(f"{pkl}: step {t} has no 'actions' key")
-        a = np.asarray(step["actions"], dtype=np.float64).reshape(-1)
+        try:
+            a = np.asarray(step["actions"], dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise TrajectoryError(f"{pkl}: step {t} actions are not 7 numbers ({exc})") from None
         if a.shape != (7,):
             raise TrajectoryError(f"{pkl}: step {t} has {a.size} action values, expected 7")
         rows.append(a)
@@ -200,8 +254,18 @@ def read_bridge_trajectory(folder: str | os.PathLike, camera: str = "images0", t
     if indices != list(range(len(files))):
         missing = sorted(set(range(max(indices, default=-1) + 1)) - set(indices))
         raise TrajectoryError(f"{cam}: frames are not contiguous from im_0 (missing {missing[:5]})")
-    images = [np.asarray(Image.open(p).convert("RGB")) for p in files]
-    return Trajectory(images, np.stack(rows), instruction, tid, {"source": "bridge_v2", "path": folder.name})
+    images = []
+    for p in files:
+        try:
+            with Image.open(p) as im:
+                images.append(np.asarray(im.convert("RGB")))
+        except (OSError, SyntaxError, ValueError) as exc:  # truncated or not an image (PIL raises OSError, sometimes SyntaxError)
+            raise TrajectoryError(f"{p}: the image cannot be read ({type(exc).__name__}: {exc}); re-export the frame or drop the trajectory") from None
+    actions = np.stack(rows)[:, list(BRIDGE_ACTION_COLUMNS)]
+    raw_gripper = actions[:, 3].copy()
+    actions[:, 3] = binarise_gripper(raw_gripper, gripper_threshold)
+    meta = {"source": "bridge_v2", "path": folder.name, "gripper_threshold": gripper_threshold, "raw_gripper": raw_gripper.tolist()}
+    return Trajectory(images, actions, instruction, tid, meta)
 
 
 def write_bridge_trajectory(traj: Trajectory, folder: str | os.PathLike, camera: str = "images0") -> Path:
@@ -233,8 +297,10 @@ class BridgeFolder:
     trajectory_id: str
     camera: str = "images0"
 
+    gripper_threshold: float = GRIPPER_THRESHOLD
+
     def load(self) -> Trajectory:
-        return read_bridge_trajectory(self.path, self.camera, trajectory_id=self.trajectory_id)
+        return read_bridge_trajectory(self.path, self.camera, trajectory_id=self.trajectory_id, gripper_threshold=self.gripper_threshold)
 
 
 def bridge_folders(root: str | os.PathLike, camera: str = "images0") -> list[BridgeFolder]:

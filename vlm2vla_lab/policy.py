@@ -97,14 +97,17 @@ def parse_verifier_json(text: str) -> dict:
     Raises:
         VerifierParseError: no JSON object, invalid JSON, or ``success`` missing or not a boolean.
     """
-    quoted = (text or "")[:200]
-    match = re.search(r"\{.*\}", text or "", re.S)
-    if not match:
+    text = text if isinstance(text, str) else ""
+    quoted = text[:200]
+    first, last = text.find("{"), text.rfind("}")  # the outermost braces (linear, unlike a greedy regex)
+    if first < 0 or last < first:
         raise VerifierParseError(f"the verifier's answer holds no JSON object: {quoted!r}")
     try:
-        value = json.loads(match.group(0))
+        value = json.loads(text[first : last + 1])
     except json.JSONDecodeError as exc:
         raise VerifierParseError(f"the verifier's JSON is invalid ({exc.msg} at character {exc.pos}): {quoted!r}") from None
+    except RecursionError:
+        raise VerifierParseError(f"the verifier's JSON is nested too deeply: {quoted!r}") from None
     if not isinstance(value, dict) or "success" not in value:
         raise VerifierParseError(f"the verifier's JSON has no 'success' field: {quoted!r}")
     if not isinstance(value["success"], bool):

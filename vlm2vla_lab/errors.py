@@ -1,0 +1,20 @@
+"""The project's own exceptions for input a user can fix.
+
+Every error a user can cause (a malformed trajectory or annotation, unparseable model output, a
+run folder made with other settings) is a ``UserInputError``: its message says what is wrong and
+what to do, in one line. The command line prints that line and exits with status 2; anything else
+that escapes is a bug and keeps its traceback.
+"""
+from __future__ import annotations
+
+
+class UserInputError(ValueError):
+    """Input that cannot be used as given; the message names it and says what is allowed."""
+
+
+class SettingsMismatch(UserInputError):
+    """A folder that holds work made with other settings than the ones asked for now.
+
+    Resumable jobs (demos, relabel, pretrain, finetune, run_suite) raise it instead of mixing
+    results made two ways; use the same settings, another folder, or delete the old one.
+    """
