@@ -7,7 +7,7 @@ from vlm2vla_lab.annotation import AnnotationError, AnnotationMismatch, parse_an
 from vlm2vla_lab.paper_examples import OPEN_POT_ANNOTATION, OPEN_POT_INSTRUCTION
 from vlm2vla_lab.prompts import ANNOTATOR_PROMPT
 from vlm2vla_lab.relabel import (
-    GoogleGenAIBackend, LLMAnnotator, RuleAnnotator, annotate_trajectory, annotator_prompt, boundary_f1, load_dlan, parse_instruction, relabel,
+    annotator_settings, GoogleGenAIBackend, LLMAnnotator, RuleAnnotator, annotate_trajectory, annotator_prompt, boundary_f1, load_dlan, parse_instruction, relabel,
 )
 from vlm2vla_lab.synthetic import synthetic_trajectories, trajectory_from_steps
 
@@ -215,6 +215,9 @@ class Interrupting:
             raise KeyboardInterrupt
         return self.inner.annotate(t)
 
+    def settings(self):  # it writes what the rule annotator writes
+        return annotator_settings(self.inner)
+
 
 class FailingOn:
     name = "rule"
@@ -227,20 +230,29 @@ class FailingOn:
             raise AnnotationError(f"the annotator could not segment {t.trajectory_id}")
         return self.inner.annotate(t)
 
+    def settings(self):
+        return annotator_settings(self.inner)
+
 
 def test_interrupted_relabel_resumes_without_loss_or_duplicates(tmp_path, small_trajectories):
     out = tmp_path / "dlan"
     with pytest.raises(KeyboardInterrupt):
         relabel(small_trajectories, Interrupting(8), out, shard_size=3, progress=False)
     first = load_dlan(out)
-    assert len(first) == 7  # two whole shards, and the 7th annotation written on the way out
+    assert len(first) == 6  # two whole shards; the 7th annotation is staged, not lost
+    assert len(list((out / "staging").glob("*.pkl"))) == 1
     (out / "data" / "shard-00009.parquet.tmp").write_bytes(b"half a shard")  # a hard kill mid-write
-    report = relabel(small_trajectories, RuleAnnotator(), out, shard_size=3, progress=False)
-    assert report.skipped == 7 and report.written == 5 and report.failed == 0
+    counting = Interrupting(10**9)
+    report = relabel(small_trajectories, counting, out, shard_size=3, progress=False)
+    assert report.skipped == 6 and report.written == 6 and report.failed == 0
+    assert counting.calls == 5  # the staged one was not annotated again
     ids = [a.trajectory_id for a in load_dlan(out)]
-    assert sorted(ids) == sorted(t.trajectory_id for t in small_trajectories)
-    assert len(ids) == len(set(ids))
-    assert not list((out / "data").glob("*.tmp"))
+    assert ids == [t.trajectory_id for t in small_trajectories]  # input order, no duplicates
+    assert not list((out / "data").glob("*.tmp")) and not list((out / "staging").glob("*.pkl"))
+    clean = tmp_path / "clean"
+    relabel(small_trajectories, RuleAnnotator(), clean, shard_size=3, progress=False)
+    for a, b in zip(sorted((out / "data").iterdir()), sorted((clean / "data").iterdir()), strict=True):
+        assert a.name == b.name and a.read_bytes() == b.read_bytes()  # as if never interrupted
     again = relabel(small_trajectories, RuleAnnotator(), out, shard_size=3, progress=False)
     assert again.written == 0 and again.skipped == 12
 

@@ -18,3 +18,9 @@ class SettingsMismatch(UserInputError):
     Resumable jobs (demos, relabel, pretrain, finetune, run_suite) raise it instead of mixing
     results made two ways; use the same settings, another folder, or delete the old one.
     """
+
+
+class UnknownName(UserInputError, KeyError):
+    """A name (task, preset, policy kind, ...) that is not one of the known ones; the message lists them."""
+
+    __str__ = BaseException.__str__  # the message as written, not quoted as KeyError would

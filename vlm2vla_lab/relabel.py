@@ -13,10 +13,14 @@ resumably; ``load_dlan`` reads it back.
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import os
+import pickle
 import re
 import time
+import zlib
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +30,9 @@ import numpy as np
 from .actions import DECIMALS, DIRECTION_THRESHOLD, describe_motion, format_actions
 from .annotation import AnnotatedTrajectory, AnnotationError, AnnotationMismatch, Step, parse_annotation, validate_annotation
 from .data import Trajectory
+from .errors import SettingsMismatch, UserInputError
 from .prompts import ANNOTATOR_PROMPT
+from .storage import TMP_SUFFIX, append_jsonl, atomic_path, check_settings, read_jsonl, rewrite_jsonl
 
 __all__ = [
     "AnnotationError", "AnnotationMismatch", "Step", "parse_annotation", "validate_annotation",
@@ -390,23 +396,58 @@ def dlan_features():
             "observations": datasets.Sequence(datasets.Image()),
             "annotator": datasets.Value("string"),
             "metadata": datasets.Value("string"),
+            "fingerprint": datasets.Value("string"),  # trajectory_fingerprint of the source trajectory
         }
     )
 
 
 def _dlan_row(traj: Trajectory, steps: list[Step], annotator_name: str) -> dict:
-    from PIL import Image
-
-    obs = [Image.fromarray(traj.frame(s.start)) for s in steps] + [Image.fromarray(traj.frame(traj.num_steps))]
+    """One D_lan row; observations stay arrays until the shard is written (``_shard_rows``)."""
     return {
         "trajectory_id": traj.trajectory_id,
         "instruction": traj.instruction,
         # keep the logged values at full precision; the annotator's copy matched them at 3 decimals
         "steps": [dict(s.to_dict(), actions=traj.actions[s.start : s.end].tolist()) for s in steps],
-        "observations": obs,
+        "observations": [traj.frame(s.start) for s in steps] + [traj.frame(traj.num_steps)],
         "annotator": annotator_name,
         "metadata": json.dumps(traj.metadata, default=lambda o: o.item() if hasattr(o, "item") else str(o)),
+        "fingerprint": trajectory_fingerprint(traj),
     }
+
+
+def _shard_rows(rows: list[dict]) -> list[dict]:
+    from PIL import Image
+
+    return [dict(r, observations=[Image.fromarray(np.asarray(o)) for o in r["observations"]]) for r in rows]
+
+
+def trajectory_fingerprint(traj: Trajectory) -> str:
+    """A short hash of what a trajectory is (instruction, actions, frames): D_lan rows record it, so
+    that a resumed ``relabel`` notices when an id now names a different trajectory."""
+    h = hashlib.blake2b(digest_size=12)
+    h.update(traj.instruction.encode("utf-8"))
+    h.update(np.ascontiguousarray(traj.actions, dtype=np.float64).tobytes())
+    h.update(repr(traj.images.shape).encode())
+    h.update(np.ascontiguousarray(traj.images).tobytes())
+    return h.hexdigest()
+
+
+def annotator_settings(annotator) -> dict:
+    """What defines an annotator's output, for ``relabel.json``: its ``settings()`` if it has one,
+    else its name, type, and the plain fields of a dataclass (counters left out), and its backend's
+    model and temperature when it has a backend."""
+    if hasattr(annotator, "settings"):
+        return dict(annotator.settings())
+    out = {"name": getattr(annotator, "name", type(annotator).__name__), "type": type(annotator).__name__}
+    if dataclasses.is_dataclass(annotator):
+        for f in dataclasses.fields(annotator):
+            value = getattr(annotator, f.name)
+            if f.name not in ("attempts", "retries") and isinstance(value, (int, float, str, bool, type(None))):
+                out[f.name] = value
+    backend = getattr(annotator, "backend", None)
+    if backend is not None:
+        out["backend"] = {k: getattr(backend, k) for k in ("model", "temperature") if hasattr(backend, k)} or type(backend).__name__
+    return out
 
 
 @dataclass
@@ -424,22 +465,42 @@ class RelabelReport:
         return f"relabel -> {self.out_dir}: {self.written} written, {self.skipped} already done, {self.failed} failed ({self.seconds:.1f} s)"
 
 
-def _shard_ids(path: Path) -> list[str]:
+#: Version of the D_lan folder layout, recorded in ``relabel.json`` and checked on resume.
+DLAN_FORMAT = 2
+
+
+def _shard_index(path: Path) -> dict[str, str]:
+    """trajectory id -> fingerprint of the rows of one finished shard."""
     import pyarrow.parquet as pq
 
-    return pq.read_table(path, columns=["trajectory_id"]).column("trajectory_id").to_pylist()
+    table = pq.read_table(path, columns=["trajectory_id", "fingerprint"])
+    return dict(zip(table.column("trajectory_id").to_pylist(), table.column("fingerprint").to_pylist()))
 
 
-def _read_failures(path: Path) -> dict:
-    out = {}
-    if path.exists():
-        for line in path.read_text(encoding="utf-8").splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut short by an interruption
-            out[rec["trajectory_id"]] = rec["reason"]
-    return out
+class _Staging:
+    """Annotated rows kept one file each (``out/staging/<hash>.pkl``) until their shard is written."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def path(self, tid: str) -> Path:
+        return self.folder / (hashlib.blake2b(tid.encode("utf-8"), digest_size=10).hexdigest() + ".pkl")
+
+    def put(self, row: dict) -> None:
+        with atomic_path(self.path(row["trajectory_id"])) as tmp:
+            tmp.write_bytes(zlib.compress(pickle.dumps(row, protocol=pickle.HIGHEST_PROTOCOL), 1))
+
+    def get(self, tid: str) -> dict | None:
+        path = self.path(tid)
+        if not path.exists():
+            return None
+        row = pickle.loads(zlib.decompress(path.read_bytes()))
+        return row if row["trajectory_id"] == tid else None
+
+    def drop(self, tids) -> None:
+        for tid in tids:
+            self.path(tid).unlink(missing_ok=True)
 
 
 def relabel(
@@ -454,48 +515,72 @@ def relabel(
     """Annotate trajectories into D_lan under ``out_dir``, resumably.
 
     Layout: ``out_dir/data/shard-NNNNN.parquet`` (one row per annotated trajectory, loadable with
-    ``datasets.load_dataset('parquet', data_files=...)``) and ``out_dir/failures.jsonl``
-    (trajectory id and reason for each one that could not be annotated). A shard is written to a
-    temporary file and renamed, so a shard on disk is always whole; after an interruption the run
-    resumes by skipping every trajectory already in a shard (and, unless ``retry_failed``, those
-    recorded as failed). On Ctrl-C the annotations in memory are written before the run stops; after
-    a hard kill at most ``shard_size`` of them are redone. Nothing is ever duplicated.
+    ``datasets.load_dataset('parquet', data_files=...)``), ``out_dir/failures.jsonl`` (trajectory
+    id and reason for each one that could not be annotated) and ``out_dir/relabel.json`` (the
+    annotator's settings).
+
+    Nothing is lost and nothing is mixed:
+
+    - each annotation is kept at once in ``out_dir/staging/`` (written atomically), so a Ctrl-C or a
+      kill at any moment loses at most the trajectory being annotated; a shard is written whole
+      (temporary file, then rename) from ``shard_size`` of them, in input order;
+    - a rerun skips the trajectories already in a shard (and, unless ``retry_failed``, those recorded
+      as failed), takes the staged ones back without annotating them again, and writes the same
+      shards, byte for byte, as an uninterrupted run;
+    - a rerun with another annotator or annotator settings raises ``SettingsMismatch`` before any
+      work (another ``shard_size`` only groups the rows still to write differently); so does an id whose trajectory is not the one annotated
+      under it before (rows record a ``fingerprint`` of the trajectory; lazy references are checked
+      when they are read, so the ones skipped unread are not).
 
     Args:
         trajectories: ``Trajectory`` objects, or lazy references with ``trajectory_id`` and
             ``load()`` (e.g. ``data.bridge_folders(root)``), which are read only when needed; one
             that fails to load is recorded as a failure.
-        annotator: anything with ``annotate(trajectory) -> list[Step]`` (and optionally ``name``).
+        annotator: anything with ``annotate(trajectory) -> list[Step]`` (and optionally ``name``
+            and ``settings()``).
     """
+    import datasets
     from tqdm.auto import tqdm
 
+    if isinstance(shard_size, bool) or not isinstance(shard_size, int) or shard_size < 1:
+        raise UserInputError(f"shard_size must be an integer >= 1, got {shard_size!r}")
     out = Path(out_dir).expanduser()
     data_dir = out / "data"
+    if not (out / "relabel.json").exists() and any(data_dir.glob("*.parquet")):
+        raise SettingsMismatch(f"{out} holds D_lan shards but no relabel.json (an older layout); use another folder or delete it")
+    name = getattr(annotator, "name", type(annotator).__name__)
+    check_settings(out, {"format": DLAN_FORMAT, "annotator": annotator_settings(annotator)},
+                   name="relabel.json", what="D_lan")
     data_dir.mkdir(parents=True, exist_ok=True)
-    for tmp in data_dir.glob("*.tmp"):
-        tmp.unlink()  # a shard cut short by an interruption; its trajectories are redone
+    for tmp in data_dir.glob("*" + TMP_SUFFIX):
+        tmp.unlink()  # a shard cut short by a kill; its rows are still staged
     shards = sorted(data_dir.glob("shard-*.parquet"))
-    done = {tid for p in shards for tid in _shard_ids(p)}
+    done = {tid: fp for p in shards for tid, fp in _shard_index(p).items()}
     fail_path = out / "failures.jsonl"
-    previous_failures = _read_failures(fail_path)
-    skip = done | (set() if retry_failed else set(previous_failures))
+    failure_records = read_jsonl(fail_path)
+    rewrite_jsonl(fail_path, failure_records)  # without a line cut short by a kill
+    previous_failures = {r["trajectory_id"]: r for r in failure_records}
+    staging = _Staging(out / "staging")
+    staging.drop(done)  # rows staged before a kill that came just after their shard was written
+    prechecked = isinstance(trajectories, Sequence)
+    if prechecked:  # check what can be checked before any work
+        for traj in trajectories:
+            if isinstance(traj, Trajectory):
+                _check_same(out, traj, done, previous_failures)
     next_shard = 1 + max((int(p.stem.split("-")[1]) for p in shards), default=-1)
     report = RelabelReport(out)
     t0 = time.perf_counter()
     buffer: list[dict] = []
     seen: set[str] = set()
-    name = getattr(annotator, "name", type(annotator).__name__)
 
     def flush():
         nonlocal next_shard, buffer
         if not buffer:
             return
-        import datasets
-
         path = data_dir / f"shard-{next_shard:05d}.parquet"
-        tmp = path.with_name(path.name + ".tmp")
-        datasets.Dataset.from_list(buffer, features=dlan_features()).to_parquet(str(tmp))
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            datasets.Dataset.from_list(_shard_rows(buffer), features=dlan_features()).to_parquet(str(tmp))
+        staging.drop(r["trajectory_id"] for r in buffer)
         next_shard += 1
         report.written += len(buffer)
         buffer = []
@@ -505,37 +590,49 @@ def relabel(
         for traj in bar:
             tid = traj.trajectory_id
             if tid in seen:
-                raise ValueError(f"trajectory id {tid!r} appears twice in the input; ids must be unique to resume safely")
+                raise UserInputError(f"trajectory id {tid!r} appears twice in the input; ids must be unique to resume safely")
             seen.add(tid)
-            if tid in skip:
+            if tid in done or (tid in previous_failures and not retry_failed):
+                if isinstance(traj, Trajectory) and not prechecked:
+                    _check_same(out, traj, done, previous_failures)
                 report.skipped += 1
                 continue
-            try:
-                if not isinstance(traj, Trajectory):
-                    traj = traj.load()
-                steps = annotator.annotate(traj)
-                steps = validate_annotation(steps, traj)
-            except Exception as exc:  # recorded, not fatal: one bad trajectory must not stop a long run
-                reason = f"{type(exc).__name__}: {exc}"
-                report.failed += 1
-                report.failures[tid] = reason
-                with open(fail_path, "a", encoding="utf-8") as fh:
-                    fh.write(json.dumps({"trajectory_id": tid, "reason": reason}) + "\n")
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                continue
-            buffer.append(_dlan_row(traj, steps, name))
+            row = staging.get(tid)
+            if row is None:
+                try:
+                    if not isinstance(traj, Trajectory):
+                        traj = traj.load()
+                    steps = annotator.annotate(traj)
+                    steps = validate_annotation(steps, traj)
+                except Exception as exc:  # recorded, not fatal: one bad trajectory must not stop a long run
+                    reason = f"{type(exc).__name__}: {exc}"
+                    report.failed += 1
+                    report.failures[tid] = reason
+                    fp = trajectory_fingerprint(traj) if isinstance(traj, Trajectory) else None
+                    append_jsonl(fail_path, {"trajectory_id": tid, "reason": reason, "fingerprint": fp}, sync=True)
+                    continue
+                row = _dlan_row(traj, steps, name)
+                staging.put(row)
+            elif isinstance(traj, Trajectory) and row["fingerprint"] != trajectory_fingerprint(traj):
+                raise SettingsMismatch(f"{out}: the annotation staged for {tid!r} was made from another trajectory of that id; use another folder or delete it")
+            buffer.append(row)
             if len(buffer) >= shard_size:
                 flush()
             bar.set_postfix(written=report.written + len(buffer), failed=report.failed, refresh=False)  # shown at the next tick, with the count
-    except KeyboardInterrupt:
-        flush()  # keep what was annotated; the next run resumes after it
-        raise
+        flush()
     finally:
         bar.close()
-    flush()
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def _check_same(out: Path, traj: Trajectory, done: dict, failures: dict) -> None:
+    """Raise ``SettingsMismatch`` when ``out`` holds a row (or failure) for this id made from another trajectory."""
+    tid = traj.trajectory_id
+    old = done.get(tid) or (failures.get(tid) or {}).get("fingerprint")
+    if old is not None and old != trajectory_fingerprint(traj):
+        raise SettingsMismatch(f"{out} holds {tid!r} annotated from another trajectory of that id (other actions, frames or "
+                               "instruction, e.g. demonstrations made with another image size); use another folder or delete it")
 
 
 def load_dlan(out_dir: str | os.PathLike) -> list[AnnotatedTrajectory]:

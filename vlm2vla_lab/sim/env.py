@@ -27,6 +27,7 @@ try:
 except ImportError as exc:  # pragma: no cover
     raise ImportError("the simulator needs gymnasium and mujoco: pip install 'vlm2vla-lab[sim]'") from exc
 
+from ..errors import UserInputError
 from .scene import CARDS, COLOUR_RGBA, CONTAINERS, FINGER_OPEN, OBJECT_COLOURS, OBJECTS, WORKSPACE, build_scene_xml, _parked
 from .tasks import APPROACH_DISTANCE, LIFT_HEIGHT, Episode, Trial, get_task
 
@@ -68,6 +69,8 @@ class KitchenEnv(gym.Env):
 
         self.mj = mujoco
         self.task = get_task(task)
+        if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= 512:
+            raise UserInputError(f"image_size must be an integer in [8, 512] pixels (the offscreen buffer is 512 x 512), got {image_size!r}")
         self.image_size = int(image_size)
         self.safety_filter = safety_filter
         self.max_steps = max_steps or self.task.max_steps
@@ -146,6 +149,7 @@ class KitchenEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Sample a trial (layout and instruction) and place everything. ``options['trial']`` picks
         the variant index (App. C.1's initial conditions cycle with it); by default it is the seed."""
+        check_seed(seed)
         super().reset(seed=seed)
         mj, m, d = self.mj, self.model, self.data
         trial_index = (options or {}).get("trial", seed if seed is not None else 0)
@@ -336,6 +340,12 @@ class KitchenEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def check_seed(seed) -> None:
+    """A reset seed must be None or a non-negative integer (what numpy's generators take)."""
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        raise UserInputError(f"seed must be a non-negative integer (or None), got {seed!r}")
 
 
 def make_env(task="pick_up_carrot", seed: int = 0, image_size: int = 128, safety_filter: bool = True, **kwargs) -> KitchenEnv:

@@ -14,12 +14,18 @@ The name of the phase each action belongs to is recorded as the ground-truth seg
 from __future__ import annotations
 
 import os
+import pickle
+import re
+import shutil
+import zlib
 from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
 from ..data import Trajectory
+from ..errors import SettingsMismatch, UserInputError
+from ..storage import atomic_path, check_settings
 from .scene import CONTAINERS, OBJECTS
 
 HOVER = 0.09  # grasp-point height while moving above objects (metres)
@@ -152,48 +158,150 @@ def run_expert(env, seed: int | None = None, expert: ScriptedExpert | None = Non
     return Trajectory(np.stack(frames), np.stack(expert.actions), env.trial.instruction, tid, meta)
 
 
+#: Version of the demonstration folder layout, recorded in ``demos.json`` and checked on resume.
+DEMOS_FORMAT = 1
+#: Camera resolutions the kitchen renders (its offscreen buffer is 512 x 512).
+IMAGE_SIZES = (8, 512)
+_SHARD = re.compile(r"(?P<task>.+)-(?P<first>\d{6})-(?P<last>\d{6})\.parquet")
+
+
+def _positive_int(value, name: str, low: int = 1, high: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low or (high is not None and value > high):
+        allowed = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
+        raise UserInputError(f"{name} must be {allowed}, got {value!r}")
+    return int(value)
+
+
+def _stage_path(staging: Path, seed: int) -> Path:
+    return staging / f"ep-{seed:06d}.pkl"
+
+
+def _stage(staging: Path, seed: int, traj: Trajectory | None) -> None:
+    """Keep one finished episode (None: the expert failed it) until its shard is written whole."""
+    with atomic_path(_stage_path(staging, seed)) as tmp:
+        tmp.write_bytes(zlib.compress(pickle.dumps(traj, protocol=pickle.HIGHEST_PROTOCOL), 1))
+
+
+def _staged(staging: Path, seed: int):
+    """``(found, trajectory or None)`` for an episode kept by ``_stage``."""
+    path = _stage_path(staging, seed)
+    if not path.exists():
+        return False, None
+    return True, pickle.loads(zlib.decompress(path.read_bytes()))
+
+
+def _task_shards(out: Path, name: str) -> dict[tuple[int, int], Path]:
+    """The finished shards of one task, by their (first, last) episode seeds."""
+    found = {}
+    for p in out.glob(f"{name}-*.parquet"):
+        m = _SHARD.fullmatch(p.name)
+        if m and m.group("task") == name:
+            found[int(m.group("first")), int(m.group("last"))] = p
+    return found
+
+
 def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed: int = 0, out_dir: str | os.PathLike | None = None,
                             image_size: int = 128, only_successful: bool = True, shard_size: int = 100, progress: bool = True):
     """``n`` expert demonstrations per task (episode i of a task uses seed ``seed + i``).
 
-    With ``out_dir``, trajectories are written as parquet shards (``save_trajectories``) named by
-    task and seed range, so an interrupted run resumes shard by shard; returns the list of shard
-    paths. Without it, returns the trajectories. Failed expert episodes are dropped when
-    ``only_successful`` (their count is printed).
+    Without ``out_dir``, returns the trajectories. With it, returns the paths of the parquet
+    shards (``save_trajectories``) written there, one per ``shard_size`` episodes, named by task
+    and seed range (``training-000000-000099.parquet``), and the run can be stopped at any moment:
+
+    - every finished episode is kept at once under ``out_dir/.staging/`` (atomically), so a Ctrl-C
+      or a kill loses at most the episode being simulated; a shard is written whole from them
+      (temporary file, then rename) and the staged episodes are then removed;
+    - a rerun resumes: finished shards are reused unread, staged episodes are not simulated again,
+      and the shards equal those of an uninterrupted run byte for byte;
+    - ``out_dir/demos.json`` records the settings (image size, seed, shard size, ...); a rerun with
+      other settings raises ``SettingsMismatch`` before any work. A larger ``n`` extends the
+      folder (the last, partial shard is rewritten to its full range); a smaller one is refused.
+
+    Failed expert episodes are dropped when ``only_successful`` (their count is printed).
     """
     from tqdm.auto import tqdm
 
-    from ..data import save_trajectories
+    from ..data import load_trajectories, save_trajectories
     from .env import KitchenEnv
+    from .tasks import get_task
+
+    n = _positive_int(n, "n (episodes per task)")
+    shard_size = _positive_int(shard_size, "shard_size")
+    image_size = _positive_int(image_size, "image_size", *IMAGE_SIZES)
+    seed = _positive_int(seed, "seed", 0)
+    names = [get_task(t).name for t in tasks]
+    if not names:
+        raise UserInputError("no task given: name at least one (training, or one of the paper's five)")
+    out = Path(out_dir).expanduser() if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        if not (out / "demos.json").exists() and any(out.glob("*.parquet")):
+            raise SettingsMismatch(f"{out} holds parquet files but no demos.json (an older layout, or other files); use another folder or delete it")
+        check_settings(out, {"format": DEMOS_FORMAT, "seed": seed, "image_size": image_size, "only_successful": bool(only_successful),
+                             "shard_size": shard_size}, name="demos.json", what="expert demonstrations")
+        for name in names:  # refuse before any work if the folder already holds more than asked
+            last = max((b for _, b in _task_shards(out, name)), default=-1)
+            if last > seed + n - 1:
+                raise SettingsMismatch(f"{out} holds {name} episodes up to seed {last}, more than n={n} from seed {seed}; "
+                                       f"ask for n={last - seed + 1} (or more), or use another folder")
 
     results, paths = [], []
-    for task in tasks:
-        env = KitchenEnv(task, image_size=image_size)
-        name = env.task.name
+    for name in names:
+        env = KitchenEnv(name, image_size=image_size)
         failed = 0
+        shards = _task_shards(out, name) if out is not None else {}
         bar = tqdm(total=n, desc=f"expert demos: {name}", unit="ep", disable=not progress)
-        for start in range(0, n, shard_size):
-            stop = min(n, start + shard_size)
-            path = Path(out_dir) / f"{name}-{seed + start:06d}-{seed + stop - 1:06d}.parquet" if out_dir else None
-            if path is not None and path.exists():
-                paths.append(path)
-                bar.update(stop - start)
-                continue
-            shard = []
-            for i in range(start, stop):
-                traj = run_expert(env, seed=seed + i)
-                bar.update(1)
-                if only_successful and not traj.metadata["success"]:
-                    failed += 1
+        try:
+            for start in range(0, n, shard_size):
+                first, last = seed + start, seed + min(n, start + shard_size) - 1
+                if out is None:
+                    for s in range(first, last + 1):
+                        traj = run_expert(env, seed=s)
+                        bar.update(1)
+                        if traj.metadata["success"] or not only_successful:
+                            results.append(traj)
+                        else:
+                            failed += 1
                     continue
-                shard.append(traj)
-            if path is not None:
-                if shard:
-                    paths.append(save_trajectories(shard, path))
-            else:
-                results.extend(shard)
-        bar.close()
-        env.close()
+                path = out / f"{name}-{first:06d}-{last:06d}.parquet"
+                smaller = [p for (a, b), p in shards.items() if a == first and b < last]  # from an earlier, smaller n
+                staging = out / ".staging" / path.stem
+                if path.exists():
+                    for p in smaller:  # left behind by a kill between writing this shard and tidying up
+                        p.unlink()
+                    shutil.rmtree(staging, ignore_errors=True)
+                    paths.append(path)
+                    bar.update(last - first + 1)
+                    continue
+                staging.mkdir(parents=True, exist_ok=True)
+                for p in smaller:  # extend: its episodes become staged ones, the rest are simulated
+                    kept = {t.metadata["seed"]: t for t in load_trajectories(p)}
+                    a, b = next(k for k, v in shards.items() if v == p)
+                    for s in range(a, b + 1):
+                        if not _stage_path(staging, s).exists():
+                            _stage(staging, s, kept.get(s))
+                shard = []
+                for s in range(first, last + 1):
+                    found, traj = _staged(staging, s)
+                    if not found:
+                        traj = run_expert(env, seed=s)
+                        if only_successful and not traj.metadata["success"]:
+                            traj = None
+                        _stage(staging, s, traj)
+                    bar.update(1)
+                    if traj is None:
+                        failed += 1
+                    else:
+                        shard.append(traj)
+                paths.append(save_trajectories(shard, path))
+                for p in smaller:
+                    p.unlink()
+                shutil.rmtree(staging)
+        finally:
+            bar.close()
+            env.close()
         if failed:
             print(f"{name}: {failed} of {n} expert episodes failed and were dropped")
-    return paths if out_dir else results
+    if out is not None and (out / ".staging").is_dir() and not any((out / ".staging").iterdir()):
+        (out / ".staging").rmdir()
+    return paths if out is not None else results

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import UnknownName
 from .scene import CARDS, CONTAINERS, HOME, OBJECTS
 
 #: App. C.3: keywords and their synonyms for task-decomposition scoring (case-insensitive).
@@ -328,5 +329,5 @@ def get_task(task) -> Task:
     if task == "training":
         return TrainingTask()
     if task not in TASKS:
-        raise KeyError(f"unknown task {task!r}; known tasks: {', '.join(sorted(TASKS))}, training")
+        raise UnknownName(f"unknown task {task!r}; known tasks: {', '.join(sorted(TASKS))}, training")
     return TASKS[task]
