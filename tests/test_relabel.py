@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from vlm2vla_lab.annotation import AnnotationError, AnnotationMismatch, parse_annotation, validate_annotation
+from vlm2vla_lab.errors import UserInputError
 from vlm2vla_lab.paper_examples import OPEN_POT_ANNOTATION, OPEN_POT_INSTRUCTION
 from vlm2vla_lab.prompts import ANNOTATOR_PROMPT
 from vlm2vla_lab.relabel import (
@@ -195,7 +196,7 @@ def test_llm_annotator_gives_up_after_the_last_retry():
 def test_gemini_backend_without_a_key_says_what_to_do(monkeypatch):
     monkeypatch.delenv("GEMINI_API_KEY", raising=False)
     monkeypatch.delenv("GOOGLE_API_KEY", raising=False)
-    with pytest.raises(RuntimeError, match="GEMINI_API_KEY"):
+    with pytest.raises(UserInputError, match="GEMINI_API_KEY"):
         GoogleGenAIBackend()
 
 

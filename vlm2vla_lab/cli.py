@@ -1,24 +1,92 @@
-"""The ``vlm2vla-lab`` command line; every subcommand calls a library function."""
+"""The ``vlm2vla-lab`` command line; every subcommand calls a library function.
+
+Errors: a bad argument or an input the library refuses (``errors.UserInputError``, a missing file
+or model) is reported in one line, ``vlm2vla-lab <command>: error: <what is wrong and what is
+allowed>``, with exit status 2, before any work is done where the arguments alone show it.
+Anything else is a bug and keeps its traceback; ``--debug`` shows the traceback of every error.
+A Ctrl-C exits with status 130; the long jobs resume when the same command is run again.
+"""
 from __future__ import annotations
 
+import sys
+import traceback
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-app = typer.Typer(help="vlm2vla-lab: reproduce VLM2VLA (actions as language) on a laptop.", no_args_is_help=True, add_completion=False)
+from .errors import UserInputError
+
+app = typer.Typer(help="vlm2vla-lab: reproduce VLM2VLA (actions as language) on a laptop.", no_args_is_help=True, add_completion=False,
+                  pretty_exceptions_enable=False)
+
+PRESETS = ("quick", "teach", "paper")
+TASK_CHOICES = ("training", "pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish", "pick_up_carrot_multilingual", "item_above_picture")
+#: Exceptions that mean the input, not the program, is wrong: one line, exit status 2.
+USER_ERRORS = (UserInputError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
+# typer vendors its own click: its usage errors are found through a public exception's bases
+_UsageError = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "UsageError")
+
+
+
+def _choice(*choices: str):
+    """A typer callback that accepts only ``choices`` (for one value or a list of them)."""
+
+    def check(value):
+        for v in value if isinstance(value, (list, tuple)) else [value]:
+            if v is not None and v not in choices:
+                raise typer.BadParameter(f"{v!r} is not one of {', '.join(choices)}")
+        return value
+
+    return check
+
+
+def _positive(value):
+    if value is not None and not value > 0:
+        raise typer.BadParameter(f"{value!r} is not a positive number")
+    return value
+
+
+_preset = typer.Option("teach", help="quick | teach | paper", callback=_choice(*PRESETS))
+_seed = typer.Option(0, min=0, help="random seed (an integer >= 0)")
+
+
+def _version(value: bool):
+    if value:
+        from . import __version__
+
+        typer.echo(f"vlm2vla-lab {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(debug: bool = typer.Option(False, "--debug", help="show the full traceback of any error"),
+          version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="print the version and exit")):
+    """vlm2vla-lab: reproduce VLM2VLA (actions as language) on a laptop."""
+
+
+def _need(path: Path, what: str, kind: str = "any") -> Path:
+    """``path`` (with ``~`` expanded) if it exists as ``kind`` ('file', 'dir' or 'any'), else a one-line error."""
+    path = Path(path).expanduser()
+    if not path.exists() or (kind == "dir" and not path.is_dir()) or (kind == "file" and not path.is_file()):
+        raise UserInputError(f"{what} {path} does not exist" + ("" if kind == "any" else f" as a {'folder' if kind == 'dir' else 'file'}"))
+    return path
 
 
 def _load_input(path: Path):
     from .data import bridge_folders, load_trajectories
 
+    path = _need(path, "the trajectory source")
     if path.is_dir() and any(path.rglob("policy_out.pkl")):
         return bridge_folders(path)  # read lazily: finished ones are skipped unread, broken ones recorded
+    if path.is_dir() and not any(path.glob("*.parquet")):
+        raise UserInputError(f"{path} holds neither trajectory parquet files nor Bridge V2 raw folders (policy_out.pkl)")
     return load_trajectories(path)
 
 
 @app.command()
-def samples(out: Path = typer.Argument(..., help="parquet file to write"), n: int = 8, seed: int = 0, image_size: int = 64):
+def samples(out: Path = typer.Argument(..., help="parquet file to write"), n: int = typer.Option(8, min=1), seed: int = _seed,
+            image_size: int = typer.Option(64, min=8, max=512)):
     """Write N synthetic demonstrations (seeds SEED, SEED+1, ...) as a trajectory parquet file."""
     from .data import save_trajectories
     from .synthetic import SyntheticConfig, synthetic_trajectories
@@ -30,15 +98,16 @@ def samples(out: Path = typer.Argument(..., help="parquet file to write"), n: in
 @app.command()
 def demos(
     out_dir: Path = typer.Argument(..., help="folder for the parquet shards (resumes if it exists)"),
-    task: list[str] = typer.Option(["training"], help="task name(s): training, or one of the paper's five"),
-    n: int = typer.Option(100, help="episodes per task"),
-    seed: int = 0,
-    image_size: int = 128,
+    task: list[str] = typer.Option(["training"], help="task name(s): training, or one of the paper's five", callback=_choice(*TASK_CHOICES)),
+    n: int = typer.Option(100, min=1, help="episodes per task"),
+    seed: int = _seed,
+    image_size: int = typer.Option(128, min=8, max=512, help="camera resolution in pixels"),
+    shard_size: int = typer.Option(100, min=1, help="episodes per parquet shard"),
 ):
     """Record scripted expert demonstrations in the MuJoCo mini-kitchen (episode i uses seed SEED+i)."""
     from .sim import generate_demonstrations
 
-    paths = generate_demonstrations(task, n=n, seed=seed, out_dir=out_dir, image_size=image_size)
+    paths = generate_demonstrations(task, n=n, seed=seed, out_dir=out_dir, image_size=image_size, shard_size=shard_size)
     typer.echo(f"{len(paths)} shard(s) in {out_dir}")
 
 
@@ -48,7 +117,7 @@ def relabel(
     out_dir: Path = typer.Argument(..., help="D_lan output folder (resumes if it exists)"),
     annotator: str = typer.Option("rule", help="'rule' (offline) or 'gemini' (needs google-genai and GEMINI_API_KEY)"),
     model: str = typer.Option("gemini-2.5-flash", help="Gemini model for --annotator gemini"),
-    shard_size: int = 64,
+    shard_size: int = typer.Option(64, min=1, help="annotated trajectories per parquet shard"),
     retry_failed: bool = False,
 ):
     """Annotate trajectories into D_lan (App. A.1), resumably."""
@@ -59,7 +128,7 @@ def relabel(
     elif annotator == "gemini":
         ann = rl.LLMAnnotator(rl.GoogleGenAIBackend(model=model), name=f"gemini:{model}")
     else:
-        raise typer.BadParameter(f"unknown annotator {annotator!r}; use 'rule' or 'gemini'")
+        raise typer.BadParameter(f"unknown annotator {annotator!r}; use 'rule' or 'gemini'", param_hint="'--annotator'")
     trajs = _load_input(source)
     report = rl.relabel(trajs, ann, out_dir, shard_size=shard_size, retry_failed=retry_failed, total=len(trajs))
     typer.echo(str(report))
@@ -71,21 +140,22 @@ def relabel(
 def sft(
     dlan_dir: Path = typer.Argument(..., help="D_lan folder written by 'relabel'"),
     out: Path = typer.Argument(..., help="parquet file for the SFT rows"),
-    representation: str = typer.Option("language", help="'language' or 'tokens'"),
-    seed: int = 0,
+    representation: str = typer.Option("language", help="'language' or 'tokens'", callback=_choice("language", "tokens")),
+    seed: int = _seed,
 ):
     """Build the SFT examples of Eq. (1) plus App. A.2's augmentations from D_lan."""
     from .relabel import load_dlan
     from .sft import build_examples, examples_to_dataset
+    from .storage import atomic_path
 
-    rows = build_examples(load_dlan(dlan_dir), representation=representation, seed=seed)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    examples_to_dataset(rows).to_parquet(str(out))
+    rows = build_examples(load_dlan(_need(dlan_dir, "the D_lan folder", "dir")), representation=representation, seed=seed)
+    with atomic_path(out) as tmp:
+        examples_to_dataset(rows).to_parquet(str(tmp))
     typer.echo(f"wrote {len(rows)} SFT rows to {out}")
 
 
 @app.command("build-micro")
-def build_micro(out_dir: Optional[Path] = typer.Argument(None, help="default: data_samples/micro"), seed: int = 0):
+def build_micro(out_dir: Optional[Path] = typer.Argument(None, help="default: data_samples/micro"), seed: int = _seed):
     """Train the micro tokenizer and write a randomly initialised micro VLM checkpoint."""
     from .models import build_micro_checkpoint
 
@@ -93,7 +163,7 @@ def build_micro(out_dir: Optional[Path] = typer.Argument(None, help="default: da
 
 
 @app.command("pretrain")
-def pretrain_cmd(preset: str = typer.Option("teach", help="quick | teach | paper"), seed: int = 0,
+def pretrain_cmd(preset: str = _preset, seed: int = _seed,
                  ship: Optional[Path] = typer.Option(None, help="copy the finished model here (e.g. data_samples/micro_base)")):
     """Pretrain the micro VLM on the mini-internet (resumes an interrupted run)."""
     from .pretrain import pretrain, ship_base
@@ -103,70 +173,88 @@ def pretrain_cmd(preset: str = typer.Option("teach", help="quick | teach | paper
         typer.echo(f"shipped {ship_base(run, ship)}")
 
 
+def _names(text: str, known: tuple, option: str) -> tuple:
+    names = tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [x for x in names if x not in known]
+    if bad or not names:
+        raise typer.BadParameter(f"{', '.join(bad) or 'nothing'} given; use a comma-separated list of {', '.join(known)}", param_hint=f"'{option}'")
+    return names
+
+
 @app.command("ladder")
 def ladder_cmd(families: str = typer.Option("presence,left_of", help="comma-separated: presence, left_of"),
                rungs: str = typer.Option("text,oracle,tower,pixels", help="comma-separated rungs"),
-               steps: int = 600, eval_every: int = 100, seed: int = 0, threads: Optional[int] = None,
+               steps: int = typer.Option(600, min=1), eval_every: int = typer.Option(100, min=1), seed: int = _seed,
+               threads: Optional[int] = typer.Option(None, min=1),
                tower: str = typer.Option("micro", help="model (or a run's vision_stage.pt) whose vision tower the 'tower' rung uses"),
                out: Path = typer.Option(Path("data_samples/ladder.csv"), help="CSV of the results")):
     """The diagnostic ladder: can a fresh language model bind question words to (text | oracle |
     tower | pixel) image tokens? Writes one row per rung, step and family."""
-    from .ladder import diagnostic_ladder
-    from .models import load
+    from .ladder import FAMILIES, RUNGS, diagnostic_ladder
+    from .models import load, resolve
+    from .storage import atomic_path
 
-    rung_list = tuple(r for r in rungs.split(",") if r)
+    rung_list = _names(rungs, RUNGS, "--rungs")
+    family_list = _names(families, FAMILIES, "--families")
     tower_model = None
     if "tower" in rung_list:
         if tower.endswith(".pt"):  # a pretraining run's stage-1 checkpoint (runs/pretrain/<run>/vision_stage.pt)
             import torch
 
             tower_model, _ = load("micro-untrained")
-            tower_model.load_state_dict(torch.load(tower, weights_only=False)["model"])
+            tower_model.load_state_dict(torch.load(_need(Path(tower), "the vision-stage checkpoint", "file"), weights_only=False)["model"])
         else:
+            resolve(tower)
             tower_model = load(tower)[0]
-    df = diagnostic_ladder(rung_list, tuple(families.split(",")), steps=steps, eval_every=eval_every, seed=seed, tower=tower_model,
-                           threads=threads)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    df.to_csv(tmp, index=False)
-    tmp.replace(out)
+    df = diagnostic_ladder(rung_list, family_list, steps=steps, eval_every=eval_every, seed=seed, tower=tower_model, threads=threads)
+    with atomic_path(out) as tmp:
+        df.to_csv(tmp, index=False)
     typer.echo(df.pivot_table(index=["rung", "step"], columns="family", values="accuracy").to_string())
     typer.echo(f"wrote {out}")
 
 
 @app.command("eval-vqa")
 def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, smollm2-135m, a folder or a hub id"),
-             limit: Optional[int] = typer.Option(None, help="evaluate this many items (spread over all categories)"),
+             limit: Optional[int] = typer.Option(None, min=1, help="evaluate this many items (spread over all categories)"),
              out: Optional[Path] = typer.Option(None, help="also write the table as CSV")):
     """MiniBench accuracy per category beside the majority, blind (blank image) and untrained baselines."""
+    from .models import resolve
     from .vqa import minibench_report
 
+    resolve(model)  # an unknown name fails here, before any work
     table = minibench_report(model, limit=limit)
     formats = [".0f" if col == "n" else ".3f" for col in ["", *table.columns]]  # the index first; n is a count
     typer.echo(table.to_markdown(floatfmt=formats))
     if out:
-        table.to_csv(out)
+        from .storage import atomic_path
+
+        with atomic_path(out) as tmp:
+            table.to_csv(tmp)
 
 
 @app.command()
 def finetune(
     dlan_dir: Path = typer.Argument(..., help="D_lan folder written by 'relabel'"),
     base: str = typer.Option("micro", help="micro, smollm2-135m, a Gemma-3 folder or hub id (local files only offline)"),
-    method: str = typer.Option("lora", help="'lora' or 'full'"),
-    representation: str = typer.Option("language", help="'language' or 'tokens'"),
-    preset: str = typer.Option("teach", help="quick | teach | paper"),
-    seed: int = 0,
-    lr: Optional[float] = typer.Option(None, help="learning rate (default: the preset's for this method)"),
+    method: str = typer.Option("lora", help="'lora' or 'full'", callback=_choice("lora", "full")),
+    representation: str = typer.Option("language", help="'language' or 'tokens'", callback=_choice("language", "tokens")),
+    preset: str = _preset,
+    seed: int = _seed,
+    lr: Optional[float] = typer.Option(None, callback=_positive, help="learning rate > 0 (default: the preset's for this method)"),
     out_dir: Optional[Path] = typer.Option(None, help="run folder (default runs/finetune/<base>_<method>_<repr>_<preset>_s<seed>)"),
 ):
     """Fine-tune a VLM into a VLA on D_lan (resumes an interrupted run); see also accelerate_zero2.yaml."""
+    from .models import resolve
     from .train import finetune as run
 
+    dlan_dir = _need(dlan_dir, "the D_lan folder", "dir")
+    resolve(base)
     typer.echo(f"run folder: {run(base, str(dlan_dir), method, representation, preset, seed, out_dir=out_dir, lr=lr)}")
 
 
 @app.command()
-def figures(preset: str = typer.Option("teach", help="quick | teach | paper"), root: Path = Path("."), only: Optional[str] = None,
+def figures(preset: str = _preset, root: Path = typer.Option(Path("."), help="the project folder (it holds notebooks/)"),
+            only: Optional[str] = typer.Option(None, help="run only the notebooks whose file name contains this"),
             out_dir: Path = typer.Option(Path("build/notebooks"), help="where the executed notebooks are written"),
             figures_dir: Optional[Path] = typer.Option(None, help="default: figures/ for teach, build/figures-<preset> otherwise")):
     """Execute the numbered notebooks (what 'make figures' runs) with a progress bar, and write the figures."""
@@ -174,17 +262,56 @@ def figures(preset: str = typer.Option("teach", help="quick | teach | paper"), r
 
     from .notebooks import execute_notebook, figures_dir_for, notebook_paths
 
+    root = _need(root, "the project folder", "dir")
+    notebooks = [nb for nb in notebook_paths(root) if not only or only in nb.name]
+    if not notebooks:
+        where = f"whose name contains {only!r} " if only else ""
+        raise UserInputError(f"no numbered notebook {where}under {root / 'notebooks'}; pass --root the project folder")
     figures_dir = (figures_dir or figures_dir_for(preset, root)).resolve()
     start = time.time()
-    for nb in notebook_paths(root):
-        if only and only not in nb.name:
-            continue
+    for nb in notebooks:
         t = time.time()
         typer.echo(f"== {nb} (preset {preset})")
         execute_notebook(nb, preset, figures_dir=figures_dir, timeout=None, progress=True, out_dir=Path(root) / out_dir)
         typer.echo(f"   {nb.name}: {time.time() - t:.0f} s")
-    typer.echo(f"figures written to {figures_dir} in {(time.time() - start) / 60:.1f} min")
+    typer.echo(f"{len(notebooks)} notebook(s); figures written to {figures_dir} in {(time.time() - start) / 60:.1f} min")
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 ok, 2 a user error, 130 interrupted, 1 a bug)."""
+    args = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    debug = "--debug" in args
+    command = typer.main.get_command(app)
+    name = "vlm2vla-lab" + next((f" {a}" for a in args if a in getattr(command, "commands", {})), "")
+    try:
+        status = command.main(args=args, prog_name="vlm2vla-lab", standalone_mode=False)
+    except _UsageError as exc:  # a bad option, argument or value: click names the parameter
+        where = exc.ctx.command_path if exc.ctx is not None else name
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a bare command: its help is the answer
+            typer.echo(exc.ctx.get_help())
+            return 2
+        typer.echo(f"{where}: error: {_one_line(exc.format_message())} (see {where} --help)", err=True)
+        return 2
+    except typer.Abort:
+        typer.echo(f"{name}: aborted", err=True)
+        return 130
+    except USER_ERRORS as exc:
+        if debug:
+            traceback.print_exc()
+        typer.echo(f"{name}: error: {_one_line(exc)}", err=True)
+        return 2
+    if status == 130:  # typer turns a Ctrl-C into this exit status
+        typer.echo(f"{name}: interrupted; run the same command again to resume", err=True)
+    return status if isinstance(status, int) else 0
+
+
+def _entry():  # the console script
+    sys.exit(main())
 
 
 if __name__ == "__main__":
-    app()
+    _entry()

@@ -41,6 +41,7 @@ import numpy as np
 
 from .actions import GRIPPER_VALUES, MAX_DISPLACEMENT
 from .errors import UserInputError
+from .storage import atomic_path
 
 #: Bridge V2 7-D action columns kept for the 4-DoF robot: dx, dy, dz, gripper (App. A.1).
 BRIDGE_ACTION_COLUMNS = (0, 1, 2, 6)
@@ -364,10 +365,8 @@ def trajectory_from_row(row: dict) -> Trajectory:
 def save_trajectories(trajectories: Iterable[Trajectory], path: str | os.PathLike) -> Path:
     """Write trajectories to one parquet file, atomically (temporary file, then rename)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    trajectories_to_dataset(trajectories).to_parquet(str(tmp))
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        trajectories_to_dataset(trajectories).to_parquet(str(tmp))
     return path
 
 

@@ -24,3 +24,7 @@ class UnknownName(UserInputError, KeyError):
     """A name (task, preset, policy kind, ...) that is not one of the known ones; the message lists them."""
 
     __str__ = BaseException.__str__  # the message as written, not quoted as KeyError would
+
+
+class MissingDependency(UserInputError, ImportError):
+    """An optional package a feature needs is not installed; the message says what to install."""

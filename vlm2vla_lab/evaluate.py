@@ -13,14 +13,15 @@ intervals and partial-credit means; the multilingual task pools its three langua
 """
 from __future__ import annotations
 
-import json
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
-from .sim.tasks import SYNONYMS, TASKS, get_task, mentions
+from .errors import SettingsMismatch
+from .sim.tasks import TASKS, get_task, mentions
+from .storage import append_jsonl, atomic_path, read_jsonl, rewrite_jsonl
 
 TASK_NAMES = tuple(TASKS)
 #: App. C.1: 30 roll-outs per task; the multilingual task has 30 per language (90 in all).
@@ -118,6 +119,7 @@ def run_episode(policy, task: str, trial: int, seed: int, image_size: int = 64, 
             "cycles": len(log.cycles), "steps": int(ep.steps), "retries": int(sum(c.retries for c in log.cycles)),
             "fallbacks": int(sum(c.fallback for c in log.cycles)), "constrained": bool(getattr(policy, "constrained", False)),
             "cycle_log": [{k: v for k, v in vars(c).items() if k != "actions"} | {"n_actions": len(c.actions)} for c in log.cycles],
+            "image_size": int(image_size), "max_steps": max_steps,
         }
         if record:
             row["frames"], row["overlays"] = log.frames, log.overlays
@@ -137,16 +139,14 @@ def _worker_run(name, spec, task, trial, seed, image_size, max_steps):
     return run_episode(pol, task, trial, seed, image_size, max_steps=max_steps)
 
 
-def _read_rows(path: Path) -> list[dict]:
-    """The complete rows of a results file (a line cut short by an interruption is dropped)."""
-    rows = []
-    if path.exists():
-        for line in path.read_text(encoding="utf-8").splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return rows
+def _check_rows(path: Path, rows: list[dict], image_size: int, max_steps: int | None) -> None:
+    """Refuse to reuse rows made with another camera resolution or step budget (``SettingsMismatch``).
+    Rows written before these settings were recorded carry neither and are reused as they are."""
+    for r in rows:
+        for key, value in (("image_size", image_size), ("max_steps", max_steps)):
+            if key in r and r[key] != value:
+                raise SettingsMismatch(f"{path} holds episodes run with {key}={r[key]!r} ({r['policy']}, {r['task']}, seed {r['seed']}); "
+                                       f"this suite asks for {key}={value!r}; use the same settings, another out file, or delete it")
 
 
 def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 30, seed: int = 0, workers: int = 1,
@@ -182,17 +182,17 @@ def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 3
     done = {}
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        rows = _read_rows(path)
+        rows = read_jsonl(path)
+        _check_rows(path, rows, image_size, max_steps)
         done = {(r["policy"], r["task"], r["seed"]): r for r in rows}
-        path.write_text("".join(json.dumps(r) + "\n" for r in rows), encoding="utf-8")  # drop a cut-off last line
+        rewrite_jsonl(path, rows)  # without a last line cut short by a kill
     todo = [j for j in jobs if (j[0], j[1], j[3]) not in done]
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes", unit="ep", disable=not progress)
 
     def keep(row):
         done[row["policy"], row["task"], row["seed"]] = row
         if path is not None:
-            with open(path, "a", encoding="utf-8") as fh:
-                fh.write(json.dumps(row) + "\n")
+            append_jsonl(path, row)
         bar.update(1)
 
     if workers <= 1:
@@ -336,7 +336,6 @@ def save_rollout_gif(frames, overlays, path: str | os.PathLike, fps: int = 8, sc
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     images = [Image.fromarray(f) for f in annotate_frames(frames, overlays, scale)]
-    tmp = path.with_name(path.name + ".tmp")
-    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     return path

@@ -17,9 +17,13 @@ Nothing is downloaded when ``HF_HUB_OFFLINE=1``: a hub id that is not in the loc
 """
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from .errors import UserInputError
+from .storage import atomic_dir
 
 KNOWN = ("micro", "micro-untrained", "smollm2-135m")
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -27,6 +31,10 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 
 class ModelNotFound(FileNotFoundError):
     """A model name, folder or hub id that cannot be loaded here; the message says why and what to do."""
+
+
+class AdapterError(UserInputError):
+    """A folder that is not a usable PEFT adapter for the model it is loaded onto."""
 
 
 # --- the micro tokenizer ------------------------------------------------------------------------
@@ -243,14 +251,9 @@ def smollm2_dir(progress: bool = True) -> Path:
     model = AutoModelForCausalLM.from_config(dequantized.config)
     model.load_state_dict(dequantized.state_dict())
     model.config.quantization_config = None
-    tmp = out.with_name(out.name + ".tmp")
-    model.save_pretrained(tmp)
-    tokenizer.save_pretrained(tmp)
-    if out.exists():
-        import shutil
-
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    with atomic_dir(out) as tmp:
+        model.save_pretrained(tmp)
+        tokenizer.save_pretrained(tmp)
     return out
 
 
@@ -314,7 +317,17 @@ def load(name_or_path: str, adapter: str | os.PathLike | None = None, dtype=None
         adapter = Path(adapter).expanduser()
         if not (adapter / "adapter_config.json").exists():
             raise ModelNotFound(f"{adapter} has no adapter_config.json: not a PEFT adapter folder")
-        model = PeftModel.from_pretrained(model, str(adapter))
+        try:
+            adapter_config = json.loads((adapter / "adapter_config.json").read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise AdapterError(f"{adapter / 'adapter_config.json'} is not valid JSON ({exc}); not a PEFT adapter folder") from None
+        if not isinstance(adapter_config, dict) or "peft_type" not in adapter_config:
+            raise AdapterError(f"{adapter / 'adapter_config.json'} has no 'peft_type'; not a PEFT adapter folder (write one with save_pretrained)")
+        try:
+            model = PeftModel.from_pretrained(model, str(adapter))
+        except (KeyError, ValueError, TypeError, RuntimeError, OSError) as exc:  # missing or foreign weights, other shapes
+            raise AdapterError(f"{adapter} cannot be applied to {name_or_path} ({type(exc).__name__}: {str(exc)[:200]}); "
+                               "is it an adapter of this base model?") from None
     model.to(device or "cpu")
     model.eval()
     return model, processor

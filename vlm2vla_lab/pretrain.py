@@ -38,13 +38,15 @@ does (tested), so batches are built from cached uint8 scenes without calling the
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .errors import UnknownName
+from .storage import append_jsonl, atomic_dir, atomic_path, check_settings, read_jsonl, rewrite_jsonl
 
 
 @dataclass
@@ -303,15 +305,21 @@ def run_dir(config: PretrainConfig, seed: int) -> Path:
 def _atomic_torch_save(obj, path: Path):
     import torch
 
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _log(path: Path, record: dict):
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(json.dumps(record) + "\n")
-        fh.flush()
+    append_jsonl(path, record)
+
+
+def pretrain_config(config: PretrainConfig | str) -> PretrainConfig:
+    """The ``PretrainConfig`` of a preset name (``UnknownName`` listing them otherwise), or ``config`` itself."""
+    if isinstance(config, PretrainConfig):
+        return config
+    if config not in PRESETS:
+        raise UnknownName(f"unknown preset {config!r}; use one of {', '.join(PRESETS)}")
+    return PRESETS[config]
 
 
 def eval_subset(n: int):
@@ -338,10 +346,10 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
     from .vqa import evaluate_vqa
     from .world import BENCH_SEED_OFFSET, render_scenes
 
-    cfg = PRESETS[config] if isinstance(config, str) else config
-    out = Path(out_dir) if out_dir else run_dir(cfg, seed)
+    cfg = pretrain_config(config)
+    out = Path(out_dir).expanduser() if out_dir else run_dir(cfg, seed)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps({**asdict(cfg), "seed": seed}, indent=1))
+    check_settings(out, {**asdict(cfg), "seed": seed}, name="config.json", what="a pretraining run", extendable=("tune_steps",))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(seed)
@@ -380,11 +388,12 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
         rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
         step = state["step"]
+        # what was logged after this checkpoint is logged again as the run goes on: keep one copy
+        rewrite_jsonl(metrics, [r for r in read_jsonl(metrics) if r["event"].startswith("vision_") or r.get("step", 0) <= step])
     else:
         keep_stage1 = bool(cfg.vision_steps) and not run_stage1  # stage 1 finished before an interruption
         if metrics.exists():  # a run that never checkpointed starts over (from stage 1's result if that finished)
-            kept = [line for line in metrics.read_text().splitlines() if keep_stage1 and json.loads(line)["event"].startswith("vision_")]
-            metrics.write_text("".join(line + "\n" for line in kept))
+            rewrite_jsonl(metrics, [r for r in read_jsonl(metrics) if keep_stage1 and r["event"].startswith("vision_")])
         if cfg.vision_steps:
             if keep_stage1:
                 model.load_state_dict(torch.load(vision_ckpt, weights_only=False)["model"])
@@ -452,7 +461,8 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
     if step < total:
         return out
     model.eval()
-    save_micro(model, processor, out / "final")
+    with atomic_dir(out / "final") as final:  # a kill mid-save leaves no half model for ship_base to copy
+        save_micro(model, processor, final)
     print(f"done: {out} (plot with vlm2vla_lab.pretrain.read_metrics('{out}'))")
     return out
 
@@ -463,8 +473,7 @@ def read_metrics(run: str | os.PathLike):
 
     path = Path(run)
     path = path if path.is_file() else path / "metrics.jsonl"
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    df = pd.DataFrame(rows)
+    df = pd.DataFrame(read_jsonl(path))
     return df[df.event == "train"].dropna(axis=1, how="all"), df[df.event == "eval"].dropna(axis=1, how="all")
 
 
@@ -479,15 +488,10 @@ def ship_base(run: str | os.PathLike, out: str | os.PathLike | None = None, repo
     if not (run / "final" / "config.json").exists():
         raise FileNotFoundError(f"{run} has no final model yet; finish the run first (pretrain resumes it)")
     out = Path(out) if out else REPO_ROOT / "data_samples" / "micro_base"
-    tmp = out.with_name(out.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    shutil.copytree(run / "final", tmp)
-    for f in ("config.json", "metrics.jsonl"):
-        shutil.copy(run / f, tmp / ("pretrain_" + f))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    with atomic_dir(out) as tmp:
+        shutil.copytree(run / "final", tmp, dirs_exist_ok=True)
+        for f in ("config.json", "metrics.jsonl"):
+            shutil.copy(run / f, tmp / ("pretrain_" + f))
     if report:
         from .vqa import minibench_report
 

@@ -30,7 +30,7 @@ import numpy as np
 from .actions import DECIMALS, DIRECTION_THRESHOLD, describe_motion, format_actions
 from .annotation import AnnotatedTrajectory, AnnotationError, AnnotationMismatch, Step, parse_annotation, validate_annotation
 from .data import Trajectory
-from .errors import SettingsMismatch, UserInputError
+from .errors import MissingDependency, SettingsMismatch, UserInputError
 from .prompts import ANNOTATOR_PROMPT
 from .storage import TMP_SUFFIX, append_jsonl, atomic_path, check_settings, read_jsonl, rewrite_jsonl
 
@@ -266,11 +266,11 @@ class GoogleGenAIBackend:
     def __init__(self, model: str = "gemini-2.5-flash", api_key: str | None = None, temperature: float | None = None):
         key = api_key or os.environ.get("GEMINI_API_KEY") or os.environ.get("GOOGLE_API_KEY")
         if not key:
-            raise RuntimeError("GoogleGenAIBackend needs an API key: pass api_key=... or set GEMINI_API_KEY (or GOOGLE_API_KEY)")
+            raise UserInputError("GoogleGenAIBackend needs an API key: pass api_key=... or set GEMINI_API_KEY (or GOOGLE_API_KEY)")
         try:
             from google import genai
         except ImportError:
-            raise ImportError("GoogleGenAIBackend needs the google-genai package: pip install google-genai") from None
+            raise MissingDependency("GoogleGenAIBackend needs the google-genai package: pip install google-genai") from None
         self._genai = genai
         self.client = genai.Client(api_key=key)
         self.model = model

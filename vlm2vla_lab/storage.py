@@ -167,12 +167,15 @@ def _plain(value):
     return json.loads(json.dumps(value, default=_json_default))
 
 
-def check_settings(folder: str | os.PathLike, settings: dict, name: str = "settings.json", what: str = "this job") -> dict:
+def check_settings(folder: str | os.PathLike, settings: dict, name: str = "settings.json", what: str = "this job",
+                   extendable: tuple[str, ...] = ()) -> dict:
     """Record ``settings`` in ``folder/name`` on the first run; on later runs raise
     ``SettingsMismatch`` if any key differs from what is recorded there.
 
-    Returns the settings as recorded (JSON values). A key present on one side only counts as a
-    difference, so that a folder made by another version of a job is never silently reused.
+    Keys in ``extendable`` (numbers that only lengthen a job, such as extra training steps) may
+    grow: the record is then updated. Returns the settings as recorded (JSON values). A key present
+    on one side only counts as a difference, so that a folder made by another version of a job is
+    never silently reused.
     """
     folder = Path(folder)
     path = folder / name
@@ -182,11 +185,14 @@ def check_settings(folder: str | os.PathLike, settings: dict, name: str = "setti
             old = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError:
             raise SettingsMismatch(f"{path} is not valid JSON; delete {folder} (or the file) to start {what} again") from None
-        diff = sorted(k for k in set(old) | set(new) if old.get(k, "<missing>") != new.get(k, "<missing>"))
+        grows = {k for k in extendable if isinstance(old.get(k), (int, float)) and isinstance(new.get(k), (int, float)) and new[k] >= old[k]}
+        diff = sorted(k for k in set(old) | set(new) if old.get(k, "<missing>") != new.get(k, "<missing>") and k not in grows)
         if diff:
             shown = "; ".join(f"{k}: {old.get(k, '<missing>')!r} there, {new.get(k, '<missing>')!r} now" for k in diff[:4])
             more = f" (and {len(diff) - 4} more)" if len(diff) > 4 else ""
             raise SettingsMismatch(f"{folder} holds {what} made with other settings ({shown}{more}); use the same settings, another folder, or delete it")
-        return old
+        if old != new:  # an extendable key grew
+            atomic_write_json(path, new)
+        return new
     atomic_write_json(path, new)
     return new

@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from .actions import ActionParseError, TokenActionCodec, chunk_displacement, parse_actions
+from .errors import SettingsMismatch, UnknownName, UserInputError
+from .storage import append_jsonl, atomic_dir, atomic_write_text, read_jsonl, rewrite_jsonl
 
 #: App. E: LoRA on the language model's attention and MLP projections only (SigLIP has q/k/v too).
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "up_proj", "down_proj", "gate_proj")
@@ -82,6 +84,15 @@ PRESETS = {
 }
 
 
+def train_config(preset: str | TrainConfig) -> TrainConfig:
+    """The ``TrainConfig`` of a preset name (``UnknownName`` listing them otherwise), or ``preset`` itself."""
+    if isinstance(preset, TrainConfig):
+        return preset
+    if preset not in PRESETS:
+        raise UnknownName(f"unknown preset {preset!r}; use one of {', '.join(PRESETS)}")
+    return PRESETS[preset]
+
+
 # --- data --------------------------------------------------------------------------------------
 
 def _as_dlan(data):
@@ -91,7 +102,7 @@ def _as_dlan(data):
         return load_dlan(data)
     data = list(data)
     if not data:
-        raise ValueError("no D_lan trajectories to train on")
+        raise UserInputError("no D_lan trajectories to train on")
     if not hasattr(data[0], "steps"):
         raise TypeError(f"data must be D_lan (AnnotatedTrajectory objects or a folder written by relabel), got {type(data[0]).__name__}")
     return data
@@ -171,15 +182,39 @@ def action_quality(model, processor, rows, codec: TokenActionCodec | None = None
 
 # --- training ----------------------------------------------------------------------------------
 
-def _write_atomic(path: Path, text: str):
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+#: Written into a trainer checkpoint folder once the trainer has saved all of it (``on_save``); a
+#: folder without it was cut short by a kill and is removed before resuming.
+CHECKPOINT_COMPLETE = "COMPLETE"
 
 
-def _jsonl(path: Path, record: dict):
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(json.dumps(record) + "\n")
+def complete_checkpoint(run_trainer_dir: Path) -> tuple[int, Path] | None:
+    """The last whole trainer checkpoint of a run, ``(step, folder)``; removes the ones a kill cut short."""
+    import shutil
+
+    best = None
+    for p in sorted(Path(run_trainer_dir).glob("checkpoint-*")):
+        step = p.name.split("-", 1)[1]
+        if not p.is_dir() or not step.isdigit():
+            continue
+        if not (p / CHECKPOINT_COMPLETE).exists():
+            shutil.rmtree(p)
+            continue
+        if best is None or int(step) > best[0]:
+            best = (int(step), p)
+    return best
+
+
+def _resumed_metrics(metrics: Path, step: int, total: int) -> None:
+    """Keep what a run had logged up to its checkpoint at ``step``: the per-step logs and the
+    in-training action evaluations. Everything after it (logged again when training resumes) and
+    the end-of-run records are dropped, so no row appears twice."""
+    keep = []
+    for r in read_jsonl(metrics):
+        if r.get("event") == "log" and r.get("step", 0) <= step and "train_runtime" not in r:
+            keep.append(r)
+        elif r.get("event") == "actions" and r.get("step", 0) <= step and r.get("step", 0) < total:
+            keep.append(r)
+    rewrite_jsonl(metrics, keep)
 
 
 def run_dir(base: str, method: str, representation: str, cfg: TrainConfig, seed: int, root: str | os.PathLike = "runs/finetune") -> Path:
@@ -225,12 +260,12 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     from .sft import build_examples, examples_to_dataset
 
     if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        raise UnknownName(f"method must be one of {METHODS}, got {method!r}")
     if representation not in REPRESENTATIONS:
-        raise ValueError(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
+        raise UnknownName(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
     if data is None:
-        raise ValueError("finetune needs D_lan data (AnnotatedTrajectory objects or a relabel folder)")
-    cfg = PRESETS[preset] if isinstance(preset, str) else preset
+        raise UserInputError("finetune needs D_lan data (AnnotatedTrajectory objects or a relabel folder)")
+    cfg = train_config(preset)
     if eval_every is not None:
         cfg = replace(cfg, eval_every=eval_every)
     lr = lr if lr is not None else (cfg.lr if cfg.lr is not None else cfg.default_lr[method])
@@ -244,7 +279,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     if old is not None:
         changed = sorted(k for k in identity if k in old and json.loads(json.dumps(identity[k], default=list)) != old[k])
         if changed:
-            raise ValueError(f"{out} holds a run with other settings ({', '.join(changed)}); pass another out_dir or delete it")
+            raise SettingsMismatch(f"{out} holds a run with other settings ({', '.join(changed)}); pass another out_dir or delete it")
         if (out / "DONE").exists():
             return {"done": True, "out": out}  # finished: nothing to do
     model, processor = load(base) if isinstance(base, (str, os.PathLike)) else base
@@ -252,7 +287,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     if representation == "tokens":
         saved = out / "codec.json"
         codec = codec or (TokenActionCodec.from_json(saved.read_text()) if saved.exists() else default_codec(model, processor))
-        _write_atomic(saved, codec.to_json())
+        atomic_write_text(saved, codec.to_json())
     else:
         codec = None
     kw = dict(representation=representation, codec=codec, kinds=cfg.kinds, action_prompt=cfg.action_prompt, seed=seed)
@@ -262,13 +297,10 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     record = {**identity, "n_train_rows": len(train_rows), "n_val_rows": len(val_rows),
               "train_trajectories": [t.trajectory_id for t in train_dlan], "val_trajectories": [t.trajectory_id for t in val_dlan]}
     if old is not None and old.get("train_trajectories", record["train_trajectories"]) != record["train_trajectories"]:
-        raise ValueError(f"{out} holds a run on other D_lan trajectories; pass another out_dir or delete it")
-    _write_atomic(out / "config.json", json.dumps(record, indent=1, default=list))
+        raise SettingsMismatch(f"{out} holds a run on other D_lan trajectories; pass another out_dir or delete it")
+    atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
     metrics = out / "metrics.jsonl"
     trainer_dir = out / "trainer"
-    resuming = any(trainer_dir.glob("checkpoint-*"))
-    if not resuming and metrics.exists():
-        metrics.unlink()
 
     peft_config = None
     if method == "lora":
@@ -285,6 +317,11 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
         accum = cfg.effective_batch // (cfg.batch_size * world)
     steps_per_epoch = max(1, int(np.ceil(len(train_rows) / (cfg.batch_size * accum * world))))
     total = cfg.max_steps if cfg.max_steps > 0 else int(np.ceil(cfg.epochs * steps_per_epoch))
+    checkpoint = complete_checkpoint(trainer_dir)
+    if checkpoint is None:
+        metrics.unlink(missing_ok=True)
+    else:
+        _resumed_metrics(metrics, checkpoint[0], total)
     args = SFTConfig(
         output_dir=str(trainer_dir), per_device_train_batch_size=cfg.batch_size, per_device_eval_batch_size=cfg.batch_size,
         gradient_accumulation_steps=accum, learning_rate=lr, lr_scheduler_type=cfg.scheduler, warmup_steps=cfg.warmup_steps,
@@ -298,7 +335,12 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     class Record(TrainerCallback):
         def on_log(self, a, state, control, logs=None, **k):
             if logs:
-                _jsonl(metrics, {"event": "log", "step": state.global_step, **{k2: v for k2, v in logs.items() if isinstance(v, (int, float))}})
+                append_jsonl(metrics, {"event": "log", "step": state.global_step, **{k2: v for k2, v in logs.items() if isinstance(v, (int, float))}})
+
+        def on_save(self, a, state, control, **k):  # the trainer has written the whole checkpoint
+            folder = trainer_dir / f"checkpoint-{state.global_step}"
+            if folder.is_dir():
+                atomic_write_text(folder / CHECKPOINT_COMPLETE, json.dumps({"step": state.global_step}))
 
         def on_step_end(self, a, state, control, **k):
             if stop_at is not None and state.global_step >= stop_at:
@@ -321,9 +363,9 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
         m.eval()
         q = action_quality(m, processor, eval_rows, codec)
         m.train(was)
-        _jsonl(metrics, {"event": "actions", "step": step, **q})
+        append_jsonl(metrics, {"event": "actions", "step": step, **q})
 
-    return {"done": False, "out": out, "trainer": trainer, "processor": processor, "codec": codec, "total": total, "resuming": resuming,
+    return {"done": False, "out": out, "trainer": trainer, "processor": processor, "codec": codec, "total": total, "checkpoint": checkpoint,
             "val_rows": val_rows, "quality": _quality, "metrics": metrics, "method": method}
 
 
@@ -339,20 +381,20 @@ def finetune(base="micro", data=None, method: str = "lora", representation: str 
     if job["done"]:
         return out
     trainer, metrics, processor = job["trainer"], job["metrics"], job["processor"]
-    result = trainer.train(resume_from_checkpoint=True if job["resuming"] else None)
-    _jsonl(metrics, {"event": "train_output", "step": trainer.state.global_step, **{k: v for k, v in result.metrics.items() if isinstance(v, (int, float))}})
+    result = trainer.train(resume_from_checkpoint=str(job["checkpoint"][1]) if job["checkpoint"] else None)
+    append_jsonl(metrics, {"event": "train_output", "step": trainer.state.global_step, **{k: v for k, v in result.metrics.items() if isinstance(v, (int, float))}})
     if trainer.state.global_step < job["total"]:
         return out  # stopped early (stop_at): resume with the same call
     val_rows = job["val_rows"]
     val_loss = trainer.evaluate(examples_to_dataset(val_rows))["eval_loss"] if val_rows else float("nan")
-    _jsonl(metrics, {"event": "val", "step": trainer.state.global_step, "val_loss": val_loss})
+    append_jsonl(metrics, {"event": "val", "step": trainer.state.global_step, "val_loss": val_loss})
     job["quality"](trainer.state.global_step)
-    final = out / ("adapter" if method == "lora" else "model")
-    trainer.model.save_pretrained(str(final))
-    processor.save_pretrained(str(final))
+    with atomic_dir(out / ("adapter" if method == "lora" else "model")) as final:  # a kill mid-save leaves no half model
+        trainer.model.save_pretrained(str(final))
+        processor.save_pretrained(str(final))
     if method == "lora":
-        _jsonl(metrics, {"event": "adapter", "bytes": adapter_bytes(out), "trainable_params": trainable_parameters(trainer.model)})
-    _write_atomic(out / "DONE", json.dumps({"steps": trainer.state.global_step, "val_loss": val_loss}))
+        append_jsonl(metrics, {"event": "adapter", "bytes": adapter_bytes(out), "trainable_params": trainable_parameters(trainer.model)})
+    atomic_write_text(out / "DONE", json.dumps({"steps": trainer.state.global_step, "val_loss": val_loss}))
     return out
 
 
@@ -401,7 +443,7 @@ def read_run_metrics(run: str | os.PathLike):
     """``(logs, actions)`` DataFrames of a run's ``metrics.jsonl``."""
     import pandas as pd
 
-    rows = [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    rows = read_jsonl(Path(run) / "metrics.jsonl")
     logs = pd.DataFrame([r for r in rows if r["event"] == "log" and "loss" in r])
     actions = pd.DataFrame([r for r in rows if r["event"] == "actions"])
     return logs, actions
@@ -413,7 +455,7 @@ def sweep_lr(base, data, method: str, representation: str, preset: str | TrainCo
     the validation loss. Returns ``(best_lr, DataFrame[lr, val_loss, train_loss])``; finished points are reused."""
     import pandas as pd
 
-    cfg = PRESETS[preset] if isinstance(preset, str) else preset
+    cfg = train_config(preset)
     lrs = tuple(lrs or cfg.sweep_lrs[method])
     short = replace(cfg, max_steps=cfg.sweep_steps, save_steps=0, eval_every=0, eval_actions=0, name=f"{cfg.name}-sweep")
     rows = []
@@ -467,7 +509,7 @@ def compare_variants(base, dlan, preset: str = "teach", seed: int = 0, root: str
     import pandas as pd
 
     root = Path(root)
-    cfg = PRESETS[preset] if isinstance(preset, str) else preset
+    cfg = train_config(preset)
     runs, best, sweeps = {}, {}, []
     for method, rep in variants:
         lr, table = sweep_lr(base, dlan, method, rep, preset, seed, out_root=root / "sweep")
@@ -484,7 +526,7 @@ def train_reactive(base, dlan, preset: str | TrainConfig = "teach", seed: int = 
     ``reactive`` rows of the same D_lan (o_i and the instruction -> the step's action chunk, no
     subtasks or plans), one epoch as the preset says, at ``lr`` or, if None, the rate the same small
     sweep picks on these rows (``sweep_lr``). Returns the run folder (reused when finished)."""
-    cfg = PRESETS[preset] if isinstance(preset, str) else preset
+    cfg = train_config(preset)
     cfg = replace(cfg, kinds=("reactive",), name=f"{cfg.name}-reactive")
     if lr is None:
         lr, _ = sweep_lr(base, dlan, "full", "language", cfg, seed, out_root=Path(root) / "sweep")

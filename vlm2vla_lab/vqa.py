@@ -16,6 +16,7 @@ import os
 from pathlib import Path
 
 from .models import REPO_ROOT
+from .storage import atomic_path
 from .world import CATEGORIES, exact_match
 
 MAX_NEW_TOKENS = 16
@@ -44,9 +45,8 @@ def build_minibench(out: str | os.PathLike | None = None, n_scenes: int = 120, i
     })
     out = Path(out) if out else minibench_path()
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    datasets.Dataset.from_list(rows, features=features).to_parquet(str(tmp))
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        datasets.Dataset.from_list(rows, features=features).to_parquet(str(tmp))
     return out
 
 
