@@ -210,7 +210,7 @@ def _resumed_metrics(metrics: Path, step: int, total: int) -> None:
     the end-of-run records are dropped, so no row appears twice."""
     keep = []
     for r in read_jsonl(metrics):
-        if r.get("event") == "log" and r.get("step", 0) <= step and "train_runtime" not in r:
+        if r.get("event") == "log" and r.get("step", 0) <= step and "loss" in r:  # the per-step training logs
             keep.append(r)
         elif r.get("event") == "actions" and r.get("step", 0) <= step and r.get("step", 0) < total:
             keep.append(r)
@@ -334,7 +334,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
 
     class Record(TrainerCallback):
         def on_log(self, a, state, control, logs=None, **k):
-            if logs:
+            if logs and "train_runtime" not in logs:  # the end-of-training summary is the train_output record
                 append_jsonl(metrics, {"event": "log", "step": state.global_step, **{k2: v for k2, v in logs.items() if isinstance(v, (int, float))}})
 
         def on_save(self, a, state, control, **k):  # the trainer has written the whole checkpoint
@@ -381,8 +381,19 @@ def finetune(base="micro", data=None, method: str = "lora", representation: str 
     if job["done"]:
         return out
     trainer, metrics, processor = job["trainer"], job["metrics"], job["processor"]
-    result = trainer.train(resume_from_checkpoint=str(job["checkpoint"][1]) if job["checkpoint"] else None)
-    append_jsonl(metrics, {"event": "train_output", "step": trainer.state.global_step, **{k: v for k, v in result.metrics.items() if isinstance(v, (int, float))}})
+    checkpoint = job["checkpoint"]
+    if checkpoint is not None and checkpoint[0] >= job["total"]:
+        # killed after the last checkpoint: training is done. (Trainer.train resumed from a checkpoint
+        # at max_steps trains one step more, so the weights are restored without it.)
+        from transformers import TrainerState
+
+        trainer._load_from_checkpoint(str(checkpoint[1]))
+        trainer.state = TrainerState.load_from_json(str(checkpoint[1] / "trainer_state.json"))
+        losses = [r["loss"] for r in read_jsonl(metrics) if r.get("event") == "log" and "loss" in r]
+        train_metrics = {"train_loss": float(np.mean(losses)) if losses else float("nan"), "epoch": trainer.state.epoch}
+    else:
+        train_metrics = trainer.train(resume_from_checkpoint=str(checkpoint[1]) if checkpoint else None).metrics
+    append_jsonl(metrics, {"event": "train_output", "step": trainer.state.global_step, **{k: v for k, v in train_metrics.items() if isinstance(v, (int, float))}})
     if trainer.state.global_step < job["total"]:
         return out  # stopped early (stop_at): resume with the same call
     val_rows = job["val_rows"]
