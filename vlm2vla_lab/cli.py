@@ -8,6 +8,7 @@ A Ctrl-C exits with status 130; the long jobs resume when the same command is ru
 """
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -283,6 +284,9 @@ def _one_line(text: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 2 a user error, 130 interrupted, 1 a bug)."""
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")  # datasets' internal bars; our own jobs show theirs
+    if "datasets" in sys.modules:  # imported already (main called from Python): the variable is read at import
+        sys.modules["datasets"].disable_progress_bars()
     args = sys.argv[1:] if argv is None else [str(a) for a in argv]
     debug = "--debug" in args
     command = typer.main.get_command(app)

@@ -378,6 +378,16 @@ def load_trajectories(path: str | os.PathLike) -> list[Trajectory]:
     files = sorted(str(p) for p in path.glob("*.parquet")) if path.is_dir() else [str(path)]
     if not files or not all(Path(f).exists() for f in files):
         raise FileNotFoundError(f"no trajectory parquet file at {path}")
+    import pyarrow.parquet as pq
+
+    for f in files:  # a clear error for a file that is not ours, before datasets' own
+        try:
+            columns = set(pq.read_schema(f).names)
+        except Exception as exc:  # noqa: BLE001 - pyarrow raises several kinds for a damaged or foreign file
+            raise TrajectoryError(f"{f} is not a readable parquet file ({type(exc).__name__}: {exc})") from None
+        missing = {"trajectory_id", "instruction", "images", "actions"} - columns
+        if missing:
+            raise TrajectoryError(f"{f} is not a trajectory table: it lacks the column(s) {', '.join(sorted(missing))} (write one with save_trajectories)")
     ds = datasets.load_dataset("parquet", data_files=files, split="train")
     ds = ds.cast(trajectory_features())
     return [trajectory_from_row(r) for r in ds]

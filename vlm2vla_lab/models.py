@@ -325,7 +325,7 @@ def load(name_or_path: str, adapter: str | os.PathLike | None = None, dtype=None
             raise AdapterError(f"{adapter / 'adapter_config.json'} has no 'peft_type'; not a PEFT adapter folder (write one with save_pretrained)")
         try:
             model = PeftModel.from_pretrained(model, str(adapter))
-        except (KeyError, ValueError, TypeError, RuntimeError, OSError) as exc:  # missing or foreign weights, other shapes
+        except Exception as exc:  # noqa: BLE001 - missing, damaged or foreign weights (safetensors, torch and PEFT each raise their own)
             raise AdapterError(f"{adapter} cannot be applied to {name_or_path} ({type(exc).__name__}: {str(exc)[:200]}); "
                                "is it an adapter of this base model?") from None
     model.to(device or "cpu")

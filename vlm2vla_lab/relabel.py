@@ -551,22 +551,23 @@ def relabel(
     name = getattr(annotator, "name", type(annotator).__name__)
     check_settings(out, {"format": DLAN_FORMAT, "annotator": annotator_settings(annotator)},
                    name="relabel.json", what="D_lan")
-    data_dir.mkdir(parents=True, exist_ok=True)
-    for tmp in data_dir.glob("*" + TMP_SUFFIX):
-        tmp.unlink()  # a shard cut short by a kill; its rows are still staged
     shards = sorted(data_dir.glob("shard-*.parquet"))
     done = {tid: fp for p in shards for tid, fp in _shard_index(p).items()}
     fail_path = out / "failures.jsonl"
     failure_records = read_jsonl(fail_path)
-    rewrite_jsonl(fail_path, failure_records)  # without a line cut short by a kill
     previous_failures = {r["trajectory_id"]: r for r in failure_records}
-    staging = _Staging(out / "staging")
-    staging.drop(done)  # rows staged before a kill that came just after their shard was written
     prechecked = isinstance(trajectories, Sequence)
-    if prechecked:  # check what can be checked before any work
+    if prechecked:  # check what can be checked before any work (and before anything is tidied)
         for traj in trajectories:
             if isinstance(traj, Trajectory):
                 _check_same(out, traj, done, previous_failures)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    for tmp in data_dir.glob("*" + TMP_SUFFIX):
+        tmp.unlink()  # a shard cut short by a kill; its rows are still staged
+    if fail_path.exists():
+        rewrite_jsonl(fail_path, failure_records)  # without a line cut short by a kill
+    staging = _Staging(out / "staging")
+    staging.drop(done)  # rows staged before a kill that came just after their shard was written
     next_shard = 1 + max((int(p.stem.split("-")[1]) for p in shards), default=-1)
     report = RelabelReport(out)
     t0 = time.perf_counter()
