@@ -11,7 +11,8 @@ arguments must contain, which matching call (``nth``) and when:
   what it added).
 
 The job is a function in ``tests/fault_jobs.py`` called with a folder and keyword arguments.
-The kill is real: ``os.kill(os.getpid(), SIGKILL)``, nothing is flushed or cleaned up.
+The kill is real: ``os.kill(os.getpid(), SIGKILL)``, nothing is flushed or cleaned up; with
+``signal='SIGINT'`` it is a Ctrl-C instead, which the job may handle on its way out.
 """
 from __future__ import annotations
 
@@ -55,8 +56,9 @@ if kill:
         if hit:
             seen[0] += 1
         now = hit and seen[0] == kill["nth"]
+        sig = getattr(signal, kill["signal"])
         if now and kill["when"] == "before":
-            os.kill(os.getpid(), signal.SIGKILL)
+            os.kill(os.getpid(), sig)
         sizes = {p: os.path.getsize(p) for p in _paths(args, kwargs)} if now else {}
         result = original(*args, **kwargs)
         if now and kill["when"] == "during":
@@ -64,7 +66,7 @@ if kill:
                 size, before = os.path.getsize(p), sizes.get(p, 0)
                 os.truncate(p, before + max(1, (size - before) // 2) if size > before else size // 2)
         if now:
-            os.kill(os.getpid(), signal.SIGKILL)
+            os.kill(os.getpid(), sig)  # SIGINT: a KeyboardInterrupt raised right here, as Ctrl-C would
         return result
 
     setattr(owner, name, wrapper)
@@ -79,6 +81,7 @@ class Kill:
     match: str = ""
     nth: int = 1
     when: str = "before"  # before | after | during
+    signal: str = "SIGKILL"  # or SIGINT: Ctrl-C, which the job may handle
 
 
 def run_job(job: str, folder, kill: Kill | None = None, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:
@@ -88,8 +91,10 @@ def run_job(job: str, folder, kill: Kill | None = None, timeout: float = 300, **
                           text=True, timeout=timeout)
 
 
-def killed(result: subprocess.CompletedProcess) -> bool:
-    return result.returncode == -9
+def killed(result: subprocess.CompletedProcess, kill: Kill) -> bool:
+    if kill.signal == "SIGKILL":
+        return result.returncode == -9
+    return result.returncode in (-2, 130) or "KeyboardInterrupt" in result.stderr
 
 
 def run_killed_chain(job: str, folder, kills: list[Kill], **kwargs) -> list[int]:
@@ -99,7 +104,7 @@ def run_killed_chain(job: str, folder, kills: list[Kill], **kwargs) -> list[int]
     for kill in kills:
         r = run_job(job, folder, kill, **kwargs)
         codes.append(r.returncode)
-        assert killed(r), f"{job}: {kill} was never reached (exit {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
+        assert killed(r, kill), f"{job}: {kill} was never reached (exit {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
     r = run_job(job, folder, None, **kwargs)
     codes.append(r.returncode)
     assert r.returncode == 0, f"{job} did not finish after the kills:\n{r.stderr[-4000:]}"

@@ -35,6 +35,7 @@ def test_demos_killed_anywhere_resume_to_the_same_shards(tmp_path, clean):
         Kill("datasets:Dataset.to_parquet", "000000-000001", when="during"),  # a shard half written
         Kill("os:replace", "ep-000003", when="before"),  # an episode written, not yet renamed
         Kill("os:replace", "000002-000003.parquet", when="after"),  # a shard in place, its staged episodes not yet removed
+        Kill("datasets:Dataset.to_parquet", "000004-000004", when="during", signal="SIGINT"),  # Ctrl-C in the last shard's write
     ]
     run_killed_chain("demos", tmp_path, kills)
     got, want = _files(tmp_path / "demos"), _files(clean("demos") / "demos")
@@ -50,6 +51,7 @@ def test_relabel_killed_anywhere_resumes_to_the_same_d_lan(tmp_path, clean):
         Kill("vlm2vla_lab.relabel:append_jsonl", "synthetic_000107", when="during"),  # a failure record cut in half
         Kill("os:replace", "shard-00001.parquet", when="after"),  # a shard in place, its staged rows still there
         Kill("os:replace", "staging", nth=2, when="before"),  # an annotation written, not yet renamed
+        Kill("datasets:Dataset.to_parquet", "shard-00002", when="during", signal="SIGINT"),  # Ctrl-C in the final write
     ]
     run_killed_chain("relabel", tmp_path, kills)
     got, want = _files(tmp_path / "dlan"), _files(clean("relabel") / "dlan")

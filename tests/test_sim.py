@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from vlm2vla_lab.errors import SettingsMismatch
 from vlm2vla_lab.sim import TASKS, Episode, KitchenEnv, generate_demonstrations, get_task, make_env, mentions, run_expert
 from vlm2vla_lab.relabel import RuleAnnotator, boundary_f1, name_accuracy
 
@@ -167,6 +168,17 @@ def test_generate_demonstrations_writes_and_resumes(tmp_path):
     mtime = paths[0].stat().st_mtime_ns
     again = generate_demonstrations(["pick_up_carrot"], n=3, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False)
     assert again == paths and paths[0].stat().st_mtime_ns == mtime  # finished shards are not redone
+    longer = generate_demonstrations(["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False)
+    clean = generate_demonstrations(["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path / "clean", image_size=16, shard_size=2, progress=False)
+    assert [p.name for p in longer] == [p.name for p in clean] == [
+        "pick_up_carrot-000000-000001.parquet", "pick_up_carrot-000002-000003.parquet", "pick_up_carrot-000004-000004.parquet"]
+    assert all(a.read_bytes() == b.read_bytes() for a, b in zip(longer, clean))  # extended: the partial shard rewritten whole
+    assert sorted(p.name for p in tmp_path.glob("*.parquet")) == [p.name for p in longer]  # the old partial shard is gone
+    assert [t.metadata["seed"] for t in load_trajectories(tmp_path)] == [0, 1, 2, 3, 4]
+    with pytest.raises(SettingsMismatch, match="more than n=3"):
+        generate_demonstrations(["pick_up_carrot"], n=3, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False)
+    with pytest.raises(SettingsMismatch, match="image_size: 16 there, 32 now"):
+        generate_demonstrations(["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=32, shard_size=2, progress=False)
 
 
 # --- rubrics (App. C.1), hand-built episodes ----------------------------------------------------
