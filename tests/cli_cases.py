@@ -19,7 +19,8 @@ CASES = [
     ("demos", "demos {d}/demos --task pick_up_carrot --n 2 --image-size 32", "image_size: 16 there, 32 now"),
     ("demos", "demos {d}/demos --task pick_up_carrot --n 1 --image-size 16", "more than n=1"),
     ("demos", "demos {d}/demos --task pick_up_carrot --n 2 --image-size 16 --shard-size 7", "shard_size: 100 there, 7 now"),
-    ("demos", "demos {d}/junk --n 2 --image-size 16", "no demos.json"),
+    ("demos", "demos {d}/junk --n 2 --image-size 16", "which these settings would not write"),
+    ("demos", "demos {d}/old16 --task pick_up_carrot --n 2 --image-size 32", "holds demonstrations at 16 px (no demos.json), not 32"),
     ("relabel", "relabel {d}/missing {d}/o", "does not exist"),
     ("relabel", "relabel {d}/s.parquet {d}/o --shard-size 0", "'--shard-size'"),
     ("relabel", "relabel {d}/s.parquet {d}/o --shard-size -1", "'--shard-size'"),
@@ -75,6 +76,8 @@ def make_fixtures(d: Path) -> None:
     (d / "other_dlan").mkdir()
     (d / "other_dlan" / "relabel.json").write_text(json.dumps({"format": 2, "annotator": {"name": "gemini:gemini-2.5-pro"}}))
     generate_demonstrations(["pick_up_carrot"], n=2, seed=0, out_dir=d / "demos", image_size=16, progress=False)
+    generate_demonstrations(["pick_up_carrot"], n=2, seed=0, out_dir=d / "old16", image_size=16, progress=False)
+    (d / "old16" / "demos.json").unlink()  # as a folder written before demos.json existed
     (d / "junk").mkdir()
     (d / "junk" / "old.parquet").write_bytes(b"PAR1")
     (d / "empty").mkdir()

@@ -179,6 +179,9 @@ def test_generate_demonstrations_writes_and_resumes(tmp_path):
         generate_demonstrations(["pick_up_carrot"], n=3, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False)
     with pytest.raises(SettingsMismatch, match="image_size: 16 there, 32 now"):
         generate_demonstrations(["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=32, shard_size=2, progress=False)
+    (tmp_path / "demos.json").unlink()  # a folder from before demos.json: taken over when its shards fit
+    assert generate_demonstrations(["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False) == longer
+    assert (tmp_path / "demos.json").exists()
 
 
 # --- rubrics (App. C.1), hand-built episodes ----------------------------------------------------

@@ -28,3 +28,11 @@ class UnknownName(UserInputError, KeyError):
 
 class MissingDependency(UserInputError, ImportError):
     """An optional package a feature needs is not installed; the message says what to install."""
+
+
+def lookup(table: dict, name, what: str = "name"):
+    """``table[name]``, or ``UnknownName`` listing the known names (``what`` says what a name is)."""
+    try:
+        return table[name]
+    except (KeyError, TypeError):
+        raise UnknownName(f"unknown {what} {name!r}; use one of {', '.join(map(str, table))}") from None

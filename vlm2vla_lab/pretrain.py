@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UnknownName
+from .errors import lookup
 from .storage import append_jsonl, atomic_dir, atomic_path, check_settings, read_jsonl, rewrite_jsonl
 
 
@@ -315,11 +315,7 @@ def _log(path: Path, record: dict):
 
 def pretrain_config(config: PretrainConfig | str) -> PretrainConfig:
     """The ``PretrainConfig`` of a preset name (``UnknownName`` listing them otherwise), or ``config`` itself."""
-    if isinstance(config, PretrainConfig):
-        return config
-    if config not in PRESETS:
-        raise UnknownName(f"unknown preset {config!r}; use one of {', '.join(PRESETS)}")
-    return PRESETS[config]
+    return config if isinstance(config, PretrainConfig) else lookup(PRESETS, config, "preset")
 
 
 def eval_subset(n: int):

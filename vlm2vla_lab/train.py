@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .actions import ActionParseError, TokenActionCodec, chunk_displacement, parse_actions
-from .errors import SettingsMismatch, UnknownName, UserInputError
+from .errors import SettingsMismatch, UnknownName, UserInputError, lookup
 from .storage import append_jsonl, atomic_dir, atomic_write_text, read_jsonl, rewrite_jsonl
 
 #: App. E: LoRA on the language model's attention and MLP projections only (SigLIP has q/k/v too).
@@ -86,11 +86,7 @@ PRESETS = {
 
 def train_config(preset: str | TrainConfig) -> TrainConfig:
     """The ``TrainConfig`` of a preset name (``UnknownName`` listing them otherwise), or ``preset`` itself."""
-    if isinstance(preset, TrainConfig):
-        return preset
-    if preset not in PRESETS:
-        raise UnknownName(f"unknown preset {preset!r}; use one of {', '.join(PRESETS)}")
-    return PRESETS[preset]
+    return preset if isinstance(preset, TrainConfig) else lookup(PRESETS, preset, "preset")
 
 
 # --- data --------------------------------------------------------------------------------------

@@ -200,6 +200,23 @@ def _task_shards(out: Path, name: str) -> dict[tuple[int, int], Path]:
     return found
 
 
+def _adopt_unrecorded(out: Path, names: list[str], seed: int, image_size: int, shard_size: int) -> None:
+    """A folder written before ``demos.json`` existed is taken over when its shards fit the settings
+    asked for (names, seed range, shard size, frame size); otherwise ``SettingsMismatch``."""
+    from ..data import load_trajectories
+
+    files = sorted(out.glob("*.parquet"))
+    for p in files:
+        m = _SHARD.fullmatch(p.name)
+        first, last = (int(m.group("first")), int(m.group("last"))) if m else (-1, -1)
+        if m is None or m.group("task") not in names or first < seed or (first - seed) % shard_size or last - first + 1 > shard_size:
+            raise SettingsMismatch(f"{out} holds {p.name}, which these settings would not write (tasks {', '.join(names)}, seed {seed}, "
+                                   f"shard size {shard_size}), and no demos.json; use another folder or delete it")
+    size = next((t.images.shape[1] for p in files for t in load_trajectories(p)[:1]), image_size)
+    if size != image_size:
+        raise SettingsMismatch(f"{out} holds demonstrations at {size} px (no demos.json), not {image_size}; use another folder or delete it")
+
+
 def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed: int = 0, out_dir: str | os.PathLike | None = None,
                             image_size: int = 128, only_successful: bool = True, shard_size: int = 100, progress: bool = True):
     """``n`` expert demonstrations per task (episode i of a task uses seed ``seed + i``).
@@ -216,6 +233,7 @@ def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed:
     - ``out_dir/demos.json`` records the settings (image size, seed, shard size, ...); a rerun with
       other settings raises ``SettingsMismatch`` before any work. A larger ``n`` extends the
       folder (the last, partial shard is rewritten to its full range); a smaller one is refused.
+      A folder written before ``demos.json`` existed is taken over if its shards fit the settings.
 
     Failed expert episodes are dropped when ``only_successful`` (their count is printed).
     """
@@ -236,7 +254,7 @@ def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed:
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         if not (out / "demos.json").exists() and any(out.glob("*.parquet")):
-            raise SettingsMismatch(f"{out} holds parquet files but no demos.json (an older layout, or other files); use another folder or delete it")
+            _adopt_unrecorded(out, names, seed, image_size, shard_size)
         check_settings(out, {"format": DEMOS_FORMAT, "seed": seed, "image_size": image_size, "only_successful": bool(only_successful),
                              "shard_size": shard_size}, name="demos.json", what="expert demonstrations")
         for name in names:  # refuse before any work if the folder already holds more than asked
