@@ -17,10 +17,8 @@ import dataclasses
 import hashlib
 import json
 import os
-import pickle
 import re
 import time
-import zlib
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +30,7 @@ from .annotation import AnnotatedTrajectory, AnnotationError, AnnotationMismatch
 from .data import Trajectory
 from .errors import MissingDependency, SettingsMismatch, UserInputError
 from .prompts import ANNOTATOR_PROMPT
-from .storage import TMP_SUFFIX, append_jsonl, atomic_path, check_settings, read_jsonl, rewrite_jsonl
+from .storage import TMP_SUFFIX, append_jsonl, atomic_path, check_settings, read_jsonl, read_pickle, rewrite_jsonl, write_pickle
 
 __all__ = [
     "AnnotationError", "AnnotationMismatch", "Step", "parse_annotation", "validate_annotation",
@@ -488,14 +486,13 @@ class _Staging:
         return self.folder / (hashlib.blake2b(tid.encode("utf-8"), digest_size=10).hexdigest() + ".pkl")
 
     def put(self, row: dict) -> None:
-        with atomic_path(self.path(row["trajectory_id"])) as tmp:
-            tmp.write_bytes(zlib.compress(pickle.dumps(row, protocol=pickle.HIGHEST_PROTOCOL), 1))
+        write_pickle(self.path(row["trajectory_id"]), row)
 
     def get(self, tid: str) -> dict | None:
         path = self.path(tid)
         if not path.exists():
             return None
-        row = pickle.loads(zlib.decompress(path.read_bytes()))
+        row = read_pickle(path)
         return row if row["trajectory_id"] == tid else None
 
     def drop(self, tids) -> None:

@@ -8,6 +8,7 @@ never half of one, and resumes from what it wrote:
   target, then ``os.replace`` it into place (a rename is atomic on one file system);
 - ``append_jsonl`` / ``read_jsonl`` / ``rewrite_jsonl``: append-only logs whose reader drops a last
   line cut short by a kill;
+- ``write_pickle`` / ``read_pickle``: finished work items staged until their shard is written;
 - ``check_settings``: the settings a folder was made with, written on the first run and compared
   on every later one (``SettingsMismatch`` names the differing keys);
 - ``deferred_interrupt``: a Ctrl-C that arrives while a file is being renamed into place takes
@@ -110,6 +111,25 @@ def atomic_dir(path: str | os.PathLike):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def write_pickle(path: str | os.PathLike, value) -> Path:
+    """Keep a Python object on disk, compressed, atomically: the staging of finished work items
+    (an episode, an annotation) until the shard that holds them is written."""
+    import pickle
+    import zlib
+
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(zlib.compress(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL), 1))
+    return Path(path)
+
+
+def read_pickle(path: str | os.PathLike):
+    """The object ``write_pickle`` kept at ``path`` (only ever read back by the job that wrote it)."""
+    import pickle
+    import zlib
+
+    return pickle.loads(zlib.decompress(Path(path).read_bytes()))
 
 
 def _json_default(obj):

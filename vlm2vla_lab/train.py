@@ -188,12 +188,14 @@ def complete_checkpoint(run_trainer_dir: Path) -> tuple[int, Path] | None:
     import shutil
 
     best = None
+    first_process = int(os.environ.get("RANK", "0")) == 0  # under accelerate / torchrun, one process tidies
     for p in sorted(Path(run_trainer_dir).glob("checkpoint-*")):
         step = p.name.split("-", 1)[1]
         if not p.is_dir() or not step.isdigit():
             continue
         if not (p / CHECKPOINT_COMPLETE).exists():
-            shutil.rmtree(p)
+            if first_process:
+                shutil.rmtree(p, ignore_errors=True)
             continue
         if best is None or int(step) > best[0]:
             best = (int(step), p)
@@ -335,7 +337,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
 
         def on_save(self, a, state, control, **k):  # the trainer has written the whole checkpoint
             folder = trainer_dir / f"checkpoint-{state.global_step}"
-            if folder.is_dir():
+            if folder.is_dir() and state.is_world_process_zero:
                 atomic_write_text(folder / CHECKPOINT_COMPLETE, json.dumps({"step": state.global_step}))
 
         def on_step_end(self, a, state, control, **k):

@@ -14,10 +14,8 @@ The name of the phase each action belongs to is recorded as the ground-truth seg
 from __future__ import annotations
 
 import os
-import pickle
 import re
 import shutil
-import zlib
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -25,7 +23,7 @@ import numpy as np
 
 from ..data import Trajectory
 from ..errors import SettingsMismatch, UserInputError
-from ..storage import atomic_path, check_settings
+from ..storage import check_settings, read_pickle, write_pickle
 from .scene import CONTAINERS, OBJECTS
 
 HOVER = 0.09  # grasp-point height while moving above objects (metres)
@@ -178,8 +176,7 @@ def _stage_path(staging: Path, seed: int) -> Path:
 
 def _stage(staging: Path, seed: int, traj: Trajectory | None) -> None:
     """Keep one finished episode (None: the expert failed it) until its shard is written whole."""
-    with atomic_path(_stage_path(staging, seed)) as tmp:
-        tmp.write_bytes(zlib.compress(pickle.dumps(traj, protocol=pickle.HIGHEST_PROTOCOL), 1))
+    write_pickle(_stage_path(staging, seed), traj)
 
 
 def _staged(staging: Path, seed: int):
@@ -187,7 +184,7 @@ def _staged(staging: Path, seed: int):
     path = _stage_path(staging, seed)
     if not path.exists():
         return False, None
-    return True, pickle.loads(zlib.decompress(path.read_bytes()))
+    return True, read_pickle(path)
 
 
 def _task_shards(out: Path, name: str) -> dict[tuple[int, int], Path]:
