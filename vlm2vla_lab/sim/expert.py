@@ -214,6 +214,48 @@ def _adopt_unrecorded(out: Path, names: list[str], seed: int, image_size: int, s
         raise SettingsMismatch(f"{out} holds demonstrations at {size} px (no demos.json), not {image_size}; use another folder or delete it")
 
 
+def _record_shard(env, out: Path, name: str, first: int, last: int, shards: dict, only_successful: bool, bar) -> tuple[Path, int]:
+    """Write the shard of episodes ``first..last`` (seeds) of task ``name`` unless it is there:
+    ``(its path, episodes the expert failed)``. Episodes are staged one by one as they finish; a
+    shard from an earlier, smaller ``n`` with the same first episode is taken into the staging."""
+    from ..data import load_trajectories, save_trajectories
+
+    path = out / f"{name}-{first:06d}-{last:06d}.parquet"
+    smaller = [p for (a, b), p in shards.items() if a == first and b < last]
+    staging = out / ".staging" / path.stem
+    if path.exists():
+        for p in smaller:  # left behind by a kill between writing this shard and tidying up
+            p.unlink()
+        shutil.rmtree(staging, ignore_errors=True)
+        bar.update(last - first + 1)
+        return path, 0
+    staging.mkdir(parents=True, exist_ok=True)
+    for p in smaller:  # extend: its episodes become staged ones, the rest are simulated
+        kept = {t.metadata["seed"]: t for t in load_trajectories(p)}
+        a, b = next(k for k, v in shards.items() if v == p)
+        for s in range(a, b + 1):
+            if not _stage_path(staging, s).exists():
+                _stage(staging, s, kept.get(s))
+    shard, failed = [], 0
+    for s in range(first, last + 1):
+        found, traj = _staged(staging, s)
+        if not found:
+            traj = run_expert(env, seed=s)
+            if only_successful and not traj.metadata["success"]:
+                traj = None
+            _stage(staging, s, traj)
+        bar.update(1)
+        if traj is None:
+            failed += 1
+        else:
+            shard.append(traj)
+    save_trajectories(shard, path)
+    for p in smaller:
+        p.unlink()
+    shutil.rmtree(staging)
+    return path, failed
+
+
 def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed: int = 0, out_dir: str | os.PathLike | None = None,
                             image_size: int = 128, only_successful: bool = True, shard_size: int = 100, progress: bool = True):
     """``n`` expert demonstrations per task (episode i of a task uses seed ``seed + i``).
@@ -236,7 +278,6 @@ def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed:
     """
     from tqdm.auto import tqdm
 
-    from ..data import load_trajectories, save_trajectories
     from .env import KitchenEnv
     from .tasks import get_task
 
@@ -278,40 +319,9 @@ def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed:
                         else:
                             failed += 1
                     continue
-                path = out / f"{name}-{first:06d}-{last:06d}.parquet"
-                smaller = [p for (a, b), p in shards.items() if a == first and b < last]  # from an earlier, smaller n
-                staging = out / ".staging" / path.stem
-                if path.exists():
-                    for p in smaller:  # left behind by a kill between writing this shard and tidying up
-                        p.unlink()
-                    shutil.rmtree(staging, ignore_errors=True)
-                    paths.append(path)
-                    bar.update(last - first + 1)
-                    continue
-                staging.mkdir(parents=True, exist_ok=True)
-                for p in smaller:  # extend: its episodes become staged ones, the rest are simulated
-                    kept = {t.metadata["seed"]: t for t in load_trajectories(p)}
-                    a, b = next(k for k, v in shards.items() if v == p)
-                    for s in range(a, b + 1):
-                        if not _stage_path(staging, s).exists():
-                            _stage(staging, s, kept.get(s))
-                shard = []
-                for s in range(first, last + 1):
-                    found, traj = _staged(staging, s)
-                    if not found:
-                        traj = run_expert(env, seed=s)
-                        if only_successful and not traj.metadata["success"]:
-                            traj = None
-                        _stage(staging, s, traj)
-                    bar.update(1)
-                    if traj is None:
-                        failed += 1
-                    else:
-                        shard.append(traj)
-                paths.append(save_trajectories(shard, path))
-                for p in smaller:
-                    p.unlink()
-                shutil.rmtree(staging)
+                path, dropped = _record_shard(env, out, name, first, last, shards, only_successful, bar)
+                paths.append(path)
+                failed += dropped
         finally:
             bar.close()
             env.close()
