@@ -74,6 +74,23 @@ def _need(path: Path, what: str, kind: str = "any") -> Path:
     return path
 
 
+def _writable(path: Path, folder: bool = False) -> Path:
+    """``path`` once its folder (or, with ``folder``, itself) exists; a one-line error if it cannot be made."""
+    path = Path(path).expanduser()
+    try:
+        (path if folder else path.parent).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserInputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def _need_dlan(path: Path) -> Path:
+    path = _need(path, "the D_lan folder", "dir")
+    if not any((path / "data").glob("shard-*.parquet")):
+        raise UserInputError(f"{path} holds no D_lan shards (data/shard-*.parquet); write them with 'vlm2vla-lab relabel'")
+    return path
+
+
 def _load_input(path: Path):
     from .data import bridge_folders, load_trajectories
 
@@ -92,6 +109,7 @@ def samples(out: Path = typer.Argument(..., help="parquet file to write"), n: in
     from .data import save_trajectories
     from .synthetic import SyntheticConfig, synthetic_trajectories
 
+    out = _writable(out)
     path = save_trajectories(synthetic_trajectories(n, seed, SyntheticConfig(image_size=image_size)), out)
     typer.echo(f"wrote {n} trajectories to {path}")
 
@@ -108,7 +126,7 @@ def demos(
     """Record scripted expert demonstrations in the MuJoCo mini-kitchen (episode i uses seed SEED+i)."""
     from .sim import generate_demonstrations
 
-    paths = generate_demonstrations(task, n=n, seed=seed, out_dir=out_dir, image_size=image_size, shard_size=shard_size)
+    paths = generate_demonstrations(task, n=n, seed=seed, out_dir=_writable(out_dir, folder=True), image_size=image_size, shard_size=shard_size)
     typer.echo(f"{len(paths)} shard(s) in {out_dir}")
 
 
@@ -131,7 +149,7 @@ def relabel(
     else:
         raise typer.BadParameter(f"unknown annotator {annotator!r}; use 'rule' or 'gemini'", param_hint="'--annotator'")
     trajs = _load_input(source)
-    report = rl.relabel(trajs, ann, out_dir, shard_size=shard_size, retry_failed=retry_failed, total=len(trajs))
+    report = rl.relabel(trajs, ann, _writable(out_dir, folder=True), shard_size=shard_size, retry_failed=retry_failed, total=len(trajs))
     typer.echo(str(report))
     for tid, reason in list(report.failures.items())[:10]:
         typer.echo(f"  failed {tid}: {reason}")
@@ -149,7 +167,8 @@ def sft(
     from .sft import build_examples, examples_to_dataset
     from .storage import atomic_path
 
-    rows = build_examples(load_dlan(_need(dlan_dir, "the D_lan folder", "dir")), representation=representation, seed=seed)
+    dlan_dir, out = _need_dlan(dlan_dir), _writable(out)
+    rows = build_examples(load_dlan(dlan_dir), representation=representation, seed=seed)
     with atomic_path(out) as tmp:
         examples_to_dataset(rows).to_parquet(str(tmp))
     typer.echo(f"wrote {len(rows)} SFT rows to {out}")
@@ -195,6 +214,7 @@ def ladder_cmd(families: str = typer.Option("presence,left_of", help="comma-sepa
     from .models import load, resolve
     from .storage import atomic_path
 
+    out = _writable(out)
     rung_list = _names(rungs, RUNGS, "--rungs")
     family_list = _names(families, FAMILIES, "--families")
     tower_model = None
@@ -223,6 +243,7 @@ def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, 
     from .vqa import minibench_report
 
     resolve(model)  # an unknown name fails here, before any work
+    out = _writable(out) if out else None
     table = minibench_report(model, limit=limit)
     formats = [".0f" if col == "n" else ".3f" for col in ["", *table.columns]]  # the index first; n is a count
     typer.echo(table.to_markdown(floatfmt=formats))
@@ -248,8 +269,9 @@ def finetune(
     from .models import resolve
     from .train import finetune as run
 
-    dlan_dir = _need(dlan_dir, "the D_lan folder", "dir")
+    dlan_dir = _need_dlan(dlan_dir)
     resolve(base)
+    out_dir = _writable(out_dir, folder=True) if out_dir else None
     typer.echo(f"run folder: {run(base, str(dlan_dir), method, representation, preset, seed, out_dir=out_dir, lr=lr)}")
 
 
@@ -306,7 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     except USER_ERRORS as exc:
         if debug:
             traceback.print_exc()
-        typer.echo(f"{name}: error: {_one_line(exc)}", err=True)
+        text = f"{exc.strerror}: {exc.filename}" if isinstance(exc, OSError) and exc.filename and exc.strerror else str(exc)
+        typer.echo(f"{name}: error: {_one_line(text)}", err=True)
         return 2
     if status == 130:  # typer turns a Ctrl-C into this exit status
         typer.echo(f"{name}: interrupted; run the same command again to resume", err=True)
