@@ -5,6 +5,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from vlm2vla_lab.errors import SettingsMismatch
 from vlm2vla_lab.evaluate import (
     decomposition_success, decomposition_table, latency_rows, latency_stats, run_episode, run_suite, save_rollout_gif, success_table,
     trials_for, verifier_agreement, wilson_interval,
@@ -63,6 +64,10 @@ def test_suite_resumes_after_an_interruption(tmp_path):
     cols = ["task", "policy", "seed", "score", "success", "steps"]
     pd.testing.assert_frame_equal(full[cols], again[cols])
     assert len(path.read_text().splitlines()) == 8 and all(json.loads(line) for line in path.read_text().splitlines())
+    with pytest.raises(SettingsMismatch, match="image_size=64"):  # rows made at 64 px are not reused for a 32 px suite
+        run_suite({"random": RandomPolicy()}, tasks, trials=2, seed=7, out=path, image_size=32, progress=False)
+    with pytest.raises(SettingsMismatch, match="max_steps=None"):
+        run_suite({"random": RandomPolicy()}, tasks, trials=2, seed=7, out=path, max_steps=10, progress=False)
 
 
 def test_two_workers_give_the_same_rows(tmp_path):
