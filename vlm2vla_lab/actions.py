@@ -155,6 +155,11 @@ def unfence(body: str, tags: tuple[str, ...] | None = None) -> str | None:
     return inner.strip()
 
 
+def _unfenced_or_same(body: str) -> str:
+    inner = unfence(body)
+    return body if inner is None else inner
+
+
 def fenced_blocks(text: str, tags: tuple[str, ...] | None = None) -> list[str]:
     """The insides of every closed Markdown code fence in ``text``, in order (linear time)."""
     parts = text.split("```")
@@ -248,11 +253,10 @@ def parse_actions(text: str, max_displacement: float | None = MAX_DISPLACEMENT) 
     if not isinstance(text, str):
         raise ActionParseError(f"expected the action chunk as text, got {type(text).__name__}")
     body = text.strip()
-    body = unfence(body) if unfence(body) is not None else body
+    body = _unfenced_or_same(body)
     label = _PREFIX.match(body)
     if label:
-        body = body[label.end() :].strip()
-        body = unfence(body) if unfence(body) is not None else body  # 'Actions: ```[[...]]```'
+        body = _unfenced_or_same(body[label.end() :].strip())  # 'Actions: ```[[...]]```'
     if not body:
         raise ActionParseError(f"no action chunk found in {_quote(text)}")
     pieces = _chunk_rows(body, text)
