@@ -276,6 +276,66 @@ def finetune(
 
 
 @app.command()
+def evaluate(
+    policy: str = typer.Argument(..., help="expert, random, a shipped policy's name (data_samples/policies/) or a fine-tuning run folder"),
+    task: list[str] = typer.Option(["pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish"], help="evaluation task(s)",
+                                   callback=_choice(*TASK_CHOICES[1:])),
+    trials: int = typer.Option(30, min=1, help="episodes per task (x3 for the multilingual task)"),
+    seed: int = typer.Option(1000, min=0, help="first episode seed (episode i is seeded SEED + i); 1000+ are seeds no tuning saw"),
+    out: Optional[Path] = typer.Option(None, help="episode rows, JSON lines (resumes; default runs/evaluate/<policy>_s<seed>.jsonl)"),
+    kind: Optional[str] = typer.Option(None, help="hierarchical | reactive (default: what the run was trained for)",
+                                       callback=_choice("hierarchical", "reactive")),
+    unconstrained: bool = typer.Option(False, help="decode freely (default: grammar-constrained chunks and subtask lists)"),
+    image_size: int = typer.Option(64, min=8, max=512, help="camera resolution the policy was trained at"),
+    max_steps: Optional[int] = typer.Option(None, min=1, help="step budget per episode (default: each task's own)"),
+):
+    """Closed-loop success of one policy: writes the episode rows and prints the success table (95%
+    Wilson intervals) and its breakdown by start layout."""
+    import pandas as pd
+
+    from .evaluate import layout_table, resolve_policy, run_suite, success_table
+
+    name, factory = resolve_policy(policy, kind=kind, constrained=not unconstrained)
+    out = _writable(out or Path("runs") / "evaluate" / f"{name}_s{seed}.jsonl")
+    rows = run_suite({name: factory}, task, trials=trials, seed=seed, out=out, image_size=image_size, max_steps=max_steps)
+    with pd.option_context("display.width", 160, "display.precision", 2):
+        typer.echo(success_table(rows).drop(columns=["policy"]).to_string(index=False))
+        typer.echo("\nby start layout:")
+        typer.echo(layout_table(rows).drop(columns=["policy", "ci_low", "ci_high"]).to_string(index=False))
+    typer.echo(f"episode rows: {out}")
+
+
+@app.command()
+def diagnose(
+    run: Path = typer.Argument(..., help="a fine-tuning run folder of a hierarchical policy (or a shipped policy's name)"),
+    task: list[str] = typer.Option(list(TASK_CHOICES[1:]), help="evaluation task(s)", callback=_choice(*TASK_CHOICES[1:])),
+    episodes: int = typer.Option(8, min=1, help="held-out episodes per task"),
+    seed: Optional[int] = typer.Option(None, min=0, help="first episode seed (default 5000: seen by no training and no evaluation)"),
+    out_dir: Path = typer.Option(Path("runs/diagnose"), help="where the table, items and episodes are written (CSV)"),
+    unconstrained: bool = typer.Option(False, help="decode freely (default: grammar-constrained, as notebook 05 deploys it)"),
+    image_size: int = typer.Option(64, min=8, max=512, help="camera resolution the policy was trained at"),
+    max_steps: Optional[int] = typer.Option(None, min=1, help="step budget per episode (default: each task's own)"),
+):
+    """Which stage limits the policy: teacher-forced accuracy per stage on held-out expert states, and
+    closed-loop success with oracle subtasks, oracle plans and oracle chunks swapped in."""
+    import pandas as pd
+
+    from .diagnose import DIAGNOSTIC_SEED, policy_diagnostic
+    from .evaluate import shipped_policies
+
+    shipped = shipped_policies()
+    folder = shipped.get(str(run)) or _need(run, "the run folder", "dir")
+    out_dir = _writable(out_dir, folder=True)
+    result = policy_diagnostic(folder, task, episodes, DIAGNOSTIC_SEED if seed is None else seed, image_size, constrained=not unconstrained,
+                               max_steps=max_steps)
+    paths = result.save(out_dir)
+    with pd.option_context("display.width", 200, "display.precision", 2, "display.max_columns", 30):
+        typer.echo(result.table.set_index("task").T.to_string())
+    typer.echo("limiting stage: " + "; ".join(f"{t}: {s}" for t, s in result.verdict.items()))
+    typer.echo(f"written: {', '.join(str(p) for p in paths)}")
+
+
+@app.command()
 def figures(preset: str = _preset, root: Path = typer.Option(Path("."), help="the project folder (it holds notebooks/)"),
             only: Optional[str] = typer.Option(None, help="run only the notebooks whose file name contains this"),
             out_dir: Path = typer.Option(Path("build/notebooks"), help="where the executed notebooks are written"),

@@ -87,6 +87,53 @@ def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
     return cls(model, processor, representation=representation, codec=codec, **kw)
 
 
+#: Where the shipped, evaluated policies live (one fine-tuning run folder each).
+SHIPPED_POLICIES = Path(__file__).resolve().parent.parent / "data_samples" / "policies"
+
+
+def shipped_policies(root: str | os.PathLike | None = None) -> dict[str, Path]:
+    """name -> run folder of every shipped policy under ``root`` (default ``SHIPPED_POLICIES``)."""
+    root = Path(root) if root is not None else SHIPPED_POLICIES
+    if not root.is_dir():
+        return {}
+    return {p.name: p for p in sorted(root.iterdir()) if _is_run(p)}
+
+
+def _is_run(path: Path) -> bool:
+    """A finished fine-tuning run folder: its config and an adapter or a model."""
+    return (path / "config.json").is_file() and ((path / "adapter").is_dir() or (path / "model").is_dir())
+
+
+def resolve_policy(spec: str | os.PathLike, kind: str | None = None, constrained: bool = True, root: str | os.PathLike | None = None):
+    """``(name, factory)`` for a policy given by name: 'expert', 'random', a shipped policy's name
+    (``shipped_policies``) or a fine-tuning run folder. ``kind`` ('hierarchical' or 'reactive')
+    defaults to what the run was trained for (a run on ``reactive`` rows is reactive). The
+    hierarchical policy's verifier is the simulator's oracle, as in notebook 05.
+
+    Raises:
+        UnknownName: neither a known name nor a run folder.
+    """
+    import functools
+    import json
+
+    from .errors import UnknownName
+    from .policy import OracleVerifier
+
+    spec = str(spec)
+    if spec in ("expert", "random"):
+        return spec, functools.partial(make_policy, spec)
+    shipped = shipped_policies(root)
+    run = shipped.get(spec) or Path(spec).expanduser()
+    if not _is_run(run):
+        known = ", ".join(["expert", "random", *shipped])
+        raise UnknownName(f"{spec!r} is neither a policy name ({known}) nor a finished fine-tuning run folder (config.json and adapter/ or model/)")
+    if kind is None:
+        kinds = json.loads((run / "config.json").read_text()).get("kinds", ())
+        kind = "reactive" if list(kinds) == ["reactive"] else "hierarchical"
+    extra = {"verifier": OracleVerifier()} if kind == "hierarchical" else {}
+    return run.name if spec not in shipped else spec, functools.partial(make_policy, kind, run=str(run), constrained=constrained, **extra)
+
+
 # --- the harness -------------------------------------------------------------------------------
 
 _WORKER_POLICIES: dict = {}
@@ -228,6 +275,19 @@ def success_table(df):
         lo, hi = wilson_interval(k, n)
         out.append({"task": task, "policy": pol, "n": n, "successes": k, "success_rate": k / n, "ci_low": lo, "ci_high": hi,
                     "mean_score": float(g["score"].mean())})
+    return pd.DataFrame(out)
+
+
+def layout_table(df):
+    """Per task, policy and start layout (App. C.1's variant; 'language/variant' for the multilingual
+    task): n, successes, success rate with its 95% Wilson interval."""
+    import pandas as pd
+
+    out = []
+    for (task, pol, var), g in df.groupby(["task", "policy", "variant"], sort=False):
+        k, n = int(g["success"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        out.append({"task": task, "policy": pol, "variant": var, "n": n, "successes": k, "success_rate": k / n, "ci_low": lo, "ci_high": hi})
     return pd.DataFrame(out)
 
 

@@ -250,3 +250,45 @@ def plot_logprobs(df, title: str = "Log-probability of the same action chunks, b
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return fig
+
+
+#: The policy diagnostic's teacher-forced metrics shown as bars (all in [0, 1]) and their labels.
+DIAGNOSTIC_BARS = {"subtasks_exact": "subtask list exact", "subtasks_prefix": "subtask list prefix", "plan_direction": "plan direction (3 axes)",
+                   "plan_objects": "plan names the objects", "chunk_parsed": "chunk parses", "chunk_gripper": "chunk gripper"}
+
+
+def plot_policy_diagnostic(table, title: str = "Which stage limits the policy?"):
+    """Two panels from ``diagnose.PolicyDiagnostic.table``: teacher-forced accuracy per stage
+    (bars per task; the chunk's displacement error in cm is written under each task), and
+    closed-loop success per rung, from the policy as deployed to the expert (one line per task,
+    the limiting stage named in the legend)."""
+    import matplotlib.pyplot as plt
+
+    from .diagnose import RUNGS
+
+    _style()
+    tasks = list(table["task"])
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 3.6), gridspec_kw={"width_ratios": [1.4, 1]})
+    metrics = [m for m in DIAGNOSTIC_BARS if m in table]
+    width = 0.8 / max(1, len(metrics))
+    for j, m in enumerate(metrics):
+        pos = np.arange(len(tasks)) - 0.4 + width * (j + 0.5)
+        a.bar(pos, table[m].to_numpy(float), width, label=DIAGNOSTIC_BARS[m], color=f"C{j}")
+    err = table["chunk_error_cm"].to_numpy(float) if "chunk_error_cm" in table else np.full(len(tasks), np.nan)
+    a.set_xticks(np.arange(len(tasks)), [f"{t.replace('_', ' ')}\n(chunk error {e:.1f} cm)" for t, e in zip(tasks, err)], rotation=15, ha="right", fontsize=7)
+    a.set_ylim(0, 1.05)
+    a.set_ylabel("teacher-forced accuracy")
+    a.set_title("Each stage given the true inputs (held-out expert states)", fontsize=9)
+    a.legend(fontsize=6, ncol=2, loc="upper right", frameon=False)
+    rungs = [r for r in RUNGS if f"success: {r}" in table]
+    for k, row in table.reset_index(drop=True).iterrows():
+        b.plot(range(len(rungs)), [row[f"success: {r}"] for r in rungs], "o-", color=f"C{k % 10}",
+               label=f"{row['task'].replace('_', ' ')} (limits: {row['limiting']})")
+    b.set_xticks(range(len(rungs)), rungs, rotation=20, ha="right", fontsize=7)
+    b.set_ylim(-0.03, 1.05)
+    b.set_ylabel("closed-loop success")
+    b.set_title("Oracle stages swapped in, left to right", fontsize=9)
+    b.legend(fontsize=6, loc="upper left", frameon=False)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig

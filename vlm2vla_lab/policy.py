@@ -307,6 +307,7 @@ class OracleVerifier:
     name: str = "oracle"
 
     def __call__(self, subtask: str, next_subtask: str | None, before: dict, after: dict, info: dict) -> bool | None:
+        from .sim.expert import grasp_height
         from .sim.scene import CONTAINERS, OBJECTS
 
         s = subtask.lower()
@@ -333,8 +334,7 @@ class OracleVerifier:
         aligned = np.hypot(*(ee[:2] - p[:2])) <= self.xy_tol
         if "above" in s:
             return bool(aligned)
-        grasp_z = max(0.012, p[2] - OBJECTS[obj].rest_z + min(OBJECTS[obj].rest_z, 0.015))
-        return bool(aligned and abs(ee[2] - grasp_z) <= self.z_tol)
+        return bool(aligned and abs(ee[2] - grasp_height(obj, p[2])) <= self.z_tol)
 
 
 class LLMVerifier:
@@ -441,6 +441,12 @@ class HierarchicalPolicy(_ModelPolicy):
         reuse_prefix: share the image prefix's key/value cache between the motion and action prompts.
         in_distribution: picks the subtask temperature; None asks the task (``Task.in_distribution``).
         shadow_oracle: also record the oracle's verdict, to measure a verifier's agreement with it.
+        subtask_oracle: ``f(env) -> list of subtasks`` used instead of the model's list (the policy
+            diagnostic's 'oracle subtasks', ``diagnose.OracleSubtasks``).
+        plan_oracle: ``f(subtask, obs, info, subtasks, gripper) -> motion plan`` used instead of the
+            model's plan in every cycle (``diagnose.OraclePlanner``).
+        chunk_oracle: ``f(subtask, obs, info, gripper) -> action chunk`` used instead of the model's
+            chunk (``diagnose.subtask_goal``: with both oracles above, the harness's own ceiling).
     """
 
     name = "VLM2VLA"
@@ -449,9 +455,11 @@ class HierarchicalPolicy(_ModelPolicy):
     def __init__(self, model, processor, representation: str = "language", codec: TokenActionCodec | None = None,
                  sampling: Sampling = PAPER_SAMPLING, verifier=None, constrained: bool = False, max_retries: int = 2,
                  max_attempts: int = 3, reuse_prefix: bool = True, shadow_oracle: bool = True, name: str | None = None,
-                 max_new_tokens: dict | None = None):
+                 max_new_tokens: dict | None = None, subtask_oracle: Callable | None = None, plan_oracle: Callable | None = None,
+                 chunk_oracle: Callable | None = None):
         super().__init__(model, processor, representation, codec, sampling, constrained, max_retries, reuse_prefix, name, max_new_tokens)
         self.verifier, self.max_attempts, self.shadow_oracle = verifier, int(max_attempts), shadow_oracle
+        self.subtask_oracle, self.plan_oracle, self.chunk_oracle = subtask_oracle, plan_oracle, chunk_oracle
         self._oracle = OracleVerifier()
 
     def predict_subtasks(self, image, instruction: str, seed: int, in_distribution: bool = True) -> tuple[list[str], int, str]:
@@ -468,14 +476,27 @@ class HierarchicalPolicy(_ModelPolicy):
                 continue
         return [instruction], self.max_retries, raw
 
-    def cycle(self, image, subtask: str, seed: int, gripper: float = 1.0) -> Cycle:
-        """One inference cycle: the motion plan, then the action chunk conditioned on it."""
-        t0 = time.perf_counter()
-        prefix = self.generate.shared_prefix([image]) if self.reuse_prefix else None
-        plan = self.generate(MOTION_PLANNING_PROMPT.format(subtask=subtask), [image], self.sampling.motion, self.sampling.top_p,
+    def predict_plan(self, image, subtask: str, seed: int, prefix=None) -> str:
+        """The motion plan m_i for ``subtask`` from ``image`` (App. C.4's motion-planning prompt)."""
+        return self.generate(MOTION_PLANNING_PROMPT.format(subtask=subtask), [image], self.sampling.motion, self.sampling.top_p,
                              self._seed(seed), self.max_new_tokens["motion"], prefix=prefix)
+
+    def predict_chunk(self, image, subtask: str, plan: str, seed: int, gripper: float = 1.0, prefix=None) -> tuple[list, int, bool, str | None, str]:
+        """(actions, retries, fallback, last parse error, raw text) of App. C.4's action prompt given ``plan``."""
+        return self._chunk(ACTION_GENERATION_PROMPT.format(subtask=subtask, reasoning=plan), image, seed, prefix, gripper)
+
+    def cycle(self, image, subtask: str, seed: int, gripper: float = 1.0, plan: str | None = None, chunk: list | None = None) -> Cycle:
+        """One inference cycle: the motion plan (``plan`` given: that one, not the model's), then the
+        action chunk conditioned on it (``chunk`` given: that one)."""
+        t0 = time.perf_counter()
+        prefix = self.generate.shared_prefix([image]) if self.reuse_prefix and (plan is None or chunk is None) else None
+        if plan is None:
+            plan = self.predict_plan(image, subtask, seed, prefix)
         t1 = time.perf_counter()
-        actions, retries, fallback, error, _ = self._chunk(ACTION_GENERATION_PROMPT.format(subtask=subtask, reasoning=plan), image, seed, prefix, gripper)
+        if chunk is None:
+            actions, retries, fallback, error, _ = self.predict_chunk(image, subtask, plan, seed, gripper, prefix)
+        else:
+            actions, retries, fallback, error = [list(map(float, r)) for r in chunk], 0, False, None
         t2 = time.perf_counter()
         return Cycle(subtask, plan, actions, t2 - t0, t1 - t0, t2 - t1, retries, fallback, error=error)
 
@@ -483,13 +504,19 @@ class HierarchicalPolicy(_ModelPolicy):
         self._calls = 0
         if in_distribution is None:
             in_distribution = env.task.in_distribution
-        subtasks, sub_retries, raw = self.predict_subtasks(obs["image"], info["instruction"], seed, in_distribution)
+        if self.subtask_oracle is not None:
+            subtasks = list(self.subtask_oracle(env))
+            sub_retries, raw = 0, repr(subtasks)
+        else:
+            subtasks, sub_retries, raw = self.predict_subtasks(obs["image"], info["instruction"], seed, in_distribution)
         log = EpisodeLog(plan_text=raw, subtasks=subtasks, subtask_retries=sub_retries)
         roll = Rollout(env, obs, info, record)
         i, attempts, gripper = 0, 0, 1.0
         while i < len(subtasks) and not roll.done:
             before = roll.obs
-            cyc = self.cycle(before["image"], subtasks[i], seed, gripper)
+            plan = self.plan_oracle(subtasks[i], before, roll.info, subtasks, gripper) if self.plan_oracle is not None else None
+            chunk = self.chunk_oracle(subtasks[i], before, roll.info, gripper) if self.chunk_oracle is not None else None
+            cyc = self.cycle(before["image"], subtasks[i], seed, gripper, plan=plan, chunk=chunk)
             for a in expand_chunk(cyc.actions):
                 cyc.steps += 1
                 gripper = float(a[3] >= 0.5)

@@ -210,6 +210,58 @@ class RuleAnnotator:
             grip = " The gripper stays closed (0) to hold the object." if closed else " The gripper stays open (1)."
         return f"The robot must {goal}. {how}{grip}"
 
+    def motion_plan(self, subtask: str, chunk, previous_gripper: float | None, instruction: str, subtasks: Sequence[str] = ()) -> str:
+        """The motion plan m_i this annotator writes for a step named ``subtask`` whose actions are
+        ``chunk`` (the step's total displacement is what matters), in an episode of ``instruction``
+        whose subtask list is ``subtasks``. For a step of ``annotate``'s output this returns exactly
+        its ``motion_plan``; the policy diagnostic uses it as the oracle planner, with the
+        displacement from the current state to the subtask's goal.
+
+        Raises:
+            UserInputError: ``subtask`` is not one of this annotator's step names.
+        """
+        kind, phase, obj, tgt, prep = self._parse_name(subtask, instruction)
+        names = [s.lower() for s in subtasks]
+        here = names.index(subtask.lower()) if subtask.lower() in names else len(names)
+        if kind == "down" and phase == "before":
+            first = ["horizontal", "down"] if f"move above the {obj}" in names[:here] else ["down"]
+        else:
+            first = {"Move Above": ["horizontal", "down"]}.get(subtask[:10], [])
+        _, goal = self._name(kind, phase, obj, tgt, first, prep)
+        rows = [list(map(float, r)) for r in np.asarray(chunk, dtype=np.float64).reshape(-1, 4)]
+        main = describe_motion(rows, previous_gripper, self.threshold)
+        changes = previous_gripper is not None and (previous_gripper < 0.5) != (rows[-1][3] < 0.5)
+        reasoning = self._reasoning(goal, main, rows[-1][3] < 0.5, changes)
+        return Step(subtask, reasoning, main, rows).motion_plan
+
+    _NAMES = (
+        (r"Grasp the (?P<o>.+)", "grasp", None), (r"Release the (?P<o>.+)", "release", "after"),
+        (r"Move Above the (?P<o>.+)", "horizontal", "before"), (r"Move Down to the (?P<o>.+)", "down", "before"),
+        (r"Move to the (?P<o>.+)", "horizontal", "before"), (r"Lift the (?P<o>.+)", "up", "holding"),
+        (r"Lower the (?P<o>.+?) (?P<p>onto|into) the (?P<t>.+)", "down", "holding"), (r"Lower the (?P<o>.+)", "down", "holding"),
+        (r"Move the (?P<o>.+?) to the (?P<t>.+)", "horizontal", "holding"), (r"Move the (?P<o>.+)", "horizontal", "holding"),
+        (r"Retract", "up", "after"),
+    )
+
+    def _parse_name(self, subtask: str, instruction: str):
+        """(kind, phase, object, target, preposition) of one of ``_name``'s step names."""
+        for pattern, kind, phase in self._NAMES:
+            m = re.fullmatch(pattern, subtask.strip())
+            if m:
+                break
+        else:
+            raise UserInputError(f"{subtask!r} is not a step name of the rule annotator (Move Above / Move Down to / Grasp / Lift / "
+                                 "Move the X to the Y / Lower the X onto the Y / Release / Retract)")
+        groups = m.groupdict()
+        obj = (groups.get("o") or "").lower()
+        tgt = (groups.get("t") or "").lower() or None
+        prep = groups.get("p") or "onto"
+        if tgt is None:  # the instruction says where a released (or carried) object goes
+            part = next((p for p in instruction_parts(instruction) if p[0].lower() == obj and p[1]), None)
+            if part is not None and kind in ("release",):
+                tgt, prep = part[1], part[2] or "onto"
+        return kind, phase, obj or "object", tgt, prep
+
     def annotate(self, trajectory: Trajectory) -> list[Step]:
         """Steps covering every logged action, in order (validated against the trajectory)."""
         a = trajectory.actions

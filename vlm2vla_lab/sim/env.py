@@ -114,6 +114,7 @@ class KitchenEnv(gym.Env):
             }
         )
         self.trial: Trial | None = None
+        self.trial_index: int | None = None
 
     # --- state ----------------------------------------------------------------------------
     def _ee(self) -> np.ndarray:
@@ -153,7 +154,8 @@ class KitchenEnv(gym.Env):
         super().reset(seed=seed)
         mj, m, d = self.mj, self.model, self.data
         trial_index = (options or {}).get("trial", seed if seed is not None else 0)
-        self.trial = self.task.sample(self.np_random, int(trial_index))
+        self.trial_index = int(trial_index)
+        self.trial = self.task.sample(self.np_random, self.trial_index)
         lay = self.trial.layout
         mj.mj_resetData(m, d)
         for g, name in self._obj_geom.items():

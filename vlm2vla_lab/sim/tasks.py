@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import UnknownName
-from .scene import CARDS, CONTAINERS, HOME, OBJECTS
+from .scene import CARD_HALF, CARDS, CONTAINERS, HOME, OBJECTS
 
 #: App. C.3: keywords and their synonyms for task-decomposition scoring (case-insensitive).
 SYNONYMS = {
@@ -259,47 +259,73 @@ class ItemAbovePicture(Task):
         return 0.5 if touched else 0.0
 
 
+#: Where the robot data places things (metres, base frame): the counter in front of the robot, wide
+#: enough that every App. C.1 layout of the evaluation tasks lies inside it (their objects at x 0.24 to
+#: 0.52, |y| <= 0.20; containers at x 0.30 to 0.37, |y| <= 0.18; cards at x 0.33, |y| <= 0.15).
+TRAINING_REGION = dict(x=(0.21, 0.55), y=(-0.23, 0.23))
+#: Smallest centre distances between things in a training layout (metres).
+MIN_GAP = dict(object=0.085, container=0.025, card=0.06)  # container: beyond its radius
+
+
+def _sample_free(rng, ok, region=TRAINING_REGION, tries: int = 200):
+    """A uniformly drawn (x, y) in ``region`` that ``ok(xy)`` accepts (None after ``tries``)."""
+    for _ in range(tries):
+        xy = np.array([rng.uniform(*region["x"]), rng.uniform(*region["y"])])
+        if ok(xy):
+            return xy
+    return None
+
+
 class TrainingTask(Task):
     """The robot-data family: 'pick up the X' and 'put the X on/in the Y', English only.
 
-    Each trial samples the object, the container (for place tasks) and 0-2 distractor objects;
-    picture cards may lie on the counter but are never named.
+    Each trial draws the object, for place tasks the container, 0 to ``max_distractors`` other
+    objects and up to two picture cards (each with ``card_probability``; never named), every one at
+    a position drawn uniformly over ``TRAINING_REGION`` (rejection sampling keeps ``MIN_GAP``
+    between them). The layouts are continuous, as Bridge V2 covers its kitchens: every position
+    of the evaluation tasks' App. C.1 layouts is one the robot data can hold; what makes those
+    tasks out of distribution is their language or the knowledge they need, never where things are.
     """
 
     name = "training"
-    max_steps = 100
+    max_steps = 120
 
-    def __init__(self, place_probability: float = 0.6, card_probability: float = 0.3):
+    def __init__(self, place_probability: float = 0.6, card_probability: float = 0.3, max_distractors: int = 3):
         self.place_probability = place_probability
         self.card_probability = card_probability
+        self.max_distractors = max_distractors
 
     def sample(self, rng, trial=0):
         names = sorted(OBJECTS)
         obj = names[rng.integers(len(names))]
         place = rng.random() < self.place_probability
-        cells = [(x, y) for x in (0.28, 0.38, 0.48) for y in (-0.18, -0.06, 0.06, 0.18)]
-        order = rng.permutation(len(cells))
-        free = [np.array(cells[i]) for i in order]
-        objects = {obj: tuple(free.pop() + _jitter(rng, 0.015))}
-        containers, cards = {}, {}
+        objects, containers, cards = {}, {}, {}
+
+        def clear(xy, gap_obj=MIN_GAP["object"]):
+            return (all(np.hypot(*(xy - np.array(p))) >= gap_obj for p in objects.values())
+                    and all(np.hypot(*(xy - np.array(c))) >= CONTAINERS[n].radius + MIN_GAP["container"] for n, c in containers.items()))
+
         plan = [("pick", obj)]
         if place:
             cont = sorted(CONTAINERS)[rng.integers(len(CONTAINERS))]
-            spot = next(c for c in free if np.linalg.norm(c - np.array(objects[obj])) > 0.15)
-            free = [c for c in free if np.linalg.norm(c - spot) > 0.13]
-            containers[cont] = tuple(spot + _jitter(rng, 0.01))
+            containers[cont] = tuple(_sample_free(rng, lambda xy: True, dict(x=(0.24, 0.50), y=TRAINING_REGION["y"])))
             plan.append(("place", obj, cont))
             instruction = f"put the {obj} {CONTAINERS[cont].preposition} the {cont}"
         else:
             instruction = f"pick up the {obj}"
+        objects[obj] = tuple(_sample_free(rng, clear))
         others = [n for n in names if n != obj]
-        for n in rng.permutation(others)[: rng.integers(0, 3)]:
-            free = [c for c in free if np.linalg.norm(c - np.array(objects[obj])) > 0.09]
-            if free:
-                objects[str(n)] = tuple(free.pop() + _jitter(rng, 0.01))
-        if rng.random() < self.card_probability and free:
-            card = sorted(CARDS)[rng.integers(len(CARDS))]
-            cards[card] = tuple(free.pop())
+        for n in rng.permutation(others)[: rng.integers(0, self.max_distractors + 1)]:
+            xy = _sample_free(rng, clear)
+            if xy is not None:
+                objects[str(n)] = tuple(xy)
+        for card in rng.permutation(sorted(CARDS))[:2]:
+            if rng.random() < self.card_probability:
+                xy = _sample_free(rng, lambda xy: all(np.hypot(*(xy - np.array(c))) >= 2 * CARD_HALF[0] + 0.01 for c in cards.values())
+                                  and all(np.hypot(*(xy - np.array(p))) >= MIN_GAP["card"] for p in objects.values())
+                                  and all(np.hypot(*(xy - np.array(c))) >= CONTAINERS[n].radius + CARD_HALF[0] for n, c in containers.items()))
+                if xy is not None:
+                    cards[str(card)] = tuple(xy)
         return Trial(Layout(objects, containers, cards), instruction, tuple(plan), obj, "place" if place else "pick")
 
     def score(self, episode, plan_text=None):

@@ -1,0 +1,112 @@
+"""The robot data covers the scene the evaluation uses, never holds what makes a task out of
+distribution, and looks like teleoperation."""
+import re
+
+import numpy as np
+import pytest
+
+from vlm2vla_lab.relabel import RuleAnnotator, boundary_f1
+from vlm2vla_lab.sim import KitchenEnv, generate_demonstrations, run_expert
+from vlm2vla_lab.sim.tasks import MULTILINGUAL_INSTRUCTIONS, TASKS, TRAINING_REGION, TrainingTask
+from vlm2vla_lab.sim.scene import CARDS
+
+
+def _training_positions(n=3000, seed=0):
+    rng = np.random.default_rng(seed)
+    task = TrainingTask()
+    objs, conts, cards = [], [], []
+    for i in range(n):
+        lay = task.sample(rng, i).layout
+        objs += list(lay.objects.values())
+        conts += list(lay.containers.values())
+        cards += list(lay.cards.values())
+    return np.array(objs), np.array(conts), np.array(cards)
+
+
+def test_every_evaluation_layout_lies_inside_the_robot_data():
+    """Each App. C.1 position of every evaluation task has robot-data positions around it (within
+    1.5 cm for objects, 2 cm for containers and cards), and lies inside the sampled region."""
+    objs, conts, cards = _training_positions()
+    rng = np.random.default_rng(1)
+    worst = {"object": 0.0, "container": 0.0, "card": 0.0}
+    for task in TASKS.values():
+        for i in range(48):
+            lay = task.sample(rng, i).layout
+            for kind, pts, table in (("object", lay.objects, objs), ("container", lay.containers, conts), ("card", lay.cards, cards)):
+                for xy in pts.values():
+                    assert TRAINING_REGION["x"][0] <= xy[0] <= TRAINING_REGION["x"][1] and abs(xy[1]) <= TRAINING_REGION["y"][1], (task.name, kind, xy)
+                    worst[kind] = max(worst[kind], float(np.min(np.hypot(*(table - np.asarray(xy)).T))))
+    assert worst["object"] < 0.015 and worst["container"] < 0.02 and worst["card"] < 0.02, worst
+
+
+def test_training_layouts_are_continuous_not_a_grid():
+    objs, _, _ = _training_positions(400)
+    assert len(np.unique(np.round(objs, 3), axis=0)) > 0.95 * len(objs)
+    # the old grid's rows (x in 0.28, 0.38, 0.48) are no longer where everything is
+    near_grid = np.min(np.abs(objs[:, :1] - np.array([0.28, 0.38, 0.48])), axis=1) < 0.015
+    assert near_grid.mean() < 0.5
+
+
+def test_evaluation_seeds_are_disjoint_from_training_seeds():
+    from vlm2vla_lab.diagnose import DIAGNOSTIC_SEED
+
+    # simulated_dlan records demonstrations from seed 100,000; the suite uses 0-89, the unseen-seed
+    # evaluation 1,000 and up, the diagnostic 5,000 and up
+    assert 1000 + 3 * 30 < DIAGNOSTIC_SEED and DIAGNOSTIC_SEED + 1000 < 100_000
+
+
+_OOD_WORDS = [*MULTILINGUAL_INSTRUCTIONS.values(), "zanahoria", "recoger", *CARDS, "picture", "item above", "Ketchum"]
+
+
+def test_dlan_holds_nothing_of_the_out_of_distribution_tasks(tmp_path):
+    """D_lan (and the SFT rows built from it) is English only and never names a picture card, the
+    multilingual instruction or the 'item above' phrasing, although cards lie on the counter."""
+    from vlm2vla_lab.sft import build_examples, completion_text, prompt_text
+    from vlm2vla_lab.train import simulated_dlan
+
+    dlan = simulated_dlan(24, seed=0, out_dir=tmp_path / "demos", image_size=16)
+    assert any(t.metadata.get("layout", {}).get("cards") for t in dlan), "cards lie on the counter in some demonstrations"
+    rows = build_examples(dlan, pil=False)
+    texts = [t.instruction for t in dlan] + [prompt_text(r) + "\n" + completion_text(r) for r in rows]
+    texts += [s.step_description + " " + s.motion_plan for t in dlan for s in t.steps]
+    for text in texts:
+        assert text.isascii(), text[:120]
+        for word in _OOD_WORDS:
+            assert not re.search(rf"\b{re.escape(word)}\b", text, re.I), (word, text[:160])
+    template = re.compile(r"^(pick up the [a-z ]+|put the [a-z ]+ (on|in) the [a-z ]+)$")
+    assert all(template.match(t.instruction) for t in dlan), [t.instruction for t in dlan]
+
+
+def test_teleoperated_demonstrations_hesitate_overshoot_and_still_succeed():
+    env = KitchenEnv("training", image_size=8, render=False)
+    ann = RuleAnnotator()
+    stats = {"crisp": [], "teleop": []}
+    f1, success = [], []
+    for s in range(100_000, 100_016):
+        for style in stats:
+            t = run_expert(env, seed=s, style=style)
+            a = t.actions
+            still = (np.linalg.norm(a[1:, :3], axis=1) < 0.003).sum()
+            reversals = int(((np.sign(a[1:, 0]) * np.sign(a[:-1, 0]) < 0) & (np.abs(a[1:, 0]) > 0.004) & (np.abs(a[:-1, 0]) > 0.004)).sum())
+            stats[style].append((still, reversals, t.num_steps))
+            if style == "teleop":
+                success.append(t.metadata["success"])
+                if t.metadata["success"]:
+                    steps = ann.annotate(t)
+                    f1.append(boundary_f1([x.start for x in steps], [g[1] for g in t.metadata["segments"]]))
+                assert t.metadata["style"] == "teleop"
+    crisp, tele = np.array(stats["crisp"]), np.array(stats["teleop"])
+    assert tele[:, 0].mean() > crisp[:, 0].mean() + 1  # hesitations
+    assert tele[:, 1].mean() > crisp[:, 1].mean()  # overshoots corrected
+    assert tele[:, 2].mean() > crisp[:, 2].mean()  # slower, as a person is
+    assert np.mean(success) >= 0.85, np.mean(success)
+    assert 0.8 < np.mean(f1) < 1.0, np.mean(f1)  # a real measurement now: 1.000 on crisp phases
+
+
+def test_demonstration_folders_record_their_style(tmp_path):
+    import json
+
+    generate_demonstrations(["pick_up_carrot"], n=1, seed=0, out_dir=tmp_path, image_size=8, progress=False)
+    assert json.loads((tmp_path / "demos.json").read_text())["styles"] == {"pick_up_carrot": "crisp"}
+    with pytest.raises(ValueError, match="style must be one of"):
+        generate_demonstrations(["training"], n=1, style="sloppy", progress=False)
