@@ -11,7 +11,7 @@ CONSTRAINTS := requirements/constraints.txt
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: setup figures test lab bench base-model clean-venv
+.PHONY: setup figures test lab bench base-model policies clean-venv
 
 setup: $(STAMP)
 
@@ -46,6 +46,11 @@ lab: setup
 # Pretrain the base VLM from scratch and ship it to data_samples/micro_base (about 75 minutes here).
 base-model: setup
 	$(BIN)/python -m vlm2vla_lab.cli pretrain --preset paper --seed 0 --ship data_samples/micro_base
+
+# Train every policy notebook 05 evaluates from nothing and ship it to data_samples/policies
+# (hours on 2 cores, with a progress bar; resumable: run it again after an interruption).
+policies: setup
+	$(BIN)/python -m vlm2vla_lab.cli policies --root runs/policies --ship data_samples/policies
 
 bench: setup
 	$(BIN)/python benchmarks/bench_relabel.py

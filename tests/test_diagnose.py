@@ -98,7 +98,7 @@ def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
                                   max_new_tokens={"motion": 16}, **kw)
 
     d = diagnose.policy_diagnostic(policy_factory=factory, tasks=["pick_up_carrot"], episodes=1, image_size=32, max_steps=8,
-                                   rungs=("policy", "all stages oracle"), progress=False)
+                                   rungs=("policy", "all stages oracle"), progress=False, work_dir=tmp_path / "work")
     stages = d.items.stage.value_counts().to_dict()
     assert stages["subtasks"] == 1 and stages["motion"] == stages["action"] >= 3
     for m in ("subtasks_exact", "subtasks_prefix", "plan_direction", "plan_axis", "chunk_parsed", "chunk_gripper"):
@@ -115,3 +115,18 @@ def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
     again = diagnose.policy_diagnostic(policy_factory=factory, tasks=["pick_up_carrot"], episodes=1, image_size=32, max_steps=8,
                                        rungs=("policy",), progress=False)
     pd.testing.assert_frame_equal(again.items, d.items)
+    # resumed from its work folder: nothing is generated or simulated again
+    class Exploding(HierarchicalPolicy):
+        def run_episode(self, *a, **k):
+            raise AssertionError("an episode ran again")
+
+        def predict_subtasks(self, *a, **k):
+            raise AssertionError("a teacher-forced item ran again")
+
+    resumed = diagnose.policy_diagnostic(policy_factory=lambda **kw: Exploding(None, None, **kw), tasks=["pick_up_carrot"], episodes=1,
+                                         image_size=32, max_steps=8, rungs=("policy", "all stages oracle"), progress=False,
+                                         work_dir=tmp_path / "work")
+    pd.testing.assert_frame_equal(resumed.table, d.table)
+    with pytest.raises(ValueError, match="other settings"):
+        diagnose.policy_diagnostic(policy_factory=factory, tasks=["pick_up_carrot"], episodes=1, image_size=16, max_steps=8,
+                                   rungs=("policy",), progress=False, work_dir=tmp_path / "work")

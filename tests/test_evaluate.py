@@ -116,3 +116,37 @@ def test_rollout_table_holds_what_each_gif_frame_shows():
     assert (got.subtask, got.plan, got.action) == (first[0], first[1], first[2])
     with pytest.raises(ValueError, match="record=True"):
         rollout_table({k: v for k, v in row.items() if k != "overlays"})
+
+
+def test_evaluate_command_scores_a_policy_on_seeds_of_ones_own(tmp_path, capsys):
+    from vlm2vla_lab.cli import main
+
+    out = tmp_path / "rows.jsonl"
+    assert main(["evaluate", "expert", "--task", "pick_up_carrot", "--trials", "4", "--seed", "1000", "--out", str(out), "--image-size", "16"]) == 0
+    printed = capsys.readouterr().out
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["seed"] for r in rows] == [1000, 1001, 1002, 1003] and all(r["success"] for r in rows)
+    assert "pick_up_carrot" in printed and "by start layout" in printed
+    assert {"below", "front", "front_left", "front_right"} <= set(printed.split())
+    from vlm2vla_lab.evaluate import layout_table
+
+    table = layout_table(pd.DataFrame(rows))
+    assert list(table.n) == [1, 1, 1, 1] and (table.success_rate == 1.0).all() and (table.ci_low > 0.2).all()
+
+
+def test_cached_rows_are_reused_only_for_the_same_policy(tmp_path):
+    import functools
+
+    from vlm2vla_lab.evaluate import make_policy, policy_fingerprint
+
+    out = tmp_path / "rows.jsonl"
+    expert = functools.partial(make_policy, "expert")
+    first = run_suite({"p": expert}, ["pick_up_carrot"], trials=2, seed=3, out=out, image_size=16, progress=False)
+    assert first.success.all() and set(first.fingerprint) == {policy_fingerprint(expert)}
+    assert policy_fingerprint(functools.partial(make_policy, "expert")) == policy_fingerprint(expert)
+    again = run_suite({"p": functools.partial(make_policy, "expert")}, ["pick_up_carrot"], trials=2, seed=3, out=out, image_size=16, progress=False)
+    pd.testing.assert_frame_equal(first, again)  # reused
+    other = run_suite({"p": functools.partial(make_policy, "random")}, ["pick_up_carrot"], trials=2, seed=3, out=out, image_size=16, progress=False)
+    assert not other.success.any()  # another policy under the same name: run again, not read from the cache
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(rows) == 2 and {r["fingerprint"] for r in rows} == {policy_fingerprint(functools.partial(make_policy, "random"))}

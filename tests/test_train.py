@@ -12,7 +12,7 @@ from vlm2vla_lab.models import MicroConfig, build_micro, load, save_micro
 from vlm2vla_lab.relabel import RuleAnnotator, annotate_trajectory
 from vlm2vla_lab.train import (
     PRESETS, adapter_bytes, checkpoints, finetune, launch_command, load_checkpoint, load_run, lora_target_regex, merge_and_export,
-    read_run_metrics, score_chunks, split_dlan, sweep_lr,
+    read_run_metrics, score_chunks, ship_run, split_dlan, sweep_lr,
 )
 
 TINY = MicroConfig(hidden_size=64, intermediate_size=128, head_dim=16, num_hidden_layers=2, vision_hidden_size=32, vision_layers=1,
@@ -97,6 +97,23 @@ def test_lora_language_run_is_a_standard_peft_adapter_and_resumes(tiny_base, dla
         assert torch.allclose(peft(input_ids=ids).logits, m2(input_ids=ids).logits, atol=1e-4)
         base0, _ = load(tiny_base)
         assert not torch.allclose(base0(input_ids=ids).logits, m2(input_ids=ids).logits, atol=1e-6)  # training changed it
+
+    # shipped: the files a policy needs, the command that remakes it, no absolute path of this machine
+    from vlm2vla_lab.evaluate import resolve_policy, shipped_policies
+    from vlm2vla_lab.policy import HierarchicalPolicy
+
+    shipped = ship_run(whole, tmp_path / "policies" / "mine", command="make policies")
+    assert sorted(p.name for p in shipped.iterdir()) == ["COMMAND", "DONE", "adapter", "config.json", "metrics.jsonl"]
+    assert json.loads((shipped / "adapter" / "adapter_config.json").read_text())["base_model_name_or_path"] == config["base"]
+    assert str(tmp_path / "whole") not in "".join(p.read_text(errors="ignore") for p in shipped.rglob("*") if p.is_file() and p.suffix != ".safetensors")
+    assert shipped_policies(tmp_path / "policies") == {"mine": shipped}
+    name, factory = resolve_policy("mine", root=tmp_path / "policies")
+    policy = factory()
+    assert name == "mine" and isinstance(policy, HierarchicalPolicy) and policy.constrained and policy.verifier is not None
+    with pytest.raises(ValueError, match="has not finished"):
+        ship_run(tmp_path / "policies", tmp_path / "x")
+    with pytest.raises(KeyError, match="neither a policy name"):
+        resolve_policy("nothing-here", root=tmp_path / "policies")
 
     pieces = tmp_path / "pieces"
     finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False, stop_at=3)

@@ -276,6 +276,28 @@ def finetune(
 
 
 @app.command()
+def policies(
+    name: list[str] = typer.Option(None, help="which shipped policies to train (default: all of train.POLICY_RECIPES)"),
+    root: Path = typer.Option(Path("runs/policies"), help="working folder: demonstrations and run folders (resumable)"),
+    ship: Optional[Path] = typer.Option(Path("data_samples/policies"), help="where the finished policies are copied (none: --ship '')"),
+):
+    """Train every policy notebook 05 evaluates from nothing (demonstrations, relabeling, fine-tuning;
+    hours on a CPU, resumable), then ship each to data_samples/policies/<name>."""
+    from .train import POLICY_RECIPES, ship_run, train_policy
+
+    names = list(name or POLICY_RECIPES)
+    for n in names:
+        if n not in POLICY_RECIPES:
+            raise UserInputError(f"unknown policy {n!r}; known: {', '.join(POLICY_RECIPES)}")
+    root = _writable(root, folder=True)
+    for n in names:
+        typer.echo(f"== {n}: {POLICY_RECIPES[n]}")
+        run = train_policy(n, root)
+        if ship and str(ship):
+            typer.echo(f"   shipped to {ship_run(run, _writable(Path(ship) / n))}")
+
+
+@app.command()
 def evaluate(
     policy: str = typer.Argument(..., help="expert, random, a shipped policy's name (data_samples/policies/) or a fine-tuning run folder"),
     task: list[str] = typer.Option(["pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish"], help="evaluation task(s)",
@@ -327,7 +349,7 @@ def diagnose(
     folder = shipped.get(str(run)) or _need(run, "the run folder", "dir")
     out_dir = _writable(out_dir, folder=True)
     result = policy_diagnostic(folder, task, episodes, DIAGNOSTIC_SEED if seed is None else seed, image_size, constrained=not unconstrained,
-                               max_steps=max_steps)
+                               max_steps=max_steps, work_dir=out_dir / "work")
     paths = result.save(out_dir)
     with pd.option_context("display.width", 200, "display.precision", 2, "display.max_columns", 30):
         typer.echo(result.table.set_index("task").T.to_string())

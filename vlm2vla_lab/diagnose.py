@@ -291,6 +291,15 @@ class PolicyDiagnostic:
         return paths
 
 
+    @classmethod
+    def load(cls, out_dir: str | os.PathLike, stem: str = "05_policy_diagnostic") -> "PolicyDiagnostic":
+        """What ``save`` wrote (``FileNotFoundError`` when it is not there)."""
+        import pandas as pd
+
+        out = Path(out_dir)
+        return cls(*(pd.read_csv(out / f"{name}.csv") for name in (f"{stem}_items", f"{stem}_episodes", stem)))
+
+
 def limiting_stage(success: dict) -> str:
     """The stage whose oracle gains the most success (``success``: rung -> rate), 'none' if none gains."""
     gains = {stage: success[hi] - success[lo] for (lo, hi), stage in RUNG_STAGES.items() if lo in success and hi in success}
@@ -342,7 +351,8 @@ def rung_policies(policy_factory, annotator=None) -> dict:
 
 def policy_diagnostic(run: str | os.PathLike | None = None, tasks: Iterable[str] = tuple(TASKS), episodes: int = 8, seed: int = DIAGNOSTIC_SEED,
                       image_size: int = 64, constrained: bool = True, sampling=None, rungs: Iterable[str] = RUNGS, teacher: bool = True,
-                      policy_factory=None, max_steps: int | None = None, progress: bool = True) -> PolicyDiagnostic:
+                      policy_factory=None, max_steps: int | None = None, progress: bool = True,
+                      work_dir: str | os.PathLike | None = None) -> PolicyDiagnostic:
     """Teacher-forced accuracy per stage and closed-loop success with oracle stages, on ``episodes``
     held-out episodes per task (episode i seeded ``seed + i``, trial i: App. C.1's layouts cycle).
 
@@ -354,6 +364,9 @@ def policy_diagnostic(run: str | os.PathLike | None = None, tasks: Iterable[str]
         rungs: which closed-loop rungs to run (``RUNGS``); ``teacher=False`` skips the teacher-forced part.
         policy_factory: instead of ``run``, a callable ``f(**kw) -> HierarchicalPolicy``.
         max_steps: overrides each task's step budget (for quick runs).
+        work_dir: a folder where each finished episode's rows are appended (``progress.jsonl``) as
+            it finishes, so that an interrupted diagnostic resumes there; its settings are
+            recorded (``diagnose.json``) and a rerun with others is refused.
     """
 
     import pandas as pd
@@ -383,21 +396,38 @@ def policy_diagnostic(run: str | os.PathLike | None = None, tasks: Iterable[str]
         raise UnknownName(f"unknown rung(s) {unknown}; known: {', '.join(RUNGS)}")
     ladder = {k: v for k, v in rung_policies(policy_factory).items() if k in tuple(rungs)}
     teacher_policy = policy_factory() if teacher else None
+    done: dict = {}
+    log = None
+    if work_dir is not None:
+        from .storage import append_jsonl, check_settings, read_jsonl, rewrite_jsonl
+
+        log = Path(work_dir) / "progress.jsonl"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        check_settings(log.parent, {"run": str(run) if run is not None else None, "image_size": image_size, "constrained": constrained,
+                                    "sampling": repr(sampling or PAPER_SAMPLING), "max_steps": max_steps}, name="diagnose.json",
+                       what="a policy diagnostic")
+        kept = read_jsonl(log)
+        rewrite_jsonl(log, kept)  # without a last line cut short by a kill
+        done = {tuple(r["unit"]): r["rows"] for r in kept}
+    units = [(task, i, kind) for task in tasks for i in range(episodes) for kind in (["teacher"] if teacher else []) + list(ladder)]
     items, eps = [], []
-    total = len(tasks) * episodes * ((1 if teacher else 0) + len(ladder))
-    bar = tqdm(total=total, desc="policy diagnostic", disable=not progress)
-    for task in tasks:
-        for i in range(episodes):
-            s = seed + i
-            if teacher:
+    bar = tqdm(total=len(units), initial=sum(1 for u in units if (u[0], seed + u[1], u[2]) in done), desc="policy diagnostic", disable=not progress)
+    for task, i, kind in units:
+        s = seed + i
+        key = (task, s, kind)
+        if key not in done:
+            if kind == "teacher":
                 traj, annotated = expert_demo(task, s, i, image_size)
-                items += teacher_forced(teacher_policy, task, annotated, traj.instruction, s)
-                bar.update()
-            for rung, pol in ladder.items():
-                row = run_episode(pol, task, i, s, image_size=image_size, max_steps=max_steps)
-                eps.append({"task": task, "rung": rung, "seed": s, "trial": i, "variant": row["variant"], "success": row["success"],
-                            "score": row["score"], "steps": row["steps"], "subtasks": repr(row["subtasks"])})
-                bar.update()
+                rows = teacher_forced(teacher_policy, task, annotated, traj.instruction, s)
+            else:
+                row = run_episode(ladder[kind], task, i, s, image_size=image_size, max_steps=max_steps)
+                rows = [{"task": task, "rung": kind, "seed": s, "trial": i, "variant": row["variant"], "success": row["success"],
+                         "score": row["score"], "steps": row["steps"], "subtasks": repr(row["subtasks"])}]
+            if log is not None:
+                append_jsonl(log, {"unit": list(key), "rows": rows})
+            bar.update()
+            done[key] = rows
+        (items if kind == "teacher" else eps).extend(done[key])
     bar.close()
     items_df, eps_df = pd.DataFrame(items), pd.DataFrame(eps)
     return PolicyDiagnostic(items_df, eps_df, summarise(items_df, eps_df))

@@ -186,6 +186,26 @@ def _worker_run(name, spec, task, trial, seed, image_size, max_steps):
     return run_episode(pol, task, trial, seed, image_size, max_steps=max_steps)
 
 
+def policy_fingerprint(spec) -> str | None:
+    """A short hash of what a policy spec is, so that cached episode rows are reused only for the
+    same policy: for a ``make_policy`` factory, its arguments and its run folder's config, codec and
+    weights; for a ``Policy`` object, its ``fingerprint`` attribute (None: rows reused by name)."""
+    import hashlib
+
+    if not hasattr(spec, "func"):
+        return getattr(spec, "fingerprint", None)
+    kw = dict(spec.keywords or {})
+    run = kw.pop("run", None)
+    h = hashlib.sha256(repr((getattr(spec.func, "__name__", ""), spec.args, sorted((k, repr(v)) for k, v in kw.items()))).encode())
+    if run is not None:
+        run = Path(run)
+        for name in ("config.json", "codec.json", "adapter/adapter_model.safetensors", "model/model.safetensors"):
+            if (run / name).exists():
+                h.update(name.encode())
+                h.update((run / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _check_rows(path: Path, rows: list[dict], image_size: int, max_steps: int | None) -> None:
     """Refuse to reuse rows made with another camera resolution or step budget (``SettingsMismatch``).
     Rows written before these settings were recorded carry neither and are reused as they are."""
@@ -210,7 +230,8 @@ def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 3
             calls ``run_suite`` with ``workers > 1`` must guard its entry point with
             ``if __name__ == '__main__':`` (notebooks need nothing).
         out: a ``.jsonl`` file the rows are appended to as they finish; rows already there are
-            reused, so an interrupted suite resumes.
+            reused, so an interrupted suite resumes (a row is reused only for the same policy:
+            ``policy_fingerprint``; rows of a retrained policy are run again).
         image_size: camera resolution (the micro model's D_lan is rendered at 64 px).
         max_steps: a step budget for every episode instead of each task's own (for quick runs).
     Returns:
@@ -226,17 +247,21 @@ def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 3
     most = max(trials_for(t, trials) for t in tasks)
     jobs = [(name, task, i, seed + i) for i in range(most) for task in tasks if i < trials_for(task, trials) for name in policies]
     path = Path(out) if out is not None else None
+    fingerprints = {name: policy_fingerprint(spec) for name, spec in policies.items()}
     done = {}
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         rows = read_jsonl(path)
         _check_rows(path, rows, image_size, max_steps)
+        # rows of another policy under the same name (retrained, other weights) are dropped and run again
+        rows = [r for r in rows if r["policy"] not in fingerprints or r.get("fingerprint") == fingerprints[r["policy"]]]
         done = {(r["policy"], r["task"], r["seed"]): r for r in rows}
-        rewrite_jsonl(path, rows)  # without a last line cut short by a kill
+        rewrite_jsonl(path, rows)  # without a last line cut short by a kill, nor stale rows
     todo = [j for j in jobs if (j[0], j[1], j[3]) not in done]
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes", unit="ep", disable=not progress)
 
     def keep(row):
+        row["fingerprint"] = fingerprints[row["policy"]]
         done[row["policy"], row["task"], row["seed"]] = row
         if path is not None:
             append_jsonl(path, row)

@@ -558,3 +558,66 @@ def load_checkpoint(run: str | os.PathLike, checkpoint: str | os.PathLike):
     if (checkpoint / "adapter_config.json").exists():
         return load(cfg["base"], adapter=checkpoint)
     return load(str(checkpoint))  # a full run's checkpoint holds the weights and the processor
+
+
+# --- the shipped policies ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PolicyRecipe:
+    """How one shipped policy is trained from nothing (``train_policy``): robot data, then fine-tuning."""
+
+    method: str
+    representation: str
+    n_demos: int = 512  # training-family demonstrations (continuous layouts, teleoperation style)
+    epochs: float = 1.0
+    lr: float = 3e-3
+    seed: int = 0
+    image_size: int = 64
+    kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
+
+    def config(self) -> TrainConfig:
+        return replace(PRESETS["teach"], name=f"policy-n{self.n_demos}-e{self.epochs:g}", epochs=self.epochs, eval_actions=20, kinds=self.kinds)
+
+
+#: The policies notebook 05 evaluates, as ``make policies`` trains them (names as in its tables).
+POLICY_RECIPES = {
+    "vlm2vla": PolicyRecipe("lora", "language"),
+    "vlm2vla-at": PolicyRecipe("lora", "tokens"),
+}
+#: The command that retrains every shipped policy from nothing.
+POLICIES_COMMAND = "make policies"
+
+
+def train_policy(name: str, root: str | os.PathLike = "runs/policies", progress: bool = True) -> Path:
+    """Train the shipped policy ``name`` (``POLICY_RECIPES``) from nothing, resumably: its
+    demonstrations are recorded under ``root/demos_n<N>`` and its run folder is
+    ``root/<name>``. Returns the run folder."""
+    recipe = lookup(POLICY_RECIPES, name, "policy")
+    root = Path(root)
+    dlan = simulated_dlan(recipe.n_demos, recipe.seed, out_dir=root / f"demos_n{recipe.n_demos}_s{recipe.seed}", image_size=recipe.image_size)
+    return finetune("micro", dlan, recipe.method, recipe.representation, recipe.config(), recipe.seed, out_dir=root / name, lr=recipe.lr,
+                    progress=progress)
+
+
+def ship_run(run: str | os.PathLike, out: str | os.PathLike, command: str = POLICIES_COMMAND) -> Path:
+    """Copy a finished run's config, metrics, codec and adapter (or model) to ``out`` (written whole
+    or not at all), with no machine-specific path left in it and the command that remakes it."""
+    import shutil
+
+    run, out = Path(run), Path(out)
+    if not (run / "DONE").exists():
+        raise UserInputError(f"{run} has not finished training (no DONE); run it to the end first")
+    with atomic_dir(out) as tmp:
+        for name in ("config.json", "metrics.jsonl", "codec.json", "DONE"):
+            if (run / name).exists():
+                shutil.copy2(run / name, tmp / name)
+        for sub in ("adapter", "model"):
+            if (run / sub).is_dir():
+                shutil.copytree(run / sub, tmp / sub, ignore=shutil.ignore_patterns("README.md"))
+        conf = tmp / "adapter" / "adapter_config.json"
+        if conf.exists():  # PEFT records the base's absolute path; the run's config names it ('micro')
+            data = json.loads(conf.read_text())
+            data["base_model_name_or_path"] = json.loads((run / "config.json").read_text())["base"]
+            conf.write_text(json.dumps(data, indent=2))
+        (tmp / "COMMAND").write_text(f"{command}\n")
+    return out
