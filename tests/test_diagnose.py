@@ -105,6 +105,7 @@ def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
         assert 0.0 <= d.table[m].iloc[0] <= 1.0, m
     assert d.table["chunk_parsed"].iloc[0] == 1.0  # constrained decoding always parses
     assert d.table["chunk_error_cm"].iloc[0] >= 0
+    assert all(0 < d.table[m].iloc[0] <= 1 for m in ("subtasks_p", "plan_p", "chunk_p"))
     assert list(d.episodes.rung) == ["policy", "all stages oracle"]
     assert d.table["limiting"].iloc[0] in ("none", *diagnose.RUNG_STAGES.values())
     paths = d.save(tmp_path)
@@ -130,3 +131,24 @@ def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         diagnose.policy_diagnostic(policy_factory=factory, tasks=["pick_up_carrot"], episodes=1, image_size=16, max_steps=8,
                                    rungs=("policy",), progress=False, work_dir=tmp_path / "work")
+
+
+def test_diagnostic_figure_shows_its_table():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from vlm2vla_lab.plotting import DIAGNOSTIC_BARS, plot_policy_diagnostic
+
+    rng = np.random.default_rng(0)
+    table = pd.DataFrame([{"task": t, **{m: rng.random() for m in diagnose.METRICS}, "chunk_error_cm": 3.0 + k,
+                           **{f"success: {r}": rng.random() for r in diagnose.RUNGS}, "episodes": 8, "limiting": "subtasks"}
+                          for k, t in enumerate(["pick_up_carrot", "carrot_on_plate"])])
+    fig = plot_policy_diagnostic(table)
+    bars, lines = fig.axes
+    heights = [p.get_height() for p in bars.patches]
+    want = [table[m].iloc[k] for m in DIAGNOSTIC_BARS for k in range(len(table))]
+    np.testing.assert_allclose(heights, want)
+    for k, line in enumerate(lines.get_lines()):
+        np.testing.assert_allclose(line.get_ydata(), [table[f"success: {r}"].iloc[k] for r in diagnose.RUNGS])
+    assert "chunk error 3.0 cm" in bars.get_xticklabels()[0].get_text()
+    assert "limits: subtasks" in lines.get_legend().get_texts()[0].get_text()

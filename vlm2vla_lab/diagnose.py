@@ -12,6 +12,8 @@ training seeds, 100,000 and up, and from the evaluation seeds of notebook 05):
    - *subtasks*: o_0 and the task's instruction -> the subtask list, scored exact (case-insensitive)
      and as a correct prefix (the share of true steps matched in order before the first mismatch),
      and whether it parsed;
+   - for each stage also ``*_p``: the probability the model gives each token of the *true* output
+     (geometric mean, teacher-forced): how sure it is, whatever it samples;
    - *motion plan*: o_i and the true l_i -> m_i; its primary directions against the expert's next
      displacement (the step's total, App. A.2's 2.5 cm rule, all three axes and per axis), and
      whether it names the same objects as the true plan;
@@ -51,8 +53,13 @@ RUNGS = ("policy", "oracle subtasks", "oracle subtasks + plans", "all stages ora
 RUNG_STAGES = {("policy", "oracle subtasks"): "subtasks", ("oracle subtasks", "oracle subtasks + plans"): "motion plans",
                ("oracle subtasks + plans", "all stages oracle"): "action chunks", ("all stages oracle", "expert"): "harness"}
 #: The summary table's columns, in order (teacher-forced metrics, then closed-loop success per rung).
-METRICS = ("subtasks_parsed", "subtasks_exact", "subtasks_prefix", "plan_direction", "plan_axis", "plan_objects",
-           "chunk_parsed", "chunk_error_cm", "chunk_gripper")
+METRICS = ("subtasks_parsed", "subtasks_exact", "subtasks_prefix", "subtasks_p", "plan_direction", "plan_axis", "plan_objects", "plan_p",
+           "chunk_parsed", "chunk_error_cm", "chunk_gripper", "chunk_p")
+
+
+def _geomean_p(logps) -> float:
+    """exp(mean log p): the typical probability the model gives each token of the true output."""
+    return float(np.exp(np.mean(logps))) if len(logps) else float("nan")
 
 
 # --- the oracles ---------------------------------------------------------------------------------
@@ -230,10 +237,16 @@ def teacher_forced(policy, task, annotated, instruction: str, seed: int) -> list
         parsed = True
     except PolicyOutputError:
         parsed = False
+    from .prompts import ACTION_GENERATION_PROMPT, MOTION_PLANNING_PROMPT, SUBTASK_PROMPT
+    from .sft import action_target
+
+    gen = policy.generate
     base = {"task": task.name, "seed": seed}
     rows = [{**base, "stage": "subtasks", "step": 0, "subtasks_parsed": float(parsed),
              "subtasks_exact": float([p.lower() for p in pred] == [t.lower() for t in true]),
-             "subtasks_prefix": _prefix_share(pred, true), "predicted": repr(pred), "expected": repr(true)}]
+             "subtasks_prefix": _prefix_share(pred, true),
+             "subtasks_p": _geomean_p(gen.answer_logprobs(SUBTASK_PROMPT.format(task=instruction), [annotated.observations[0]], repr(true))),
+             "predicted": repr(pred), "expected": repr(true)}]
     for i, step in enumerate(annotated.steps):
         o_i = annotated.observations[i]
         gripper = float(annotated.steps[i - 1].actions[-1][3] >= 0.5) if i else 1.0
@@ -242,6 +255,7 @@ def teacher_forced(policy, task, annotated, instruction: str, seed: int) -> list
         rows.append({**base, "stage": "motion", "step": i, "subtask": step.step_description,
                      "plan_direction": float(said == want), "plan_axis": float(np.mean([said[a] == want[a] for a in AXES])),
                      "plan_objects": float(_objects_named(plan) == _objects_named(step.motion_plan)),
+                     "plan_p": _geomean_p(gen.answer_logprobs(MOTION_PLANNING_PROMPT.format(subtask=step.step_description), [o_i], step.motion_plan)),
                      "predicted": plan, "expected": step.motion_plan})
         actions, retries, fallback, _, raw_chunk = policy.predict_chunk(o_i, step.step_description, step.motion_plan, seed, gripper)
         got = np.asarray(actions, float)
@@ -250,6 +264,8 @@ def teacher_forced(policy, task, annotated, instruction: str, seed: int) -> list
         rows.append({**base, "stage": "action", "step": i, "subtask": step.step_description,
                      "chunk_parsed": float(retries == 0 and not fallback), "chunk_error_cm": err,
                      "chunk_gripper": float((got[-1, 3] >= 0.5) == (truth[-1, 3] >= 0.5)),
+                     "chunk_p": _geomean_p(gen.answer_logprobs(ACTION_GENERATION_PROMPT.format(subtask=step.step_description, reasoning=step.motion_plan),
+                                                               [o_i], action_target(step.actions, policy.representation, policy.codec))),
                      "predicted": raw_chunk, "expected": repr(np.round(truth[:, :3].sum(0), 3).tolist())})
     return rows
 

@@ -253,8 +253,9 @@ def plot_logprobs(df, title: str = "Log-probability of the same action chunks, b
 
 
 #: The policy diagnostic's teacher-forced metrics shown as bars (all in [0, 1]) and their labels.
-DIAGNOSTIC_BARS = {"subtasks_exact": "subtask list exact", "subtasks_prefix": "subtask list prefix", "plan_direction": "plan direction (3 axes)",
-                   "plan_objects": "plan names the objects", "chunk_parsed": "chunk parses", "chunk_gripper": "chunk gripper"}
+DIAGNOSTIC_BARS = {"subtasks_exact": "subtask list exact", "subtasks_prefix": "subtask list prefix", "subtasks_p": "subtasks: p(true token)",
+                   "plan_direction": "plan direction (3 axes)", "plan_objects": "plan names the objects", "plan_p": "plan: p(true token)",
+                   "chunk_parsed": "chunk parses", "chunk_gripper": "chunk gripper", "chunk_p": "chunk: p(true token)"}
 
 
 def plot_policy_diagnostic(table, title: str = "Which stage limits the policy?"):
@@ -268,7 +269,7 @@ def plot_policy_diagnostic(table, title: str = "Which stage limits the policy?")
 
     _style()
     tasks = list(table["task"])
-    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 3.6), gridspec_kw={"width_ratios": [1.4, 1]})
+    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 3.8), gridspec_kw={"width_ratios": [1.6, 1]})
     metrics = [m for m in DIAGNOSTIC_BARS if m in table]
     width = 0.8 / max(1, len(metrics))
     for j, m in enumerate(metrics):

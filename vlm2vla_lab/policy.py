@@ -210,6 +210,25 @@ class Generator:
                     text_out = text_out.replace(s, "")
         return text_out.strip()
 
+    def answer_logprobs(self, text: str, images: Sequence, answer: str) -> list[float]:
+        """Teacher-forced log-probability of each token of ``answer`` after the prompt (how sure the
+        model is of a given output, not what it samples)."""
+        import torch
+        from PIL import Image
+
+        from .models import chat_prompt, encode, is_multimodal, tokenizer_of
+
+        imgs = [Image.fromarray(np.asarray(im)) if not hasattr(im, "convert") else im for im in images] if is_multimodal(self.processor) else []
+        prompt = chat_prompt(self.processor, text, len(imgs))
+        n = encode(self.processor, [prompt], [imgs] if imgs else None)["input_ids"].shape[1]
+        full = encode(self.processor, [prompt + answer], [imgs] if imgs else None).to(self.model.device)
+        with torch.no_grad():
+            logp = self.model(**full).logits[0].float().log_softmax(-1)
+        ids = full["input_ids"][0]
+        if ids[:n].tolist() != encode(self.processor, [prompt], [imgs] if imgs else None)["input_ids"][0].tolist():
+            raise RuntimeError(f"the answer changes the prompt's tokens ({tokenizer_of(self.processor).name_or_path})")
+        return [float(logp[t - 1, ids[t]]) for t in range(n, len(ids))]
+
     def shared_prefix(self, images) -> tuple:
         """``(n, cache, ids)`` for the chat header and the images (what the motion and action prompts share)."""
         inputs = self.inputs(" ", images)
