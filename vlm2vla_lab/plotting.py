@@ -280,16 +280,16 @@ def plot_policy_diagnostic(table, title: str = "Which stage limits the policy?")
     a.set_ylim(0, 1.05)
     a.set_ylabel("teacher-forced accuracy")
     a.set_title("Each stage given the true inputs (held-out expert states)", fontsize=9)
-    a.legend(fontsize=6, ncol=2, loc="upper right", frameon=False)
+    a.legend(fontsize=6, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.3), frameon=False)  # below: never over a bar
     rungs = [r for r in RUNGS if f"success: {r}" in table]
     for k, row in table.reset_index(drop=True).iterrows():
-        b.plot(range(len(rungs)), [row[f"success: {r}"] for r in rungs], "o-", color=f"C{k % 10}",
+        b.plot(np.arange(len(rungs)) + 0.04 * (k - 1), [row[f"success: {r}"] for r in rungs], "o-", color=f"C{k % 10}",  # nudged: equal lines stay visible
                label=f"{row['task'].replace('_', ' ')} (limits: {row['limiting']})")
     b.set_xticks(range(len(rungs)), rungs, rotation=20, ha="right", fontsize=7)
     b.set_ylim(-0.03, 1.05)
     b.set_ylabel("closed-loop success")
     b.set_title("Oracle stages swapped in, left to right", fontsize=9)
-    b.legend(fontsize=6, loc="upper left", frameon=False)
+    b.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.3), frameon=False)
     fig.suptitle(title)
     fig.tight_layout()
     return fig
