@@ -70,6 +70,10 @@ if kill:
         return result
 
     setattr(owner, name, wrapper)
+import signal
+# a Ctrl-C reaches the job as in a terminal, even when the tests run in the background (a shell
+# starts background jobs with SIGINT ignored, and Python then installs no KeyboardInterrupt handler)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import fault_jobs
 getattr(fault_jobs, sys.argv[2])(sys.argv[3], **json.loads(sys.argv[4]))
 '''
