@@ -220,12 +220,13 @@ class Generator:
 
         imgs = [Image.fromarray(np.asarray(im)) if not hasattr(im, "convert") else im for im in images] if is_multimodal(self.processor) else []
         prompt = chat_prompt(self.processor, text, len(imgs))
-        n = encode(self.processor, [prompt], [imgs] if imgs else None)["input_ids"].shape[1]
+        prompt_ids = encode(self.processor, [prompt], [imgs] if imgs else None)["input_ids"][0].tolist()
+        n = len(prompt_ids)
         full = encode(self.processor, [prompt + answer], [imgs] if imgs else None).to(self.model.device)
         with torch.no_grad():
             logp = self.model(**full).logits[0].float().log_softmax(-1)
         ids = full["input_ids"][0]
-        if ids[:n].tolist() != encode(self.processor, [prompt], [imgs] if imgs else None)["input_ids"][0].tolist():
+        if ids[:n].tolist() != prompt_ids:
             raise RuntimeError(f"the answer changes the prompt's tokens ({tokenizer_of(self.processor).name_or_path})")
         return [float(logp[t - 1, ids[t]]) for t in range(n, len(ids))]
 
