@@ -178,3 +178,39 @@ def test_paper_preset_is_app_e_and_the_launch_command_is_well_formed():
     assert shlex.join(cmd).count("gemma-3-12b-it") == 1
     with pytest.raises(ValueError):
         launch_command("x", method="qlora")
+
+
+def test_new_token_ids_are_the_robot_tokens_the_mini_internet_never_shows(dlan):
+    from vlm2vla_lab.sft import build_examples
+    from vlm2vla_lab.train import new_token_ids
+    from vlm2vla_lab.vqa import load_benchmark
+
+    _, processor = load("micro")
+    tok = processor.tokenizer
+    rows = build_examples(dlan[:3], pil=False)
+    ids = new_token_ids(processor, rows, n_scenes=200)
+    names = set(tok.convert_ids_to_tokens(ids))
+    assert {"Grasp", "Ġ[", "ĠGripper"} <= names  # step names, list brackets, plan phrases
+    bench = load_benchmark().select(range(300))
+    in_bench = {i for q, a in zip(bench["question"], bench["answer"]) for i in tok(f"{q} {a}", add_special_tokens=False)["input_ids"]}
+    assert not in_bench & set(ids)  # every token MiniBench uses keeps the base's row
+    assert not set(ids) & set(tok.all_special_ids)
+
+
+def test_lora_with_new_token_rows_trains_those_rows_and_no_other(tiny_base, dlan, tmp_path):
+    from dataclasses import replace
+
+    from vlm2vla_lab.errors import UserInputError
+
+    cfg = replace(PRESETS["quick"], new_token_rows=True)
+    run = finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / "rows", progress=False)
+    ids = json.loads((run / "config.json").read_text())["new_token_ids"]
+    assert ids and json.loads((run / "adapter" / "adapter_config.json").read_text())["trainable_token_indices"]
+    base, _ = load(tiny_base)
+    tuned, _, _ = load_run(run, merge=True)
+    before, after = base.get_input_embeddings().weight, tuned.get_input_embeddings().weight
+    changed = (before - after).abs().sum(-1) > 0
+    assert changed[ids].all() and changed.sum() == len(ids)
+    assert torch.equal(tuned.get_output_embeddings().weight, after)  # still tied: the LM head moved with them
+    with pytest.raises(UserInputError, match="applies to LoRA"):
+        finetune(tiny_base, dlan, "full", "language", cfg, seed=0, out_dir=tmp_path / "full-rows", progress=False)

@@ -88,6 +88,9 @@ def test_corpus_has_no_robot_actions_or_plans():
     text = " ".join(world.text_corpus()) + " ".join(q["question"] + q["answer"] for q in world.text_questions(np.random.default_rng(0), 300))
     assert "[[" not in text and "Move Above" not in text and "Grasp the" not in text
     assert "recoger la zanahoria" in text and "pick up the carrot" in text
+    internet = " ".join(world.mini_internet_text(n_scenes=50, n_text=200))
+    assert "[[" not in internet and "Grasp the" not in internet and "Move Above" not in internet
+    assert "Translate to English" in internet and "'zanahoria' is Spanish for carrot." in internet  # text questions and facts
 
 
 @pytest.mark.parametrize("pred, answer, ok", [("Carrot.", "carrot", True), ("the carrot", "carrot", True), ("  YES ", "yes", True),
@@ -225,3 +228,23 @@ def test_minibench_report_and_the_eval_vqa_command(tmp_path):
     out = subprocess.run([sys.executable, "-m", "vlm2vla_lab.cli", "eval-vqa", "micro-untrained", "--limit", "7", "--out", str(tmp_path / "r.csv")],
                          capture_output=True, text=True, check=True)
     assert "| overall" in out.stdout and (tmp_path / "r.csv").exists()
+
+
+def test_policy_retention_scores_the_deployed_policy_beside_its_base(bench, tmp_path, capsys):
+    from vlm2vla_lab.cli import main
+    from vlm2vla_lab.evaluate import shipped_policies
+    from vlm2vla_lab.models import load
+    from vlm2vla_lab.train import load_run
+
+    run = shipped_policies()["vlm2vla"]
+    small = bench.select(range(0, len(bench), 48))  # every category, 30 items
+    table, long = vqa.policy_retention({"vlm2vla": run}, benchmark=small)
+    assert list(table.scores.index) == ["base", "vlm2vla"]
+    model, processor, _ = load_run(run)
+    direct = vqa.evaluate_vqa(model, processor, small, progress=False)
+    assert table.scores.loc["vlm2vla", "overall"] == pytest.approx(100 * direct["overall"]["accuracy"])
+    base = vqa.evaluate_vqa(*load("micro"), small, progress=False)
+    assert table.retention.loc["vlm2vla", "overall"] == pytest.approx(direct["overall"]["accuracy"] / base["overall"]["accuracy"])
+    assert set(long.category) == {*direct["categories"], "overall"} and set(long.model) == {"base", "vlm2vla"}
+    assert main(["retention", "no-such-policy"]) == 2
+    assert "neither a policy name" in capsys.readouterr().err

@@ -255,6 +255,29 @@ def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, 
 
 
 @app.command()
+def retention(
+    policy: list[str] = typer.Argument(..., help="shipped policy names (data_samples/policies/) or fine-tuning run folders"),
+    base: str = typer.Option("micro", help="the base model the policies were fine-tuned from"),
+    out: Optional[Path] = typer.Option(None, help="also write the scores (model, category, accuracy, n) as CSV"),
+):
+    """MiniBench accuracy per category of deployed policies beside their base, and the share of the
+    base's score each keeps (Table 1's retention)."""
+    from .evaluate import policy_run
+    from .vqa import policy_retention
+
+    runs = {p: policy_run(p) for p in policy}
+    out = _writable(out) if out else None
+    table, long = policy_retention(runs, base=base, progress=True)
+    typer.echo("MiniBench accuracy [%]:\n" + table.scores.round(1).to_markdown())
+    typer.echo("\nretention (score / base score):\n" + table.retention.round(3).to_markdown())
+    if out:
+        from .storage import atomic_path
+
+        with atomic_path(out) as tmp:
+            long.to_csv(tmp, index=False)
+
+
+@app.command()
 def finetune(
     dlan_dir: Path = typer.Argument(..., help="D_lan folder written by 'relabel'"),
     base: str = typer.Option("micro", help="micro, smollm2-135m, a Gemma-3 folder or hub id (local files only offline)"),

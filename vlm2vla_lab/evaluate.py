@@ -104,6 +104,22 @@ def _is_run(path: Path) -> bool:
     return (path / "config.json").is_file() and ((path / "adapter").is_dir() or (path / "model").is_dir())
 
 
+def policy_run(spec: str | os.PathLike, root: str | os.PathLike | None = None, extra=()) -> Path:
+    """The run folder of a shipped policy's name (``shipped_policies``) or of a run folder.
+
+    Raises:
+        UnknownName: neither (the message lists the shipped names, and ``extra`` other valid names).
+    """
+    from .errors import UnknownName
+
+    shipped = shipped_policies(root)
+    run = shipped.get(str(spec)) or Path(spec).expanduser()
+    if not _is_run(run):
+        known = ", ".join([*extra, *shipped]) or "none shipped"
+        raise UnknownName(f"{str(spec)!r} is neither a policy name ({known}) nor a finished fine-tuning run folder (config.json and adapter/ or model/)")
+    return run
+
+
 def resolve_policy(spec: str | os.PathLike, kind: str | None = None, constrained: bool = True, root: str | os.PathLike | None = None):
     """``(name, factory)`` for a policy given by name: 'expert', 'random', a shipped policy's name
     (``shipped_policies``) or a fine-tuning run folder. ``kind`` ('hierarchical' or 'reactive')
@@ -116,17 +132,13 @@ def resolve_policy(spec: str | os.PathLike, kind: str | None = None, constrained
     import functools
     import json
 
-    from .errors import UnknownName
     from .policy import OracleVerifier
 
     spec = str(spec)
     if spec in ("expert", "random"):
         return spec, functools.partial(make_policy, spec)
     shipped = shipped_policies(root)
-    run = shipped.get(spec) or Path(spec).expanduser()
-    if not _is_run(run):
-        known = ", ".join(["expert", "random", *shipped])
-        raise UnknownName(f"{spec!r} is neither a policy name ({known}) nor a finished fine-tuning run folder (config.json and adapter/ or model/)")
+    run = policy_run(spec, root, extra=("expert", "random"))
     if kind is None:
         kinds = json.loads((run / "config.json").read_text()).get("kinds", ())
         kind = "reactive" if list(kinds) == ["reactive"] else "hierarchical"

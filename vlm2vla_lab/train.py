@@ -71,6 +71,9 @@ class TrainConfig:
     sweep_lrs: dict = field(default_factory=lambda: {"lora": (3e-4, 1e-3, 3e-3), "full": (1e-4, 3e-4, 1e-3)})
     sweep_steps: int = 60
     threads: int | None = None
+    # LoRA only: also train the embedding rows (tied to the LM head) of the tokens that the robot rows
+    # use and the base never saw in pretraining (PEFT's trainable_token_indices; ``new_token_ids``)
+    new_token_rows: bool = False
 
 
 PRESETS = {
@@ -136,6 +139,24 @@ def lora_target_regex(model) -> str:
     if getattr(model.config, "vision_config", None) is not None:
         raise ValueError(f"cannot tell the language model apart in {type(model).__name__}; pass LoRA target_modules yourself")
     return rf".*\.({inner})"  # a text-only language model
+
+
+def new_token_ids(processor, rows, n_scenes: int = 2000) -> list[int]:
+    """The token ids that the SFT ``rows`` use (prompt and completion text) and the mini-internet
+    never does (``world.mini_internet_text``): for the micro base, rows its pretraining never trained
+    as inputs, and only ever pushed down as outputs. A web-scale VLM has trained every English token;
+    our mini-internet is small, so the title-case step names, brackets and plan phrases of D_lan are
+    new to the micro base, and LoRA alone (frozen embeddings) must steer hidden states onto random
+    rows. Training just those rows (``TrainConfig.new_token_rows``) leaves every row MiniBench
+    uses as the base had it."""
+    from .models import tokenizer_of
+    from .sft import completion_text, prompt_text
+    from .world import mini_internet_text
+
+    tok = tokenizer_of(processor)
+    seen = {i for text in mini_internet_text(n_scenes) for i in tok(text, add_special_tokens=False)["input_ids"]}
+    used = {i for r in rows for text in (prompt_text(r), completion_text(r)) for i in tok(text, add_special_tokens=False)["input_ids"]}
+    return sorted(used - seen - set(tok.all_special_ids))
 
 
 # --- action quality ------------------------------------------------------------------------------
@@ -304,8 +325,14 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     if method == "lora":
         from peft import LoraConfig
 
+        extra = {}
+        if cfg.new_token_rows:
+            extra["trainable_token_indices"] = record["new_token_ids"] = new_token_ids(processor, train_rows + val_rows)
+            atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
         peft_config = LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout, target_modules=lora_target_regex(model),
-                                 task_type="CAUSAL_LM", bias="none")
+                                 task_type="CAUSAL_LM", bias="none", **extra)
+    elif cfg.new_token_rows:
+        raise UserInputError("new_token_rows applies to LoRA; full fine-tuning trains every embedding row already")
     cuda = torch.cuda.is_available()
     world = int(os.environ.get("WORLD_SIZE", "1"))  # set by accelerate launch / torchrun
     accum = cfg.grad_accum
@@ -574,25 +601,34 @@ class PolicyRecipe:
     seed: int = 0
     image_size: int = 64
     kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
+    new_token_rows: bool = True  # train the rows of the tokens the micro base never saw (``new_token_ids``)
 
     def config(self) -> TrainConfig:
-        return replace(PRESETS["teach"], name=f"policy-n{self.n_demos}-e{self.epochs:g}", epochs=self.epochs, eval_actions=20, kinds=self.kinds)
+        return replace(PRESETS["teach"], name=f"policy-n{self.n_demos}-e{self.epochs:g}", epochs=self.epochs, eval_actions=20, kinds=self.kinds,
+                       new_token_rows=self.new_token_rows)
 
 
 #: The policies notebook 05 evaluates, as ``make policies`` trains them (names as in its tables).
 POLICY_RECIPES = {
     "vlm2vla": PolicyRecipe("lora", "language"),
     "vlm2vla-at": PolicyRecipe("lora", "tokens"),
+    # the reactive baseline (policy.ReactivePolicy): full fine-tuning on the same demonstrations'
+    # reactive rows (o_i, instruction -> chunk); it trains every embedding row anyway
+    "reactive": PolicyRecipe("full", "language", lr=3e-4, kinds=("reactive",), new_token_rows=False),
 }
 #: The command that retrains every shipped policy from nothing.
 POLICIES_COMMAND = "make policies"
 
 
-def train_policy(name: str, root: str | os.PathLike = "runs/policies", progress: bool = True) -> Path:
+def train_policy(name: str, root: str | os.PathLike = "runs/policies", progress: bool = True, **changes) -> Path:
     """Train the shipped policy ``name`` (``POLICY_RECIPES``) from nothing, resumably: its
     demonstrations are recorded under ``root/demos_n<N>`` and its run folder is
-    ``root/<name>``. Returns the run folder."""
+    ``root/<name>``. ``changes`` override recipe fields (e.g. ``lr=1e-3``; then the run folder is
+    ``root/<name>-lr0.001``). Returns the run folder."""
     recipe = lookup(POLICY_RECIPES, name, "policy")
+    if changes:
+        recipe = replace(recipe, **changes)
+        name = name + "".join(f"-{k}{v:g}" if isinstance(v, float) else f"-{k}{v}" for k, v in sorted(changes.items()))
     root = Path(root)
     dlan = simulated_dlan(recipe.n_demos, recipe.seed, out_dir=root / f"demos_n{recipe.n_demos}_s{recipe.seed}", image_size=recipe.image_size)
     return finetune("micro", dlan, recipe.method, recipe.representation, recipe.config(), recipe.seed, out_dir=root / name, lr=recipe.lr,

@@ -193,6 +193,40 @@ def lmms_task_dir(out_dir: str | os.PathLike | None = None, data: str | os.PathL
     return out
 
 
+def minibench_scores(models: dict, benchmark=None, engine: str = "builtin", progress: bool = False):
+    """MiniBench accuracy of several models, one row per model and category (and ``overall``):
+    a ``pandas.DataFrame`` with ``model``, ``category``, ``accuracy``, ``n``. ``models`` maps a name
+    to ``(model, processor)`` or to a zero-argument callable returning it (loaded one at a time)."""
+    import pandas as pd
+
+    long = []
+    for name, m in models.items():
+        model, processor = m() if callable(m) else m
+        res = evaluate_vqa(model, processor, benchmark, engine=engine, progress=progress)
+        for cat, r in {**res["categories"], "overall": res["overall"]}.items():
+            long.append({"model": name, "category": cat, "accuracy": r["accuracy"], "n": r["n"]})
+    return pd.DataFrame(long)
+
+
+def policy_retention(policies: dict, base: str = "micro", benchmark=None, engine: str = "builtin", progress: bool = False):
+    """The MiniBench retention of deployed policies: ``(RetentionTable, long scores)`` with the base
+    (``base``, a ``models.load`` name) as the first row, named 'base'. ``policies`` maps a name to a
+    fine-tuning run folder (``train.load_run``)."""
+    import functools
+
+    from .models import load
+    from .train import load_run
+
+    def run_model(run):
+        model, processor, _ = load_run(run)
+        return model, processor
+
+    models = {"base": functools.partial(load, base), **{k: functools.partial(run_model, v) for k, v in policies.items()}}
+    long = minibench_scores(models, benchmark, engine, progress)
+    scores = long.pivot_table(index="model", columns="category", values="accuracy", sort=False) * 100
+    return retention_table(scores, base="base"), long
+
+
 # --- Table 1 ------------------------------------------------------------------------------------
 
 def retention_table(results, base: str, decimals: int = 1):

@@ -337,6 +337,18 @@ def text_items(n: int, scenes, seed: int = 0, exclude=()) -> list[dict]:
     return out
 
 
+def mini_internet_text(n_scenes: int = 2000, n_text: int = 4000, seed: int = 0) -> list[str]:
+    """The text of the mini-internet, as pretraining shows it (questions with their answers about the
+    layouts of scene seeds ``seed .. seed + n_scenes``, plain-text questions, ``text_corpus``), from
+    layouts alone (nothing is rendered): what the base model's vocabulary has seen."""
+    rng, task, texts = np.random.default_rng(seed), RandomScene(), list(text_corpus())
+    for s in range(seed, seed + n_scenes):
+        scene = Scene(s, None, task.sample(np.random.default_rng(s)).layout)
+        texts += [f"{q['question']} {q['answer']}" for q in scene_questions(scene, rng)]
+    texts += [f"{q['question']} {q['answer']}" for q in text_questions(rng, n_text)]
+    return texts
+
+
 def text_corpus() -> list[str]:
     """Plain-text facts of the mini-internet: object names in four languages, colours, directions,
     instruction translations. (No robot actions, subtask lists or motion plans.)"""
