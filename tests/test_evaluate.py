@@ -150,3 +150,31 @@ def test_cached_rows_are_reused_only_for_the_same_policy(tmp_path):
     assert not other.success.any()  # another policy under the same name: run again, not read from the cache
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     assert len(rows) == 2 and {r["fingerprint"] for r in rows} == {policy_fingerprint(functools.partial(make_policy, "random"))}
+
+
+def test_choose_setting_keeps_the_base_first_then_acts():
+    from vlm2vla_lab.evaluate import choose_setting
+
+    points = pd.DataFrame([
+        {"setting": "lr 3e-3", "retention": 0.30, "min_category_retention": 0.10, "success": 0.90},
+        {"setting": "lr 1e-3", "retention": 0.88, "min_category_retention": 0.75, "success": 0.40},
+        {"setting": "lr 3e-4", "retention": 0.95, "min_category_retention": 0.90, "success": 0.10},
+    ])
+    assert choose_setting(points) == "lr 1e-3"  # the most success among those that keep the base
+    assert choose_setting(points.iloc[[0]]) == "lr 3e-3"
+    weak = points.assign(min_category_retention=0.5)  # none keeps every category: the one that keeps most
+    assert choose_setting(weak) == "lr 3e-4"
+
+
+def test_tradeoff_figure_puts_each_setting_where_its_data_says():
+    from vlm2vla_lab.plotting import plot_tradeoff
+
+    points = pd.DataFrame([{"setting": "a", "retention": 0.3, "success": 0.9, "ci_low": 0.8, "ci_high": 0.95},
+                           {"setting": "b", "retention": 0.9, "success": 0.4, "ci_low": 0.3, "ci_high": 0.5}])
+    fig = plot_tradeoff(points, y_target=0.8)
+    ax = fig.axes[0]
+    centres = sorted((round(t.xy[0]), round(t.xy[1]), t.get_text()) for t in ax.texts)  # each label sits on its point
+    assert centres == [(30, 90, "a"), (90, 40, "b")]
+    bars = sorted(tuple(np.round(seg[:, 1]).astype(int)) for c in ax.collections for seg in c.get_segments())
+    assert bars == [(30, 50), (80, 95)]  # the Wilson intervals, in percent
+    assert ax.get_xlabel().startswith("MiniBench retention")

@@ -436,3 +436,43 @@ def save_rollout_gif(frames, overlays, path: str | os.PathLike, fps: int = 8, sc
     with atomic_path(path) as tmp:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     return path
+
+
+# --- retention against success -----------------------------------------------------------------
+
+#: The in-distribution tasks of Fig. 6 (the robot data's family covers them).
+ID_TASKS = ("pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish")
+#: What a deployed policy must keep of its base on MiniBench: overall, and in every category.
+RETENTION_BAR = {"overall": 0.85, "category": 0.70}
+
+
+def tradeoff_point(name: str, run: str | os.PathLike, tasks=ID_TASKS, trials: int = 30, seed: int = 1000, out_dir: str | os.PathLike | None = None,
+                   benchmark=None, progress: bool = True) -> dict:
+    """One point of the retention-success trade-off for the run of one setting: its MiniBench
+    retention (overall and the lowest category) and its pooled closed-loop full success on
+    ``tasks`` (``trials`` episodes each from seed ``seed``, with a 95% Wilson interval), per task too.
+    With ``out_dir`` the episode rows are cached there (``<name>.jsonl``) and resumed."""
+    from .vqa import policy_retention
+
+    table, _ = policy_retention({name: run}, benchmark=benchmark)
+    factory = resolve_policy(str(run))[1]
+    out = Path(out_dir) / f"{name}.jsonl" if out_dir is not None else None
+    rows = run_suite({name: factory}, list(tasks), trials=trials, seed=seed, out=out, progress=progress)
+    k, n = int(rows["success"].sum()), len(rows)
+    lo, hi = wilson_interval(k, n)
+    point = {"setting": name, "retention": float(table.retention.loc[name, "overall"]),
+             "min_category_retention": float(table.retention.loc[name].drop("overall").min()), "success": k / n, "ci_low": lo, "ci_high": hi, "n": n}
+    for task, g in rows.groupby("task", sort=False):
+        point[f"success: {task}"] = float(g["success"].mean())
+    return point
+
+
+def choose_setting(points, bar: dict = RETENTION_BAR) -> str:
+    """The stated rule for picking a fine-tuning setting (learning rate, rank): among the settings
+    that keep the base (``bar``: overall and every category), the one with the highest closed-loop
+    success; if none keeps it, the one that keeps the most (retention is the paper's claim; success
+    alone, like robot loss alone, would pick the setting that forgets). Ties go to the first row."""
+    kept = points[(points["retention"] >= bar["overall"]) & (points["min_category_retention"] >= bar["category"])]
+    if len(kept):
+        return str(kept.loc[kept["success"].idxmax(), "setting"])
+    return str(points.loc[points["retention"].idxmax(), "setting"])

@@ -293,3 +293,32 @@ def plot_policy_diagnostic(table, title: str = "Which stage limits the policy?")
     fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def plot_tradeoff(points, x: str = "retention", y: str = "success", label: str = "setting", low: str = "ci_low", high: str = "ci_high",
+                  x_target: float | None = 0.85, y_target: float | None = None, title: str = "MiniBench retention against closed-loop success"):
+    """One point per policy setting: what it keeps of the base (``x``, a fraction) against what it
+    does in closed loop (``y``, a success rate, with its Wilson interval ``low``..``high`` if given),
+    each point labelled with ``label``. Dashed lines mark the targets."""
+    import matplotlib.pyplot as plt
+
+    _style()
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    for i, (_, r) in enumerate(points.iterrows()):
+        colour = PALETTE[i % len(PALETTE)]
+        yerr = None
+        if low in points and high in points:
+            yerr = [[100 * (r[y] - r[low])], [100 * (r[high] - r[y])]]
+        ax.errorbar(100 * r[x], 100 * r[y], yerr=yerr, fmt="o", color=colour, capsize=3)
+        ax.annotate(str(r[label]), (100 * r[x], 100 * r[y]), textcoords="offset points", xytext=(6, 4), fontsize=8, color=colour)
+    if x_target is not None:
+        ax.axvline(100 * x_target, color="k", ls="--", lw=0.8)
+    if y_target is not None:
+        ax.axhline(100 * y_target, color="k", ls="--", lw=0.8)
+    ax.set_xlim(0, 105)
+    ax.set_ylim(-3, 103)
+    ax.set_xlabel("MiniBench retention [% of the base]")
+    ax.set_ylabel("closed-loop full success [%]")
+    ax.set_title(title)
+    fig.tight_layout()
+    return fig
