@@ -178,3 +178,18 @@ def test_tradeoff_figure_puts_each_setting_where_its_data_says():
     bars = sorted(tuple(np.round(seg[:, 1]).astype(int)) for c in ax.collections for seg in c.get_segments())
     assert bars == [(30, 50), (80, 95)]  # the Wilson intervals, in percent
     assert ax.get_xlabel().startswith("MiniBench retention")
+
+
+def test_tradeoff_point_measures_retention_and_success_of_one_run(tmp_path):
+    from vlm2vla_lab import vqa
+    from vlm2vla_lab.evaluate import shipped_policies, tradeoff_point
+
+    run = shipped_policies()["vlm2vla"]
+    small = vqa.load_benchmark().select(range(0, 1423, 71))  # 21 items, every category
+    point = tradeoff_point("shipped", run, tasks=["pick_up_carrot"], trials=1, seed=1000, out_dir=tmp_path, benchmark=small, progress=False)
+    table, _ = vqa.policy_retention({"shipped": run}, benchmark=small)
+    assert point["retention"] == pytest.approx(table.retention.loc["shipped", "overall"])
+    assert point["min_category_retention"] == pytest.approx(table.retention.loc["shipped"].drop("overall").min())
+    rows = [json.loads(line) for line in (tmp_path / "shipped.jsonl").read_text().splitlines()]
+    assert len(rows) == 1 and point["n"] == 1 and point["success"] == float(rows[0]["success"]) == point["success: pick_up_carrot"]
+    assert 0 <= point["ci_low"] <= point["success"] <= point["ci_high"] <= 1

@@ -321,6 +321,42 @@ def policies(
 
 
 @app.command()
+def tradeoff(
+    name: str = typer.Option("vlm2vla", help="the policy recipe (train.POLICY_RECIPES) whose learning rate is varied"),
+    lr: list[float] = typer.Option([3e-3, 3e-4], help="learning rates, one trade-off point each"),
+    root: Path = typer.Option(Path("runs/policies"), help="working folder: demonstrations and run folders (resumable)"),
+    trials: int = typer.Option(30, min=1, help="closed-loop episodes per in-distribution task"),
+    seed: int = typer.Option(1000, min=0, help="first episode seed (1000+: seen by no tuning)"),
+    task: list[str] = typer.Option(["pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish"], help="the tasks whose success is pooled",
+                                   callback=_choice(*TASK_CHOICES[1:])),
+    out: Path = typer.Option(Path("figures/data/04_tradeoff.csv"), help="the points (CSV): setting, retention, success, Wilson interval"),
+):
+    """The retention-success trade-off of a policy recipe over learning rates: trains each setting
+    (resumable), scores it on MiniBench and in closed loop, writes one row per setting and names
+    the one the stated rule picks (evaluate.choose_setting)."""
+    import pandas as pd
+
+    from .evaluate import RETENTION_BAR, choose_setting, tradeoff_point
+    from .train import train_policy
+
+    out = _writable(out)
+    points = []
+    for rate in lr:
+        run = train_policy(name, _writable(root, folder=True), lr=rate)
+        typer.echo(f"== {run.name}: scoring")
+        points.append({"lr": rate, **tradeoff_point(run.name, run, task, trials, seed, out_dir=root / "tradeoff")})
+    points = pd.DataFrame(points)
+    from .storage import atomic_path
+
+    with atomic_path(out) as tmp:
+        points.to_csv(tmp, index=False)
+    with pd.option_context("display.width", 160, "display.precision", 3):
+        typer.echo(points.to_string(index=False))
+    typer.echo(f"chosen (keeps >= {RETENTION_BAR['overall']:.0%} overall and >= {RETENTION_BAR['category']:.0%} per category, then most success; "
+               f"else the most retention): {choose_setting(points)}")
+
+
+@app.command()
 def evaluate(
     policy: str = typer.Argument(..., help="expert, random, a shipped policy's name (data_samples/policies/) or a fine-tuning run folder"),
     task: list[str] = typer.Option(["pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish"], help="evaluation task(s)",

@@ -597,7 +597,7 @@ class PolicyRecipe:
     representation: str
     n_demos: int = 512  # training-family demonstrations (continuous layouts, teleoperation style)
     epochs: float = 1.0
-    lr: float = 3e-3
+    lr: float = 3e-4  # picked by evaluate.choose_setting over 3e-3 and 3e-4 (figures/data/04_tradeoff.csv)
     seed: int = 0
     image_size: int = 64
     kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
@@ -626,6 +626,7 @@ def train_policy(name: str, root: str | os.PathLike = "runs/policies", progress:
     ``root/<name>``. ``changes`` override recipe fields (e.g. ``lr=1e-3``; then the run folder is
     ``root/<name>-lr0.001``). Returns the run folder."""
     recipe = lookup(POLICY_RECIPES, name, "policy")
+    changes = {k: v for k, v in changes.items() if getattr(recipe, k) != v}  # the recipe's own values name no variant
     if changes:
         recipe = replace(recipe, **changes)
         name = name + "".join(f"-{k}{v:g}" if isinstance(v, float) else f"-{k}{v}" for k, v in sorted(changes.items()))
