@@ -152,3 +152,21 @@ def test_diagnostic_figure_shows_its_table():
         np.testing.assert_allclose(line.get_ydata(), [table[f"success: {r}"].iloc[k] for r in diagnose.RUNGS])
     assert "chunk error 3.0 cm" in bars.get_xticklabels()[0].get_text()
     assert "limits: subtasks" in lines.get_legend().get_texts()[0].get_text()
+
+
+def test_chunk_breakdown_measures_direction_and_length_per_kind_of_step():
+    import pandas as pd
+
+    from vlm2vla_lab.diagnose import chunk_breakdown
+
+    items = pd.DataFrame([
+        {"stage": "action", "subtask": "Move Down to the Carrot", "predicted": "[[0.0, 0.0, -0.02, 1.0], [0.0, 0.0, -0.02, 1.0]]", "expected": "[0.0, 0.0, -0.08]"},
+        {"stage": "action", "subtask": "Lower the Carrot onto the Plate", "predicted": "[[0.0, 0.0, 0.03, 0.0]]", "expected": "[0.0, 0.0, -0.03]"},
+        {"stage": "action", "subtask": "Lift the Carrot", "predicted": "not a chunk", "expected": "[0.0, 0.0, 0.05]"},
+        {"stage": "motion", "subtask": "Move Down to the Carrot", "predicted": "Primarily downward (-dz).", "expected": "Primarily downward (-dz)."},
+    ])
+    got = chunk_breakdown(items).set_index("step")
+    assert list(got.index) == ["Move", "Lower"]  # the unparsable chunk and the motion plan are left out
+    assert got.loc["Move", "predicted_cm"] == pytest.approx(4.0) and got.loc["Move", "expert_cm"] == pytest.approx(8.0)
+    assert got.loc["Move", "cosine"] == pytest.approx(1.0) and got.loc["Move", "error_cm"] == pytest.approx(4.0)
+    assert got.loc["Lower", "cosine"] == pytest.approx(-1.0) and got.loc["Lower", "error_cm"] == pytest.approx(6.0)

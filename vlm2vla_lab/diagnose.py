@@ -307,6 +307,10 @@ class PolicyDiagnostic:
         return paths
 
 
+    def chunks_by_step(self):
+        """The teacher-forced action chunks by kind of step (``chunk_breakdown``)."""
+        return chunk_breakdown(self.items)
+
     @classmethod
     def load(cls, out_dir: str | os.PathLike, stem: str = "05_policy_diagnostic") -> "PolicyDiagnostic":
         """What ``save`` wrote (``FileNotFoundError`` when it is not there)."""
@@ -314,6 +318,34 @@ class PolicyDiagnostic:
 
         out = Path(out_dir)
         return cls(*(pd.read_csv(out / f"{name}.csv") for name in (f"{stem}_items", f"{stem}_episodes", stem)))
+
+
+def chunk_breakdown(items):
+    """Where the action chunks miss, by kind of step (the subtask's first word: Move, Lower, Lift, ...):
+    per kind, the number of teacher-forced chunk items, the length of the predicted and of the expert
+    step's total displacement (cm), the cosine between them (1: the right direction; 0 or below: the
+    chunk goes elsewhere), and the mean displacement error (cm). ``items`` is
+    ``PolicyDiagnostic.items``; unparsed predictions are left out."""
+    import ast
+
+    import numpy as np
+    import pandas as pd
+
+    rows = []
+    for r in items[items["stage"] == "action"].itertuples():
+        try:
+            pred, true = np.asarray(ast.literal_eval(r.predicted), float), np.asarray(ast.literal_eval(r.expected), float)
+        except (ValueError, SyntaxError):
+            continue
+        pred = pred[:, :3].sum(0) if pred.ndim == 2 else pred[:3]
+        true = true[:, :3].sum(0) if true.ndim == 2 else true[:3]
+        norm = np.linalg.norm(pred) * np.linalg.norm(true)
+        rows.append({"step": str(r.subtask).split()[0], "predicted_cm": 100 * np.linalg.norm(pred), "expert_cm": 100 * np.linalg.norm(true),
+                     "cosine": float(pred @ true / norm) if norm > 0 else np.nan, "error_cm": 100 * float(np.linalg.norm(pred - true))})
+    df = pd.DataFrame(rows, columns=["step", "predicted_cm", "expert_cm", "cosine", "error_cm"])
+    out = df.groupby("step", sort=False).agg(n=("error_cm", "size"), predicted_cm=("predicted_cm", "mean"), expert_cm=("expert_cm", "mean"),
+                                              cosine=("cosine", "mean"), error_cm=("error_cm", "mean"))
+    return out.reset_index()
 
 
 def limiting_stage(success: dict) -> str:
