@@ -193,3 +193,11 @@ def test_tradeoff_point_measures_retention_and_success_of_one_run(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "shipped.jsonl").read_text().splitlines()]
     assert len(rows) == 1 and point["n"] == 1 and point["success"] == float(rows[0]["success"]) == point["success: pick_up_carrot"]
     assert 0 <= point["ci_low"] <= point["success"] <= point["ci_high"] <= 1
+
+
+def test_the_command_lines_in_distribution_tasks_are_the_evaluations():
+    from vlm2vla_lab import cli
+    from vlm2vla_lab.evaluate import ID_TASKS, TASK_NAMES
+
+    assert cli.ID_TASKS == ID_TASKS and set(ID_TASKS) <= set(TASK_NAMES)
+    assert not set(ID_TASKS) & {"pick_up_carrot_multilingual", "item_above_picture"}  # out of distribution by language or knowledge

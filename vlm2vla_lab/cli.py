@@ -23,6 +23,7 @@ app = typer.Typer(help="vlm2vla-lab: reproduce VLM2VLA (actions as language) on 
 
 PRESETS = ("quick", "teach", "paper")
 TASK_CHOICES = ("training", "pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish", "pick_up_carrot_multilingual", "item_above_picture")
+ID_TASKS = TASK_CHOICES[1:4]  # the in-distribution evaluation tasks (evaluate.ID_TASKS; not imported here: it loads the simulator)
 #: Exceptions that mean the input, not the program, is wrong: one line, exit status 2.
 USER_ERRORS = (UserInputError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
 # typer vendors its own click: its usage errors are found through a public exception's bases
@@ -327,8 +328,7 @@ def tradeoff(
     root: Path = typer.Option(Path("runs/policies"), help="working folder: demonstrations and run folders (resumable)"),
     trials: int = typer.Option(30, min=1, help="closed-loop episodes per in-distribution task"),
     seed: int = typer.Option(1000, min=0, help="first episode seed (1000+: seen by no tuning)"),
-    task: list[str] = typer.Option(["pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish"], help="the tasks whose success is pooled",
-                                   callback=_choice(*TASK_CHOICES[1:])),
+    task: list[str] = typer.Option(list(ID_TASKS), help="the tasks whose success is pooled", callback=_choice(*TASK_CHOICES[1:])),
     out: Path = typer.Option(Path("figures/data/04_tradeoff.csv"), help="the points (CSV): setting, retention, success, Wilson interval"),
 ):
     """The retention-success trade-off of a policy recipe over learning rates: trains each setting
@@ -359,7 +359,7 @@ def tradeoff(
 @app.command()
 def evaluate(
     policy: str = typer.Argument(..., help="expert, random, a shipped policy's name (data_samples/policies/) or a fine-tuning run folder"),
-    task: list[str] = typer.Option(["pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish"], help="evaluation task(s)",
+    task: list[str] = typer.Option(list(ID_TASKS), help="evaluation task(s)",
                                    callback=_choice(*TASK_CHOICES[1:])),
     trials: int = typer.Option(30, min=1, help="episodes per task (x3 for the multilingual task)"),
     seed: int = typer.Option(1000, min=0, help="first episode seed (episode i is seeded SEED + i); 1000+ are seeds no tuning saw"),

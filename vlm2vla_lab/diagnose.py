@@ -306,7 +306,6 @@ class PolicyDiagnostic:
             paths.append(path)
         return paths
 
-
     def chunks_by_step(self):
         """The teacher-forced action chunks by kind of step (``chunk_breakdown``)."""
         return chunk_breakdown(self.items)

@@ -440,7 +440,8 @@ def save_rollout_gif(frames, overlays, path: str | os.PathLike, fps: int = 8, sc
 
 # --- retention against success -----------------------------------------------------------------
 
-#: The in-distribution tasks of Fig. 6 (the robot data's family covers them).
+#: The tasks of Fig. 6 that need no language or knowledge beyond the robot data (the long-horizon
+#: eggplant task is marked borderline in sim.tasks).
 ID_TASKS = ("pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish")
 #: What a deployed policy must keep of its base on MiniBench: overall, and in every category.
 RETENTION_BAR = {"overall": 0.85, "category": 0.70}
