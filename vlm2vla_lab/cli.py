@@ -416,6 +416,32 @@ def diagnose(
     typer.echo(f"written: {', '.join(str(p) for p in paths)}")
 
 
+@app.command("probe-vision")
+def probe_vision(
+    model: str = typer.Option("micro", help="a base VLM (name or folder) whose frozen image features are probed"),
+    episodes: int = typer.Option(3000, min=2, help="probe scenes to try (those with a carrot are kept)"),
+    seed: Optional[int] = typer.Option(None, min=0, help="first scene seed (default 7000: seen by no training and no evaluation)"),
+    reader_epochs: int = typer.Option(30, min=0, help="epochs of the transformer reader of the tokens (0: leave it out)"),
+    cnn_epochs: int = typer.Option(20, min=0, help="epochs of the pixel CNN reference (0: leave it out)"),
+    out: Path = typer.Option(Path("runs/vision_probe.csv"), help="the table (CSV)"),
+):
+    """Can the image features a policy reads locate the gripper and the carrot? A linear read-out of
+    the frozen features against the mean and a small CNN on the same pixels (cm, held-out scenes)."""
+    import pandas as pd
+
+    from .storage import atomic_path
+    from .vision_probe import VISION_PROBE_SEED, probe_verdict, vision_probe
+
+    out = _writable(out)
+    table = vision_probe(model, episodes, VISION_PROBE_SEED if seed is None else seed, reader_epochs=reader_epochs, cnn_epochs=cnn_epochs)
+    with atomic_path(out) as tmp:
+        table.to_csv(tmp, index=False)
+    with pd.option_context("display.width", 160, "display.precision", 2):
+        typer.echo(table.drop(columns=["ridge_alpha"]).to_string(index=False))
+    typer.echo(probe_verdict(table))
+    typer.echo(f"written: {out}")
+
+
 @app.command()
 def figures(preset: str = _preset, root: Path = typer.Option(Path("."), help="the project folder (it holds notebooks/)"),
             only: Optional[str] = typer.Option(None, help="run only the notebooks whose file name contains this"),

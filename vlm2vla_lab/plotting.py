@@ -322,3 +322,32 @@ def plot_tradeoff(points, x: str = "retention", y: str = "success", label: str =
     ax.set_title(title)
     fig.tight_layout()
     return fig
+
+
+def plot_vision_probe(table, tolerance_cm: float | None = None, title: str = "What the frozen image tokens tell about where things are"):
+    """The perception probe (``vision_probe.vision_probe``): one bar per reader for each quantity, its
+    held-out error in cm, with the grasp tolerance as a dashed line."""
+    import matplotlib.pyplot as plt
+
+    from .vision_probe import GRASP_TOLERANCE_CM, QUANTITIES, READERS
+
+    _style()
+    tolerance_cm = GRASP_TOLERANCE_CM if tolerance_cm is None else tolerance_cm
+    readers = [r for r in READERS if r in set(table["reader"])]
+    quantities = [q for q in QUANTITIES if q in set(table["quantity"])]
+    fig, ax = plt.subplots(figsize=(7.0, 3.4))
+    width = 0.8 / len(readers)
+    for j, reader in enumerate(readers):
+        values = [table[(table["quantity"] == q) & (table["reader"] == reader)]["error_cm"].item() for q in quantities]
+        xs = np.arange(len(quantities)) + (j - (len(readers) - 1) / 2) * width
+        ax.bar(xs, values, width, color=PALETTE[j % len(PALETTE)], label=reader)
+        for x, v in zip(xs, values):
+            ax.text(x, v + 0.2, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
+    ax.axhline(tolerance_cm, color="k", ls="--", lw=0.8)
+    ax.text(len(quantities) - 0.5, tolerance_cm + 0.2, f"grasp tolerance {tolerance_cm} cm", ha="right", va="bottom", fontsize=7)
+    ax.set_xticks(np.arange(len(quantities)), quantities)
+    ax.set_ylabel("held-out error [cm]")
+    ax.set_title(title)
+    ax.legend(fontsize=7, frameon=False, loc="upper right")
+    fig.tight_layout()
+    return fig

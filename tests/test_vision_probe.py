@@ -1,0 +1,103 @@
+"""The perception probe: states, read-outs and the table they make."""
+import numpy as np
+import pytest
+
+from vlm2vla_lab.vision_probe import (GRASP_TOLERANCE_CM, QUANTITIES, READERS, ProbeStates, cnn_predict, probe_verdict, random_walk_states,
+                                      ridge_predict, vision_probe)
+
+
+def test_random_walk_states_hold_a_carrot_and_are_deterministic():
+    a = random_walk_states(12, steps=3, image_size=32)
+    b = random_walk_states(12, steps=3, image_size=32)
+    assert len(a) > 0 and a.images.shape[1:] == (32, 32, 3)
+    assert np.array_equal(a.images, b.images) and np.allclose(a.gripper, b.gripper)
+    # positions are in cm, on the counter: the carrot is where the layout put it, the gripper moves
+    assert np.all(np.abs(a.target[:, 1]) < 40) and np.all((a.target[:, 0] > 5) & (a.target[:, 0] < 80))
+    first = a.episode == a.episode[0]
+    assert np.ptp(a.gripper[first], axis=0).max() > 0.5  # the random steps moved it
+    assert np.allclose(a.quantity(QUANTITIES[0]), a.target - a.gripper[:, :2])
+    with pytest.raises(ValueError, match="unknown quantity"):
+        a.quantity("the spoon")
+
+
+def test_ridge_recovers_a_linear_map_and_picks_its_alpha():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 10))
+    w = rng.normal(size=(10, 2))
+    y = x @ w + 3.0
+    pred, alpha = ridge_predict(x[:300], y[:300], x[300:])
+    assert alpha == 1.0  # the least shrinkage wins on noiseless data
+    assert np.abs(pred - y[300:]).max() < 0.05
+
+
+def test_cnn_reference_locates_a_bright_square():
+    rng = np.random.default_rng(0)
+    n = 600
+    pos = rng.integers(2, 28, size=(n, 2))
+    images = np.zeros((n, 32, 32, 3), np.uint8)
+    for im, (r, c) in zip(images, pos):
+        im[r - 2:r + 2, c - 2:c + 2] = 255
+    pred = cnn_predict(images[:500], pos[:500].astype(float), images[500:], epochs=8)
+    mean_error = np.linalg.norm(pos[500:] - pos[:500].mean(0), axis=1).mean()
+    assert np.linalg.norm(pred - pos[500:], axis=1).mean() < 0.3 * mean_error
+
+
+def test_vision_probe_table_on_the_micro_base():
+    from vlm2vla_lab.models import load
+
+    model, _ = load("micro")
+    states = random_walk_states(40, steps=4, image_size=model.config.vision_config.image_size)
+    table = vision_probe(model, states=states, reader_epochs=1, cnn_epochs=1, progress=False)
+    assert list(table["quantity"].unique()) == list(QUANTITIES) and list(table["reader"].unique()) == list(READERS)
+    test = states.episode >= np.unique(states.episode)[int(round(len(np.unique(states.episode)) * 0.8))]
+    for q in QUANTITIES:  # the mean reader's row is the error of the training rows' mean, computed here again
+        y = states.quantity(q)
+        expected = np.linalg.norm(y[test] - y[~test].mean(0), axis=1).mean()
+        got = table[(table["quantity"] == q) & (table["reader"] == READERS[0])]["error_cm"].item()
+        assert got == pytest.approx(expected)
+    assert (table["n_test"] == test.sum()).all() and (table["n_train"] == (~test).sum()).all()
+    assert table["within_tolerance"].between(0, 1).all()
+    text = probe_verdict(table)
+    assert f"{GRASP_TOLERANCE_CM} cm" in text and "small CNN" in text
+
+
+def test_probe_states_need_two_episodes():
+    one = ProbeStates(np.zeros((3, 8, 8, 3), np.uint8), np.zeros((3, 3)), np.zeros((3, 2)), np.zeros(3, int))
+
+    class Fake:
+        class config:
+            class vision_config:
+                image_size = 8
+
+    with pytest.raises(ValueError, match="at least two episodes"):
+        vision_probe(Fake(), states=one)
+
+
+def test_probe_figure_shows_its_table():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import pandas as pd
+
+    from vlm2vla_lab.plotting import plot_vision_probe
+
+    rows = [{"quantity": q, "reader": r, "error_cm": 1.0 + i + 10 * k} for k, q in enumerate(QUANTITIES) for i, r in enumerate(READERS)]
+    table = pd.DataFrame(rows)
+    fig = plot_vision_probe(table)
+    ax = fig.axes[0]
+    heights = sorted(round(p.get_height(), 6) for p in ax.patches)
+    assert heights == sorted(table["error_cm"].round(6))
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == list(READERS)
+    assert any(abs(line.get_ydata()[0] - GRASP_TOLERANCE_CM) < 1e-9 for line in ax.get_lines())
+
+
+def test_shipped_probe_table_says_what_the_readme_says():
+    """The committed figure data: the frozen tokens are far from the pixels' reference."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    path = Path(__file__).resolve().parents[1] / "figures" / "data" / "05_vision_probe.csv"
+    table = pd.read_csv(path)
+    t = table[table["quantity"] == QUANTITIES[0]].set_index("reader")["error_cm"]
+    assert t[READERS[3]] < t[READERS[2]] < t[READERS[0]] and t[READERS[1]] < t[READERS[0]]
