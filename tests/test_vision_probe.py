@@ -47,7 +47,7 @@ def test_vision_probe_table_on_the_micro_base():
 
     model, _ = load("micro")
     states = random_walk_states(40, steps=4, image_size=model.config.vision_config.image_size)
-    table = vision_probe(model, states=states, reader_epochs=1, cnn_epochs=1, progress=False)
+    table = vision_probe(model, states=states, reader_epochs=1, cnn_epochs=1, tower_epochs=1, progress=False)
     assert list(table["quantity"].unique()) == list(QUANTITIES) and list(table["reader"].unique()) == list(READERS)
     test = states.episode >= np.unique(states.episode)[int(round(len(np.unique(states.episode)) * 0.8))]
     for q in QUANTITIES:  # the mean reader's row is the error of the training rows' mean, computed here again
@@ -58,7 +58,11 @@ def test_vision_probe_table_on_the_micro_base():
     assert (table["n_test"] == test.sum()).all() and (table["n_train"] == (~test).sum()).all()
     assert table["within_tolerance"].between(0, 1).all()
     text = probe_verdict(table)
-    assert f"{GRASP_TOLERANCE_CM} cm" in text and "small CNN" in text
+    assert f"{GRASP_TOLERANCE_CM} cm" in text and "small CNN" in text and "end to end" in text
+    # the end-to-end reader trains a copy: the model's own tower is untouched
+    again = vision_probe(model, states=states, reader_epochs=0, cnn_epochs=0, progress=False)
+    same = table[table["reader"] == READERS[1]].reset_index(drop=True)
+    assert np.allclose(again[again["reader"] == READERS[1]]["error_cm"].to_numpy(), same["error_cm"].to_numpy())
 
 
 def test_probe_states_need_two_episodes():
@@ -100,4 +104,4 @@ def test_shipped_probe_table_says_what_the_readme_says():
     path = Path(__file__).resolve().parents[1] / "figures" / "data" / "05_vision_probe.csv"
     table = pd.read_csv(path)
     t = table[table["quantity"] == QUANTITIES[0]].set_index("reader")["error_cm"]
-    assert t[READERS[3]] < t[READERS[2]] < t[READERS[0]] and t[READERS[1]] < t[READERS[0]]
+    assert t[READERS[4]] < t[READERS[2]] < t[READERS[0]] and t[READERS[1]] < t[READERS[0]]

@@ -423,6 +423,7 @@ def probe_vision(
     seed: Optional[int] = typer.Option(None, min=0, help="first scene seed (default 7000: seen by no training and no evaluation)"),
     reader_epochs: int = typer.Option(30, min=0, help="epochs of the transformer reader of the tokens (0: leave it out)"),
     cnn_epochs: int = typer.Option(20, min=0, help="epochs of the pixel CNN reference (0: leave it out)"),
+    tower_epochs: int = typer.Option(0, min=0, help="epochs of the base's vision tower trained end to end on the target (0: leave it out)"),
     out: Path = typer.Option(Path("runs/vision_probe.csv"), help="the table (CSV)"),
 ):
     """Can the image features a policy reads locate the gripper and the carrot? A linear read-out of
@@ -433,7 +434,8 @@ def probe_vision(
     from .vision_probe import VISION_PROBE_SEED, probe_verdict, vision_probe
 
     out = _writable(out)
-    table = vision_probe(model, episodes, VISION_PROBE_SEED if seed is None else seed, reader_epochs=reader_epochs, cnn_epochs=cnn_epochs)
+    table = vision_probe(model, episodes, VISION_PROBE_SEED if seed is None else seed, reader_epochs=reader_epochs, cnn_epochs=cnn_epochs,
+                         tower_epochs=tower_epochs)
     with atomic_path(out) as tmp:
         table.to_csv(tmp, index=False)
     with pd.option_context("display.width", 160, "display.precision", 2):

@@ -340,11 +340,11 @@ def plot_vision_probe(table, tolerance_cm: float | None = None, title: str = "Wh
     for j, reader in enumerate(readers):
         values = [table[(table["quantity"] == q) & (table["reader"] == reader)]["error_cm"].item() for q in quantities]
         xs = np.arange(len(quantities)) + (j - (len(readers) - 1) / 2) * width
-        ax.bar(xs, values, width, color=PALETTE[j % len(PALETTE)], label=reader)
+        ax.bar(xs, values, width, color=PALETTE[j % len(PALETTE)], label=reader, zorder=2)
         for x, v in zip(xs, values):
             ax.text(x, v + 0.2, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
     ax.axhline(tolerance_cm, color="k", ls="--", lw=0.8)
-    ax.text(len(quantities) - 0.5, tolerance_cm + 0.2, f"grasp tolerance {tolerance_cm} cm", ha="right", va="bottom", fontsize=7)
+    ax.text(-0.45, tolerance_cm + 0.2, f"grasp tolerance {tolerance_cm} cm", ha="left", va="bottom", fontsize=7)
     ax.set_xticks(np.arange(len(quantities)), quantities)
     ax.set_ylabel("held-out error [cm]")
     ax.set_title(title)

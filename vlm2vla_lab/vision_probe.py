@@ -15,6 +15,9 @@ is fitted on the same training rows and scored on held-out episodes:
 - *frozen image tokens, transformer*: two transformer layers over the image tokens (with learned
   positions and a summary token), trained on the same rows: a reader shaped like the language
   model that reads those tokens, so its error is about the best a policy could do from them;
+- *vision tower trained end to end* (only with ``tower_epochs``): a copy of the base's own vision tower
+  and projector, trained with the transformer reader on the target itself: what this tower's
+  architecture can learn to carry, whatever its pretraining asked of it;
 - *pixels, small CNN*: a three-layer convolutional network trained on the raw images: what the image
   itself holds at the model's resolution (the reference).
 
@@ -35,7 +38,8 @@ VISION_PROBE_SEED = 7000
 #: How close the fingers must be centred over an object for a grasp to hold it (cm).
 GRASP_TOLERANCE_CM = 1.5
 #: The readers, in the table's order.
-READERS = ("mean of the training rows", "frozen image tokens, linear", "frozen image tokens, transformer", "pixels, small CNN")
+READERS = ("mean of the training rows", "frozen image tokens, linear", "frozen image tokens, transformer", "vision tower trained end to end",
+           "pixels, small CNN")
 #: The quantities probed (cm).
 QUANTITIES = ("carrot - gripper (x, y)", "gripper (x, y, z)")
 
@@ -130,14 +134,14 @@ def ridge_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, 
     return predict(fit(x_train, y_train, alpha), x_test), alpha
 
 
-def _train_regressor(net, x, y, x_test, epochs: int, seed: int, batch_size: int, desc: str, progress: bool):
-    """Fit ``net`` to standardised targets with the mean squared error (Adam, lr 1e-3); test predictions."""
+def _train_regressor(net, x, y, x_test, epochs: int, seed: int, batch_size: int, desc: str, progress: bool, lr: float = 1e-3):
+    """Fit ``net`` to standardised targets with the mean squared error (Adam, ``lr``); test predictions."""
     import torch
     from tqdm.auto import tqdm
 
     y = torch.from_numpy(np.asarray(y, np.float32))
     mean, scale = y.mean(0), y.std(0) + 1e-6  # every axis counts alike
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
     rng = np.random.default_rng(seed)
     for _ in tqdm(range(epochs), desc=desc, disable=not progress):
         net.train()
@@ -148,17 +152,14 @@ def _train_regressor(net, x, y, x_test, epochs: int, seed: int, batch_size: int,
             opt.step()
     net.eval()
     with torch.no_grad():
-        return (net(x_test) * scale + mean).numpy()
+        return torch.cat([net(x_test[i:i + 512]) for i in range(0, len(x_test), 512)]).mul(scale).add(mean).numpy()
 
 
-def token_reader_predict(tokens_train: np.ndarray, y_train: np.ndarray, tokens_test: np.ndarray, epochs: int = 30, seed: int = 0,
-                         batch_size: int = 64, layers: int = 2, progress: bool = False) -> np.ndarray:
+def token_reader(n_tokens: int, hidden: int, n_out: int, layers: int = 2):
     """Two transformer layers (4 heads, dropout 0.1) over (N, tokens, hidden) image tokens, with learned
     positions and a summary token read by a linear head: a reader shaped like a small language model."""
     import torch
 
-    torch.manual_seed(seed)
-    n_tok, hidden = tokens_train.shape[1:]
     heads = 4 if hidden % 4 == 0 else 1
 
     class Reader(torch.nn.Module):
@@ -166,19 +167,59 @@ def token_reader_predict(tokens_train: np.ndarray, y_train: np.ndarray, tokens_t
             super().__init__()
             layer = torch.nn.TransformerEncoderLayer(hidden, heads, 2 * hidden, 0.1, batch_first=True)
             self.encoder = torch.nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
-            self.pos = torch.nn.Parameter(torch.zeros(n_tok, hidden))
+            self.pos = torch.nn.Parameter(torch.zeros(n_tokens, hidden))
             self.summary = torch.nn.Parameter(torch.zeros(1, 1, hidden))
-            self.head = torch.nn.Linear(hidden, y_train.shape[1])
+            self.head = torch.nn.Linear(hidden, n_out)
 
         def forward(self, x):
             x = torch.cat([self.summary.expand(len(x), 1, hidden), x + self.pos], 1)
             return self.head(self.encoder(x)[:, 0])
 
+    return Reader()
+
+
+def token_reader_predict(tokens_train: np.ndarray, y_train: np.ndarray, tokens_test: np.ndarray, epochs: int = 30, seed: int = 0,
+                         batch_size: int = 64, progress: bool = False) -> np.ndarray:
+    """``token_reader`` trained on frozen tokens (standardised); test predictions."""
+    import torch
+
+    torch.manual_seed(seed)
     mu, sd = tokens_train.mean((0, 1)), tokens_train.std((0, 1)) + 1e-6
+
     def tensor(t):
         return torch.from_numpy(((t - mu) / sd).astype(np.float32))
 
-    return _train_regressor(Reader(), tensor(tokens_train), y_train, tensor(tokens_test), epochs, seed, batch_size, "token reader", progress)
+    reader = token_reader(*tokens_train.shape[1:], y_train.shape[1])
+    return _train_regressor(reader, tensor(tokens_train), y_train, tensor(tokens_test), epochs, seed, batch_size, "token reader", progress)
+
+
+def tower_predict(model, images_train: np.ndarray, y_train: np.ndarray, images_test: np.ndarray, epochs: int = 8, seed: int = 0,
+                  batch_size: int = 64, lr: float = 3e-4, progress: bool = False) -> np.ndarray:
+    """A copy of ``model``'s vision tower and projector with a ``token_reader`` on top, all trained on
+    the target (Adam, ``lr``): the ceiling of this tower's architecture on the probe. ``model`` is untouched."""
+    import copy
+
+    import torch
+
+    from .pretrain import normalise_images
+
+    torch.manual_seed(seed)
+    tower = copy.deepcopy(model.model.vision_tower)
+    projector = copy.deepcopy(model.model.multi_modal_projector)
+    tokens = model.config.mm_tokens_per_image
+    reader = token_reader(tokens, model.config.text_config.hidden_size, y_train.shape[1])
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.tower, self.projector, self.reader = tower, projector, reader
+
+        def forward(self, idx_or_images):
+            return self.reader(self.projector(self.tower(pixel_values=idx_or_images).last_hidden_state))
+
+    net = Net()
+    return _train_regressor(net, normalise_images(images_train), y_train, normalise_images(images_test), epochs, seed, batch_size, "vision tower",
+                            progress, lr=lr)
 
 
 def cnn_predict(images_train: np.ndarray, y_train: np.ndarray, images_test: np.ndarray, epochs: int = 20, seed: int = 0,
@@ -202,10 +243,11 @@ def cnn_predict(images_train: np.ndarray, y_train: np.ndarray, images_test: np.n
 
 
 def vision_probe(model="micro", n_episodes: int = 3000, seed: int = VISION_PROBE_SEED, steps: int = 12, test_fraction: float = 0.2,
-                 reader_epochs: int = 30, cnn_epochs: int = 20, states: ProbeStates | None = None, progress: bool = True):
+                 reader_epochs: int = 30, cnn_epochs: int = 20, tower_epochs: int = 0, states: ProbeStates | None = None, progress: bool = True):
     """The probe's table: one row per (quantity, reader) with the mean Euclidean error on the held-out
     episodes (cm), beside the grasp tolerance. ``model``: a loaded VLM or a name for ``models.load``;
-    ``reader_epochs=0`` / ``cnn_epochs=0`` leave the transformer reader / the pixel reference out. Returns a ``pandas.DataFrame``."""
+    ``reader_epochs=0`` / ``cnn_epochs=0`` leave the transformer reader / the pixel reference out;
+    ``tower_epochs > 0`` adds the tower trained end to end (minutes per epoch on a CPU). Returns a ``pandas.DataFrame``."""
     import pandas as pd
 
     if isinstance(model, str):
@@ -228,8 +270,10 @@ def vision_probe(model="micro", n_episodes: int = 3000, seed: int = VISION_PROBE
         preds[READERS[1]], alpha = ridge_predict(feats[~test], y[~test], feats[test])
         if reader_epochs:
             preds[READERS[2]] = token_reader_predict(tokens[~test], y[~test], tokens[test], epochs=reader_epochs, seed=seed, progress=progress)
+        if tower_epochs:
+            preds[READERS[3]] = tower_predict(model, states.images[~test], y[~test], states.images[test], epochs=tower_epochs, seed=seed, progress=progress)
         if cnn_epochs:
-            preds[READERS[3]] = cnn_predict(states.images[~test], y[~test], states.images[test], epochs=cnn_epochs, seed=seed, progress=progress)
+            preds[READERS[4]] = cnn_predict(states.images[~test], y[~test], states.images[test], epochs=cnn_epochs, seed=seed, progress=progress)
         for reader, p in preds.items():
             err = np.linalg.norm(p - y[test], axis=1)
             rows.append({"quantity": q, "reader": reader, "error_cm": float(err.mean()), "median_cm": float(np.median(err)),
@@ -246,5 +290,7 @@ def probe_verdict(table) -> str:
     text = (f"Read from the frozen image tokens ({best.split(', ')[-1]} read-out), the carrot's place relative to the gripper is "
             f"off by {t[best]:.1f} cm on average (always guessing the mean: {t[READERS[0]]:.1f} cm")
     if READERS[3] in t:
-        text += f"; a small CNN on the same pixels: {t[READERS[3]]:.1f} cm"
+        text += f"; the same tower trained end to end on it: {t[READERS[3]]:.1f} cm"
+    if READERS[4] in t:
+        text += f"; a small CNN on the same pixels: {t[READERS[4]]:.1f} cm"
     return text + f"), against a grasp tolerance of {GRASP_TOLERANCE_CM} cm."
