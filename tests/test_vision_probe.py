@@ -105,3 +105,14 @@ def test_shipped_probe_table_says_what_the_readme_says():
     table = pd.read_csv(path)
     t = table[table["quantity"] == QUANTITIES[0]].set_index("reader")["error_cm"]
     assert t[READERS[4]] < t[READERS[2]] < t[READERS[0]] and t[READERS[1]] < t[READERS[0]]
+
+
+def test_image_tokens_normalise_as_the_processor_does():
+    from vlm2vla_lab.models import load
+    from vlm2vla_lab.vision_probe import image_tokens
+
+    model, processor = load("micro")
+    images = random_walk_states(6, steps=2, image_size=model.config.vision_config.image_size).images
+    ours, theirs = image_tokens(model, images), image_tokens(model, images, processor=processor)
+    assert ours.shape == (len(images), model.config.mm_tokens_per_image, model.config.text_config.hidden_size)
+    assert np.allclose(ours, theirs, atol=1e-4)

@@ -337,10 +337,11 @@ def plot_vision_probe(table, tolerance_cm: float | None = None, title: str = "Wh
     quantities = [q for q in QUANTITIES if q in set(table["quantity"])]
     fig, ax = plt.subplots(figsize=(7.0, 3.4))
     width = 0.8 / len(readers)
+    colours = list(PALETTE) + ["#9467bd", "#8c564b"]
     for j, reader in enumerate(readers):
         values = [table[(table["quantity"] == q) & (table["reader"] == reader)]["error_cm"].item() for q in quantities]
         xs = np.arange(len(quantities)) + (j - (len(readers) - 1) / 2) * width
-        ax.bar(xs, values, width, color=PALETTE[j % len(PALETTE)], label=reader, zorder=2)
+        ax.bar(xs, values, width, color=colours[j % len(colours)], label=reader, zorder=2)
         for x, v in zip(xs, values):
             ax.text(x, v + 0.2, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
     ax.axhline(tolerance_cm, color="k", ls="--", lw=0.8)

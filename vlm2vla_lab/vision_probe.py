@@ -94,8 +94,10 @@ def random_walk_states(n_episodes: int, seed: int = VISION_PROBE_SEED, steps: in
     return ProbeStates(np.stack(images), np.stack(gripper), np.stack(target), np.asarray(episode))
 
 
-def image_tokens(model, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
-    """(N, tokens, hidden) image-token features: the projector's output, what the language model reads."""
+def image_tokens(model, images: np.ndarray, batch_size: int = 256, processor=None) -> np.ndarray:
+    """(N, tokens, hidden) image-token features: the projector's output, what the language model reads.
+    Pixels go through ``processor``'s image processor when given, else the micro processor's
+    normalisation (mean = std = 0.5, no resizing)."""
     import torch
 
     from .pretrain import normalise_images
@@ -105,7 +107,9 @@ def image_tokens(model, images: np.ndarray, batch_size: int = 256) -> np.ndarray
     out = []
     with torch.no_grad():
         for i in range(0, len(images), batch_size):
-            f = model.get_image_features(pixel_values=normalise_images(images[i:i + batch_size]))
+            batch = images[i:i + batch_size]
+            pixels = processor.image_processor(images=list(batch), return_tensors="pt")["pixel_values"] if processor is not None else normalise_images(batch)
+            f = model.get_image_features(pixel_values=pixels.to(model.dtype))
             f = f if torch.is_tensor(f) else f.pooler_output
             out.append(f.float().numpy())
     model.train(was_training)
@@ -247,13 +251,15 @@ def vision_probe(model="micro", n_episodes: int = 3000, seed: int = VISION_PROBE
     """The probe's table: one row per (quantity, reader) with the mean Euclidean error on the held-out
     episodes (cm), beside the grasp tolerance. ``model``: a loaded VLM or a name for ``models.load``;
     ``reader_epochs=0`` / ``cnn_epochs=0`` leave the transformer reader / the pixel reference out;
-    ``tower_epochs > 0`` adds the tower trained end to end (minutes per epoch on a CPU). Returns a ``pandas.DataFrame``."""
+    ``tower_epochs > 0`` adds the tower trained end to end (minutes per epoch on a CPU; Gemma-3-style
+    models, micro normalisation). Returns a ``pandas.DataFrame``."""
     import pandas as pd
 
+    processor = None
     if isinstance(model, str):
         from .models import load
 
-        model, _ = load(model)
+        model, processor = load(model)
     if states is None:
         states = random_walk_states(n_episodes, seed, steps, image_size=model.config.vision_config.image_size)
     episodes = np.unique(states.episode)
@@ -261,7 +267,7 @@ def vision_probe(model="micro", n_episodes: int = 3000, seed: int = VISION_PROBE
         raise ValueError("the probe needs states from at least two episodes (one to fit, one to test)")
     first_test = episodes[min(len(episodes) - 1, max(1, int(round(len(episodes) * (1 - test_fraction)))))]
     test = states.episode >= first_test
-    tokens = image_tokens(model, states.images)
+    tokens = image_tokens(model, states.images, processor=processor)
     feats = tokens.reshape(len(tokens), -1)
     rows = []
     for q in QUANTITIES:
