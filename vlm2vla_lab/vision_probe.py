@@ -218,8 +218,8 @@ def tower_predict(model, images_train: np.ndarray, y_train: np.ndarray, images_t
             super().__init__()
             self.tower, self.projector, self.reader = tower, projector, reader
 
-        def forward(self, idx_or_images):
-            return self.reader(self.projector(self.tower(pixel_values=idx_or_images).last_hidden_state))
+        def forward(self, pixels):
+            return self.reader(self.projector(self.tower(pixel_values=pixels).last_hidden_state))
 
     net = Net()
     return _train_regressor(net, normalise_images(images_train), y_train, normalise_images(images_test), epochs, seed, batch_size, "vision tower",
