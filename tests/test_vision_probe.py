@@ -96,15 +96,20 @@ def test_probe_figure_shows_its_table():
 
 
 def test_shipped_probe_table_says_what_the_readme_says():
-    """The committed figure data: the frozen tokens are far from the pixels' reference."""
+    """The committed figure data and the README's numbers are the same measurement."""
     from pathlib import Path
 
     import pandas as pd
 
-    path = Path(__file__).resolve().parents[1] / "figures" / "data" / "05_vision_probe.csv"
-    table = pd.read_csv(path)
+    root = Path(__file__).resolve().parents[1]
+    table = pd.read_csv(root / "figures" / "data" / "05_vision_probe.csv")
     t = table[table["quantity"] == QUANTITIES[0]].set_index("reader")["error_cm"]
-    assert t[READERS[4]] < t[READERS[2]] < t[READERS[0]] and t[READERS[1]] < t[READERS[0]]
+    assert t[READERS[4]] < t[READERS[3]] < t[READERS[2]] < t[READERS[1]] < t[READERS[0]]
+    readme = (root / "README.md").read_text()
+    for reader, words in [(READERS[0], "always guessing the mean: {:.1f} cm"), (READERS[1], "{:.1f} cm (linear)"),
+                          (READERS[2], "{:.1f} cm (two transformer layers)"), (READERS[3], "this very target: {:.1f} cm"),
+                          (READERS[4], "64 px pixels: {:.1f} cm")]:
+        assert words.format(t[reader]) in readme, words.format(t[reader])
 
 
 def test_image_tokens_normalise_as_the_processor_does():

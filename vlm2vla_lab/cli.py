@@ -426,8 +426,9 @@ def probe_vision(
     tower_epochs: int = typer.Option(0, min=0, help="epochs of the base's vision tower trained end to end on the target (0: leave it out)"),
     out: Path = typer.Option(Path("runs/vision_probe.csv"), help="the table (CSV)"),
 ):
-    """Can the image features a policy reads locate the gripper and the carrot? A linear read-out of
-    the frozen features against the mean and a small CNN on the same pixels (cm, held-out scenes)."""
+    """Can the image tokens a policy reads locate the gripper and the carrot? Readers of the frozen
+    tokens (linear, two transformer layers; optionally the tower trained end to end) against the mean
+    and a small CNN on the same pixels (cm, held-out scenes)."""
     import pandas as pd
 
     from .storage import atomic_path
