@@ -112,6 +112,64 @@ def test_vision_stage_learns_the_dense_targets():
     assert after["loss"] < 0.9 * blind < before["loss"], (blind, before, after)
 
 
+def test_fine_targets_say_where_in_the_cell_each_class_is():
+    from vlm2vla_lab.pretrain import VisionTargets
+    from vlm2vla_lab.sim.env import SEGMENT_CLASSES
+    from vlm2vla_lab.world import fine_token_targets, render_scenes, token_targets
+
+    n_cls = len(SEGMENT_CLASSES) - 1
+    scenes = render_scenes(range(4), 64, labels=True)
+    for sc in scenes:
+        fine = fine_token_targets(sc, 4, 4).reshape(16, 16, n_cls)  # token, sub-cell, class
+        coarse = token_targets(sc, 4)[:, :n_cls] > 0
+        assert (fine.any(1) <= coarse).all()  # a class is in a sub-cell only where it is in the cell
+        g = SEGMENT_CLASSES.index("gripper")
+        rows, cols = np.nonzero(sc.labels == g)
+        # the gripper's lowest-rightmost pixel block: its token and sub-cell (4 px each) must be on
+        r, c = rows[np.argmax(rows * 64 + cols)], cols[np.argmax(rows * 64 + cols)]
+        if ((sc.labels[r // 4 * 4:r // 4 * 4 + 4, c // 4 * 4:c // 4 * 4 + 4]) == g).sum() >= 2:
+            assert fine[(r // 16) * 4 + c // 16, (r % 16 // 4) * 4 + c % 16 // 4, g - 1] == 1
+    data = VisionTargets(scenes, 4, sub=4)
+    assert data.targets.shape == (4, 16, data.n_coarse + 16 * n_cls)
+    assert np.array_equal(data.targets[:, :, :data.n_coarse], VisionTargets(scenes, 4).targets)
+    with pytest.raises(ValueError, match="labels=True"):
+        fine_token_targets(render_scenes([0], 32)[0], 4, 4)
+
+
+def test_sincos_positions_start_every_patch_apart():
+    from vlm2vla_lab.models import MicroConfig, build_micro
+    from vlm2vla_lab.pretrain import init_vision_positions, sincos2d_positions
+
+    table = sincos2d_positions(8, 128)
+    assert table.shape == (64, 128)
+    d = np.linalg.norm(table[:, None] - table[None], axis=2)
+    assert d[~np.eye(64, dtype=bool)].min() > 0.5  # no two patches share a position
+    # neighbours along a row are closer than patches four columns apart (the table is smooth in x and y)
+    assert d[0, 1] < d[0, 4] and d[0, 8] < d[0, 32]
+    _, proc = load("micro-untrained")
+    model, _ = build_micro(proc.tokenizer, MicroConfig(**TINY), 0)
+    weight = model.model.vision_tower.embeddings.position_embedding.weight
+    before = weight.detach().clone()
+    init_vision_positions(model, "random")
+    assert torch.equal(weight, before)
+    init_vision_positions(model, "sincos2d")
+    side = int(weight.shape[0] ** 0.5)
+    assert torch.allclose(weight, torch.from_numpy(sincos2d_positions(side, weight.shape[1]))) and weight.requires_grad
+    with pytest.raises(ValueError, match="unknown vision_position_init"):
+        init_vision_positions(model, "learned")
+    with pytest.raises(ValueError, match="divisible by 4"):
+        sincos2d_positions(4, 6)
+
+
+def test_vision_loss_weighs_coarse_and_fine_targets_apart():
+    from vlm2vla_lab.pretrain import vision_loss
+
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    logits, targets = torch.randn(2, 16, 30), (torch.rand(2, 16, 30) > 0.5).float()
+    assert torch.allclose(vision_loss(logits[..., :10], targets[..., :10], 10), bce(logits[..., :10], targets[..., :10]))
+    assert torch.allclose(vision_loss(logits, targets, 10), bce(logits[..., :10], targets[..., :10]) + bce(logits[..., 10:], targets[..., 10:]))
+
+
 def test_curriculum_pools_sample_only_the_phase_families():
     from vlm2vla_lab.pretrain import _phase_pools
 
@@ -141,6 +199,46 @@ def test_staged_pretraining_logs_stage_one_and_resumes_exactly(tmp_path):
     a, b = read_metrics(whole)[0], read_metrics(resumed)[0]
     assert np.allclose(a.loss, b.loss, rtol=1e-5) and a.vision_frozen.all()
 
+
+
+def test_stage_one_on_its_own_continuous_scenes_with_fine_targets(tmp_path):
+    from vlm2vla_lab.pretrain import sincos2d_positions
+
+    cfg = dict(steps=4, checkpoint_every=4, eval_every=100, log_every=4, vision_steps=3, vision_batch_size=4, freeze_vision_steps=4,
+               vision_position_init="sincos2d", vision_sub_cells=4, vision_scenes=12, vision_jitter=0.05)
+    run = pretrain(_cfg(tmp_path, **cfg), seed=1, progress=False)
+    state = torch.load(run / "vision_stage.pt", weights_only=False)
+    pos = state["model"]["model.vision_tower.embeddings.position_embedding.weight"]
+    start = torch.from_numpy(sincos2d_positions(int(pos.shape[0] ** 0.5), pos.shape[1]))
+    assert 0 < float((pos - start).abs().max()) < 0.1  # started from the table, then trained a little
+    from vlm2vla_lab.sim.env import SEGMENT_CLASSES
+    from vlm2vla_lab.sim.scene import COLOUR_RGBA
+
+    n_coarse = len(SEGMENT_CLASSES) - 1 + len(COLOUR_RGBA)
+    assert state["head"]["weight"].shape[0] == n_coarse + 16 * (len(SEGMENT_CLASSES) - 1)  # the head predicts the fine targets too
+    assert (run / "final" / "config.json").exists()
+
+
+def test_question_scenes_keep_their_cells_and_vision_scenes_cover_the_counter():
+    from vlm2vla_lab.world import RandomScene
+
+    def offsets(jitter):
+        task, rng, out = RandomScene(jitter), np.random.default_rng(0), []
+        for t in range(300):
+            lay = task.sample(rng, t).layout
+            above = [(cx + 0.09, cy) for cx, cy in lay.cards.values()]  # an object may lie above a card, off the cells
+            for x, y in lay.objects.values():
+                if any(abs(x - ax) < 1e-3 and abs(y - ay) < 1e-3 for ax, ay in above):
+                    continue
+                out.append((abs(x - round((x - 0.27) / 0.1) * 0.1 - 0.27), abs(y - round(y / 0.1) * 0.1)))
+        return np.array(out)
+
+    assert offsets(0.012).max() <= 0.0121
+    wide = offsets(0.05)
+    assert 0.0121 < wide.max() <= 0.0501 and np.mean(wide > 0.025) > 0.3  # anywhere between the cells, not only near them
+    # the default reproduces the question scenes exactly (MiniBench is generated from them)
+    a, b = RandomScene().sample(np.random.default_rng(5), 0), RandomScene(0.012).sample(np.random.default_rng(5), 0)
+    assert a.layout == b.layout
 
 
 def test_tune_steps_extend_a_finished_run_with_the_tower_training(tmp_path):

@@ -49,6 +49,9 @@ YES_NO = {"en": ("yes", "no"), "es": ("sí", "no"), "zh": ("有", "没有"), "hi
 CARD_WORDS = {name: word for name, (_, word) in CARDS.items()}
 #: MiniBench scenes use seeds from here on; the pretraining corpus uses seeds below it.
 BENCH_SEED_OFFSET = 1_000_000
+#: First seed of vision pretraining's own scenes (``PretrainConfig.vision_scenes``): disjoint from the
+#: question scenes (0, 1, ...) and MiniBench's.
+VISION_SEED_OFFSET = 3_000_000
 
 # --- scenes ----------------------------------------------------------------------------------
 
@@ -61,12 +64,17 @@ class RandomScene(Task):
     name = "world_scene"
     max_steps = 1
 
+    def __init__(self, jitter: float = 0.012):
+        #: how far (m) each object, card or container may lie from its cell's centre (the cells are
+        #: 10 cm apart): 0.012 for the question scenes, 0.05 covers the counter continuously
+        self.jitter = float(jitter)
+
     def sample(self, rng, trial=0):
         names = sorted(OBJECTS)
         k = int(rng.integers(2, 5))
         chosen = [names[i] for i in rng.permutation(len(names))[:k]]
         cells = [(x, y) for x in (0.27, 0.37, 0.47) for y in (-0.2, -0.1, 0.0, 0.1, 0.2)]
-        free = [np.array(cells[i]) + rng.uniform(-0.012, 0.012, 2) for i in rng.permutation(len(cells))]
+        free = [np.array(cells[i]) + rng.uniform(-self.jitter, self.jitter, 2) for i in rng.permutation(len(cells))]
         objects, cards, containers = {}, {}, {}
         n_cards = int(rng.choice([0, 1, 1, 2]))
         for card in [sorted(CARDS)[i] for i in rng.permutation(len(CARDS))[:n_cards]]:
@@ -108,14 +116,15 @@ class Scene:
     labels: np.ndarray | None = None  # per-pixel indices into sim.env.SEGMENT_CLASSES, when rendered
 
 
-def render_scenes(seeds, image_size: int = 96, progress: bool = False, labels: bool = False) -> list[Scene]:
+def render_scenes(seeds, image_size: int = 96, progress: bool = False, labels: bool = False, jitter: float = 0.012) -> list[Scene]:
     """Render one random scene per seed with the mini-kitchen's robot camera (and, with
-    ``labels=True``, what each pixel shows: the dense targets of vision pretraining)."""
+    ``labels=True``, what each pixel shows: the dense targets of vision pretraining); ``jitter`` is
+    ``RandomScene``'s."""
     from tqdm.auto import tqdm
 
     from .sim.env import KitchenEnv
 
-    env = KitchenEnv(RandomScene(), image_size=image_size)
+    env = KitchenEnv(RandomScene(jitter), image_size=image_size)
     out = []
     for s in tqdm(list(seeds), desc="rendering scenes", disable=not progress):
         obs, info = env.reset(seed=int(s))
@@ -155,6 +164,20 @@ def token_targets(scene: Scene, side: int) -> np.ndarray:
         if paint[c + 1] >= 0:
             out[cell, n_cls + paint[c + 1]] = 1
     return out
+
+
+def fine_token_targets(scene: Scene, side: int, sub: int) -> np.ndarray:
+    """(side * side, sub * sub * (n_classes - 1)) multi-hot targets that say *where* in each image
+    token's cell each class is: the cell is split into ``sub`` x ``sub`` sub-cells (row major), and a
+    class is on in a sub-cell where at least 2 of its pixels are. With 64 px images, 16 tokens and
+    ``sub=4`` a sub-cell is 4 px, about 2 cm of the counter."""
+    from .sim.env import SEGMENT_CLASSES
+
+    if scene.labels is None:
+        raise ValueError("render the scene with labels=True for vision targets")
+    n_cls = len(SEGMENT_CLASSES) - 1
+    on = cell_counts(scene.labels, side * sub, len(SEGMENT_CLASSES))[:, 1:] >= 2
+    return on.reshape(side, sub, side, sub, n_cls).transpose(0, 2, 1, 3, 4).reshape(side * side, sub * sub * n_cls).astype(np.float32)
 
 
 # --- questions -------------------------------------------------------------------------------
