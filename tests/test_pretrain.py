@@ -278,3 +278,19 @@ def test_extra_text_items_never_hold_a_minibench_number_question():
     assert not any(it["family"] in SKILL_FAMILIES and it["question"] in held_out for it in items)
     with pytest.raises(ValueError, match="at least one scene"):
         text_items(5, [])
+
+
+def test_localise_preset_is_the_shipped_recipe_with_the_probed_tower():
+    from vlm2vla_lab.models import MicroConfig, build_micro
+    from vlm2vla_lab.pretrain import init_vision_positions
+
+    paper, loc = PRESETS["paper"], PRESETS["localise"]
+    changed = {k for k in dataclasses.asdict(paper) if getattr(paper, k) != getattr(loc, k)}
+    assert changed == {"name", "micro", "vision_position_init", "vision_sub_cells", "vision_scenes", "vision_jitter"}
+    _, proc = load("micro-untrained")
+    model, _ = build_micro(proc.tokenizer, MicroConfig(**loc.micro), 0)
+    assert model.model.vision_tower.embeddings.position_embedding.weight.shape[0] == 256
+    init_vision_positions(model, loc.vision_position_init)
+    with torch.no_grad():
+        tokens = model.model.get_image_features(torch.zeros(1, 3, 64, 64)).pooler_output
+    assert tokens.shape[1] == model.config.mm_tokens_per_image == 16

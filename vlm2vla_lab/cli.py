@@ -51,6 +51,9 @@ def _positive(value):
 
 _preset = typer.Option("teach", help="quick | teach | paper", callback=_choice(*PRESETS))
 _seed = typer.Option(0, min=0, help="random seed (an integer >= 0)")
+_PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise")
+_pretrain_preset = typer.Option("teach", help=" | ".join(_PRETRAIN_PRESETS) + " (localise: the candidate next base, 4 px patches)",
+                                callback=_choice(*_PRETRAIN_PRESETS))
 
 
 def _version(value: bool):
@@ -184,7 +187,7 @@ def build_micro(out_dir: Optional[Path] = typer.Argument(None, help="default: da
 
 
 @app.command("pretrain")
-def pretrain_cmd(preset: str = _preset, seed: int = _seed,
+def pretrain_cmd(preset: str = _pretrain_preset, seed: int = _seed,
                  ship: Optional[Path] = typer.Option(None, help="copy the finished model here (e.g. data_samples/micro_base)")):
     """Pretrain the micro VLM on the mini-internet (resumes an interrupted run)."""
     from .pretrain import pretrain, ship_base

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +116,11 @@ PRESETS = {
     "paper": PretrainConfig(name="micro_base", n_scenes=6000, steps=12000, batch_size=32, eval_every=500, checkpoint_every=500,
                             **STAGED, vision_steps=3000, freeze_vision_steps=12000, text_items=16000, phases=((1500, PRESENCE), (3500, CONDITIONED + TRANSLATION))),
 }
+#: The candidate next base (not shipped yet): the shipped recipe with a tower chosen by the perception
+#: probe (docs/policy_diagnostic.md): 4 px patches (256 patches, pooled to 16 tokens), sine-cosine
+#: patch positions, and a stage 1 with sub-cell targets on its own continuous scenes.
+PRESETS["localise"] = replace(PRESETS["paper"], name="micro_base_localise", micro={"patch_size": 4}, vision_position_init="sincos2d",
+                              vision_sub_cells=4, vision_scenes=24000, vision_jitter=0.05)
 
 
 # --- data --------------------------------------------------------------------------------------
