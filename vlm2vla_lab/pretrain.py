@@ -16,6 +16,10 @@ The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
 1. **Vision** (``vision_steps``): the SigLIP tower and the multimodal projector learn, with a linear
    head, what every image token's cell shows: which objects, cards, containers or the hand, and which
    colours (multi-hot targets from the simulator's segmentation rendering, ``world.token_targets``).
+   Options, off in the shipped base and on in the candidate ``PRESETS['localise']``: a sine-cosine
+   start for the patch positions (``vision_position_init``), targets that say where in the cell
+   each class is (``vision_sub_cells``), and stage 1's own scenes with objects anywhere on the
+   counter (``vision_scenes``, ``vision_jitter``); docs/policy_diagnostic.md has what each bought.
 2. **Language with a frozen tower** (``freeze_vision_steps``): the projector and the language model
    learn the question-answer items, on a curriculum (``phases``): first only the English presence
    questions ('Is there a X?'), then every question family that names what to look for
