@@ -33,6 +33,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--patch-size", type=int, default=4)
     ap.add_argument("--image-size", type=int, default=64)
+    ap.add_argument("--vision-hidden", type=int, default=128, help="the tower's width (its MLP is twice as wide)")
+    ap.add_argument("--vision-layers", type=int, default=3)
     ap.add_argument("--position-init", choices=("random", "sincos2d"), default="sincos2d")
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--lr", type=float, default=3e-4)
@@ -49,11 +51,14 @@ def main():
           f"mean predictor {np.linalg.norm(y[test] - y[~test].mean(0), axis=1).mean():.2f} cm", flush=True)
 
     _, proc = load("micro-untrained")
-    model, _ = build_micro(proc.tokenizer, MicroConfig(patch_size=args.patch_size, image_size=args.image_size), seed=0)
+    cfg = MicroConfig(patch_size=args.patch_size, image_size=args.image_size, vision_hidden_size=args.vision_hidden,
+                      vision_intermediate_size=2 * args.vision_hidden, vision_layers=args.vision_layers)
+    model, _ = build_micro(proc.tokenizer, cfg, seed=0)
     init_vision_positions(model, args.position_init)
     t0 = time.perf_counter()
     pred = tower_predict(model, states.images[~test], y[~test], states.images[test], epochs=args.epochs, lr=args.lr, progress=True)
-    print(f"fresh tower ({args.image_size} px, {args.patch_size} px patches, {args.position_init} positions, {args.epochs} epochs): "
+    print(f"fresh tower ({args.image_size} px, {args.patch_size} px patches, width {args.vision_hidden}, {args.vision_layers} layers, "
+          f"{args.position_init} positions, {args.epochs} epochs): "
           f"{np.linalg.norm(pred - y[test], axis=1).mean():.2f} cm in {time.perf_counter() - t0:.0f} s", flush=True)
     if args.cnn_epochs:
         t0 = time.perf_counter()
