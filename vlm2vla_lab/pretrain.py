@@ -120,8 +120,8 @@ PRESETS = {
     "paper": PretrainConfig(name="micro_base", n_scenes=6000, steps=12000, batch_size=32, eval_every=500, checkpoint_every=500,
                             **STAGED, vision_steps=3000, freeze_vision_steps=12000, text_items=16000, phases=((1500, PRESENCE), (3500, CONDITIONED + TRANSLATION))),
 }
-#: The candidate next base (not shipped yet): the shipped recipe with a tower chosen by the perception
-#: probe (docs/policy_diagnostic.md): 4 px patches (256 patches, pooled to 16 tokens), sine-cosine
+#: The candidate next base (not run or shipped yet): the shipped recipe with the tower that did best in
+#: single perception-probe runs (docs/policy_diagnostic.md): 4 px patches (256 patches, pooled to 16 tokens), sine-cosine
 #: patch positions, and a stage 1 with sub-cell targets on its own continuous scenes.
 PRESETS["localise"] = replace(PRESETS["paper"], name="micro_base_localise", micro={"patch_size": 4}, vision_position_init="sincos2d",
                               vision_sub_cells=4, vision_scenes=24000, vision_jitter=0.05)
@@ -211,10 +211,10 @@ def sincos2d_positions(n_side: int, dim: int, temperature: float = 10000.0) -> n
 
 def init_vision_positions(model, kind: str = "sincos2d") -> None:
     """Start the vision tower's (learned) patch-position embeddings from ``kind``: "sincos2d" or "random"
-    (leave SigLIP's initialisation). Measured on the perception probe's states, a fresh tower trained
-    end to end for 6 epochs locates the carrot relative to the gripper to 6.7 cm from a sine-cosine
-    start and to 11.6 cm from the random one: from random vectors, where a patch is must be learned
-    before anything can be said about it."""
+    (leave SigLIP's initialisation). In one run on the perception probe's states, a fresh tower trained
+    end to end for 6 epochs located the carrot relative to the gripper to 6.7 cm from a sine-cosine
+    start and to 11.6 cm from the random one. Single fresh-tower runs are fragile
+    (docs/policy_diagnostic.md)."""
     import torch
 
     if kind == "random":
