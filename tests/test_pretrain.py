@@ -294,3 +294,9 @@ def test_localise_preset_is_the_shipped_recipe_with_the_probed_tower():
     with torch.no_grad():
         tokens = model.model.get_image_features(torch.zeros(1, 3, 64, 64)).pooler_output
     assert tokens.shape[1] == model.config.mm_tokens_per_image == 16
+
+
+def test_the_cli_offers_every_pretraining_preset():
+    from vlm2vla_lab.cli import _PRETRAIN_PRESETS
+
+    assert set(_PRETRAIN_PRESETS) == set(PRESETS)  # the CLI keeps its list static so that --help stays fast
