@@ -170,3 +170,14 @@ def test_chunk_breakdown_measures_direction_and_length_per_kind_of_step():
     assert got.loc["Move", "predicted_cm"] == pytest.approx(4.0) and got.loc["Move", "expert_cm"] == pytest.approx(8.0)
     assert got.loc["Move", "cosine"] == pytest.approx(1.0) and got.loc["Move", "error_cm"] == pytest.approx(4.0)
     assert got.loc["Lower", "cosine"] == pytest.approx(-1.0) and got.loc["Lower", "error_cm"] == pytest.approx(6.0)
+
+
+def test_summary_of_closed_loop_rungs_alone_or_of_teacher_forcing_alone():
+    """``teacher=False`` (no items) or ``rungs=()`` (no episodes) leave one part empty, without columns."""
+    eps = pd.DataFrame([{"task": "pick_up_carrot", "rung": "oracle subtasks + plans", "seed": 5000 + i, "success": i < 2} for i in range(8)])
+    table = diagnose.summarise(pd.DataFrame(), eps)
+    assert list(table.task) == ["pick_up_carrot"] and table.episodes[0] == 8
+    assert table["success: oracle subtasks + plans"][0] == 0.25 and np.isnan(table.chunk_error_cm[0])
+    items = pd.DataFrame([{"task": "carrot_on_plate", "stage": "action", "chunk_error_cm": 3.0}])
+    table = diagnose.summarise(items, pd.DataFrame())
+    assert list(table.task) == ["carrot_on_plate"] and table.chunk_error_cm[0] == 3.0 and table.episodes[0] == 0

@@ -58,13 +58,19 @@ def test_evaluation_seeds_are_disjoint_from_training_seeds():
 _OOD_WORDS = [*MULTILINGUAL_INSTRUCTIONS.values(), "zanahoria", "recoger", *CARDS, "picture", "item above", "Ketchum"]
 
 
-def test_dlan_holds_nothing_of_the_out_of_distribution_tasks(tmp_path):
+@pytest.fixture(scope="module")
+def dlan24(tmp_path_factory):
+    from vlm2vla_lab.train import simulated_dlan
+
+    return simulated_dlan(24, seed=0, out_dir=tmp_path_factory.mktemp("dlan") / "demos", image_size=16)
+
+
+def test_dlan_holds_nothing_of_the_out_of_distribution_tasks(dlan24):
     """D_lan (and the SFT rows built from it) is English only and never names a picture card, the
     multilingual instruction or the 'item above' phrasing, although cards lie on the counter."""
     from vlm2vla_lab.sft import build_examples, completion_text, prompt_text
-    from vlm2vla_lab.train import simulated_dlan
 
-    dlan = simulated_dlan(24, seed=0, out_dir=tmp_path / "demos", image_size=16)
+    dlan = dlan24
     assert any(t.metadata.get("layout", {}).get("cards") for t in dlan), "cards lie on the counter in some demonstrations"
     rows = build_examples(dlan, pil=False)
     texts = [t.instruction for t in dlan] + [prompt_text(r) + "\n" + completion_text(r) for r in rows]
@@ -75,6 +81,23 @@ def test_dlan_holds_nothing_of_the_out_of_distribution_tasks(tmp_path):
             assert not re.search(rf"\b{re.escape(word)}\b", text, re.I), (word, text[:160])
     template = re.compile(r"^(pick up the [a-z ]+|put the [a-z ]+ (on|in) the [a-z ]+)$")
     assert all(template.match(t.instruction) for t in dlan), [t.instruction for t in dlan]
+
+
+def test_the_deployed_grammar_admits_the_action_targets_of_dlan(dlan24):
+    """The policy decodes chunks under ``ActionChunkGrammar`` (its default, 16 rows): every merged
+    chunk of the teleoperation-style D_lan up to that length is a sentence of it, and those are
+    nearly all of them (8 rows, the old limit, cut about a fifth of the chunks)."""
+    from vlm2vla_lab.constrained import ActionChunkGrammar
+    from vlm2vla_lab.sft import build_examples, completion_text
+
+    grammar = ActionChunkGrammar()
+    targets = [completion_text(r) for r in build_examples(dlan24, kinds=("action",), pil=False)]
+    rows = np.array([t.count("], [") + 1 for t in targets])
+    assert (rows > 8).mean() > 0.05, "the teleoperated chunks often have more than 8 rows"
+    assert (rows <= grammar.max_rows).mean() >= 0.95
+    bad = [t for t, n in zip(targets, rows) if n <= grammar.max_rows and not grammar.matches(t)]
+    assert not bad, (len(bad), bad[0][:200])
+    assert not any(grammar.matches(t) for t, n in zip(targets, rows) if n > grammar.max_rows)
 
 
 def test_teleoperated_demonstrations_hesitate_overshoot_and_still_succeed():

@@ -214,3 +214,31 @@ def test_lora_with_new_token_rows_trains_those_rows_and_no_other(tiny_base, dlan
     assert torch.equal(tuned.get_output_embeddings().weight, after)  # still tied: the LM head moved with them
     with pytest.raises(UserInputError, match="applies to LoRA"):
         finetune(tiny_base, dlan, "full", "language", cfg, seed=0, out_dir=tmp_path / "full-rows", progress=False)
+
+
+def test_kind_repeats_give_the_policy_stages_more_rows_and_are_part_of_the_run(tiny_base, dlan, tmp_path):
+    from dataclasses import replace
+
+    from vlm2vla_lab.errors import SettingsMismatch, UserInputError
+    from vlm2vla_lab.sft import build_examples
+    from vlm2vla_lab.train import POLICY_RECIPES, repeat_kinds
+
+    rows = build_examples(dlan, pil=False)
+    count = {k: sum(r["kind"] == k for r in rows) for k in ("subtask", "action", "direction")}
+    got = repeat_kinds(rows, {"action": 3, "direction": 0})
+    assert sum(r["kind"] == "action" for r in got) == 3 * count["action"]
+    assert sum(r["kind"] == "subtask" for r in got) == count["subtask"] and not any(r["kind"] == "direction" for r in got)
+    with pytest.raises(UserInputError, match="whole number"):
+        repeat_kinds(rows, {"action": 1.5})
+    # a recipe's stage_repeats reach its TrainConfig for its own stages only; 1 adds nothing
+    assert POLICY_RECIPES["vlm2vla"].config().kind_repeats == {}
+    assert replace(POLICY_RECIPES["vlm2vla"], stage_repeats=3).config().kind_repeats == {"subtask": 3, "motion": 3, "action": 3}
+    assert replace(POLICY_RECIPES["reactive"], stage_repeats=2).config().kind_repeats == {"reactive": 2}
+    # the run records them, counts the repeated rows, and refuses to resume with others
+    cfg = replace(PRESETS["quick"], kinds=("subtask", "action"), kind_repeats={"action": 2})
+    run = finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / "rep", progress=False)
+    config = json.loads((run / "config.json").read_text())
+    once = len(build_examples(split_dlan(dlan, cfg.val_fraction, 0)[0], kinds=cfg.kinds, pil=False))
+    assert config["kind_repeats"] == {"action": 2} and config["n_train_rows"] > once
+    with pytest.raises(SettingsMismatch, match="kind_repeats"):
+        finetune(tiny_base, dlan, "lora", "language", replace(cfg, kind_repeats={"action": 3}), seed=0, out_dir=tmp_path / "rep", progress=False)

@@ -360,7 +360,8 @@ def summarise(items, episodes):
     import pandas as pd
 
     rows = []
-    tasks = list(dict.fromkeys(list(items["task"]) + list(episodes["task"]))) if len(items) or len(episodes) else []
+    # either part may be empty (``teacher=False``, ``rungs=()``): then it has no columns at all
+    tasks = list(dict.fromkeys([*(items["task"] if len(items) else []), *(episodes["task"] if len(episodes) else [])]))
     for task in tasks:
         row = {"task": task}
         it = items[items.task == task] if len(items) else items
@@ -374,7 +375,7 @@ def summarise(items, episodes):
             if len(r):
                 success[rung] = float(r.success.mean())
                 row[f"success: {rung}"] = success[rung]
-        row["episodes"] = int(len(ep[ep.rung == RUNGS[0]])) if len(ep) else 0
+        row["episodes"] = int(ep.groupby("rung").size().max()) if len(ep) else 0  # per rung
         row["limiting"] = limiting_stage(success)
         rows.append(row)
     return pd.DataFrame(rows)

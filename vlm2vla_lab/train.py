@@ -58,6 +58,9 @@ class TrainConfig:
     warmup_steps: int = 0
     weight_decay: float = 0.0
     kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
+    # rows of these kinds appear this many times per epoch (e.g. {"action": 3}): the policy's own
+    # stages can get more steps than App. A.2's augmentations (completion, direction) without more epochs
+    kind_repeats: dict = field(default_factory=dict)
     action_prompt: str = "inference"
     val_fraction: float = 0.1  # trajectories held out for the validation loss and action quality
     eval_actions: int = 32  # held-out action rows generated at each action evaluation
@@ -236,6 +239,15 @@ def _resumed_metrics(metrics: Path, step: int, total: int) -> None:
     rewrite_jsonl(metrics, keep)
 
 
+def repeat_kinds(rows: list[dict], repeats: dict) -> list[dict]:
+    """``rows`` with each row of kind k repeated ``repeats[k]`` times (default 1), in place of one; the
+    trainer shuffles them. A repeat of 0 drops the kind."""
+    for kind, n in repeats.items():
+        if not isinstance(n, int) or n < 0:
+            raise UserInputError(f"kind_repeats[{kind!r}] must be a whole number >= 0, got {n!r}")
+    return [r for r in rows for _ in range(repeats.get(r["kind"], 1))]
+
+
 def run_dir(base: str, method: str, representation: str, cfg: TrainConfig, seed: int, root: str | os.PathLike = "runs/finetune") -> Path:
     tag = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(str(base)).name)
     return Path(root) / f"{tag}_{method}_{representation}_{cfg.name}_s{seed}"
@@ -310,7 +322,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     else:
         codec = None
     kw = dict(representation=representation, codec=codec, kinds=cfg.kinds, action_prompt=cfg.action_prompt, seed=seed)
-    train_rows = build_examples(train_dlan, **kw)
+    train_rows = repeat_kinds(build_examples(train_dlan, **kw), cfg.kind_repeats)
     val_rows = build_examples(val_dlan, **kw)
     eval_rows = [r for r in val_rows if r["kind"] in ("action", "reactive")][: cfg.eval_actions]
     record = {**identity, "n_train_rows": len(train_rows), "n_val_rows": len(val_rows),
@@ -589,6 +601,10 @@ def load_checkpoint(run: str | os.PathLike, checkpoint: str | os.PathLike):
 
 # --- the shipped policies ------------------------------------------------------------------------
 
+#: The rows a policy's own stages are trained on (the rest of ``sft.KINDS`` are augmentations).
+STAGE_KINDS = ("subtask", "motion", "action", "reactive")
+
+
 @dataclass(frozen=True)
 class PolicyRecipe:
     """How one shipped policy is trained from nothing (``train_policy``): robot data, then fine-tuning."""
@@ -602,10 +618,14 @@ class PolicyRecipe:
     image_size: int = 64
     kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
     new_token_rows: bool = True  # train the rows of the tokens the micro base never saw (``new_token_ids``)
+    # the policy's own stages (subtask, motion and action rows; the reactive rows) this many times per
+    # epoch, App. A.2's augmentations (completion, direction) once (``TrainConfig.kind_repeats``)
+    stage_repeats: int = 1
 
     def config(self) -> TrainConfig:
+        repeats = {k: self.stage_repeats for k in STAGE_KINDS if k in self.kinds} if self.stage_repeats != 1 else {}
         return replace(PRESETS["teach"], name=f"policy-n{self.n_demos}-e{self.epochs:g}", epochs=self.epochs, eval_actions=20, kinds=self.kinds,
-                       new_token_rows=self.new_token_rows)
+                       new_token_rows=self.new_token_rows, kind_repeats=repeats)
 
 
 #: The policies notebook 05 evaluates, as ``make policies`` trains them (names as in its tables).
