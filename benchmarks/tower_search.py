@@ -40,6 +40,7 @@ def main():
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--episodes", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=200_000, help="first episode seed of the states")
+    ap.add_argument("--model-seed", type=int, default=0, help="seed of the fresh tower's initialisation and of its training order")
     ap.add_argument("--cnn-epochs", type=int, default=0, help="also train the pixel CNN for this many epochs (0: no)")
     args = ap.parse_args()
 
@@ -53,12 +54,13 @@ def main():
     _, proc = load("micro-untrained")
     cfg = MicroConfig(patch_size=args.patch_size, image_size=args.image_size, vision_hidden_size=args.vision_hidden,
                       vision_intermediate_size=2 * args.vision_hidden, vision_layers=args.vision_layers)
-    model, _ = build_micro(proc.tokenizer, cfg, seed=0)
+    model, _ = build_micro(proc.tokenizer, cfg, seed=args.model_seed)
     init_vision_positions(model, args.position_init)
     t0 = time.perf_counter()
-    pred = tower_predict(model, states.images[~test], y[~test], states.images[test], epochs=args.epochs, lr=args.lr, progress=True)
+    pred = tower_predict(model, states.images[~test], y[~test], states.images[test], epochs=args.epochs, lr=args.lr, seed=args.model_seed,
+                         progress=True)
     print(f"fresh tower ({args.image_size} px, {args.patch_size} px patches, width {args.vision_hidden}, {args.vision_layers} layers, "
-          f"{args.position_init} positions, {args.epochs} epochs): "
+          f"{args.position_init} positions, {args.epochs} epochs, model seed {args.model_seed}, states from {args.seed}): "
           f"{np.linalg.norm(pred - y[test], axis=1).mean():.2f} cm in {time.perf_counter() - t0:.0f} s", flush=True)
     if args.cnn_epochs:
         t0 = time.perf_counter()

@@ -83,21 +83,21 @@ def test_dlan_holds_nothing_of_the_out_of_distribution_tasks(dlan24):
     assert all(template.match(t.instruction) for t in dlan), [t.instruction for t in dlan]
 
 
-def test_the_deployed_grammar_admits_the_action_targets_of_dlan(dlan24):
-    """The policy decodes chunks under ``ActionChunkGrammar`` (its default, 16 rows): every merged
-    chunk of the teleoperation-style D_lan up to that length is a sentence of it, and those are
-    nearly all of them (8 rows, the old limit, cut about a fifth of the chunks)."""
+def test_the_deployed_grammar_admits_the_action_targets_of_dlan_up_to_its_length(dlan24):
+    """The policy decodes chunks under ``ActionChunkGrammar`` (its default, 8 rows): every merged chunk
+    of the teleoperation-style D_lan up to that length is a sentence of it, and longer ones, which
+    are common, are not."""
     from vlm2vla_lab.constrained import ActionChunkGrammar
     from vlm2vla_lab.sft import build_examples, completion_text
 
     grammar = ActionChunkGrammar()
     targets = [completion_text(r) for r in build_examples(dlan24, kinds=("action",), pil=False)]
     rows = np.array([t.count("], [") + 1 for t in targets])
-    assert (rows > 8).mean() > 0.05, "the teleoperated chunks often have more than 8 rows"
-    assert (rows <= grammar.max_rows).mean() >= 0.95
+    assert (rows > grammar.max_rows).mean() > 0.05, "the teleoperated chunks often have more rows than the grammar admits"
     bad = [t for t, n in zip(targets, rows) if n <= grammar.max_rows and not grammar.matches(t)]
     assert not bad, (len(bad), bad[0][:200])
     assert not any(grammar.matches(t) for t, n in zip(targets, rows) if n > grammar.max_rows)
+    assert all(ActionChunkGrammar(max_rows=int(rows.max())).matches(t) for t in targets)
 
 
 def test_teleoperated_demonstrations_hesitate_overshoot_and_still_succeed():

@@ -68,12 +68,14 @@ class ActionChunkGrammar(CharGrammar):
 
     Args:
         max_rows: the most rows a chunk may have. The teleoperation-style demonstrations' merged
-            chunks have 1 to 28 (their jitter closes a merged action at each sign change): 19% of
-            512 demonstrations' chunks have more than 8, 2% more than 16.
+            chunks have 1 to 28 (their jitter closes a merged action at each sign change), 19% of
+            them more than 8; but the policies' training rows stop at 512 tokens (about 10 rows), so
+            a model never learns to end a long chunk, and 16 rows made greedy chunks overshoot
+            (docs/policy_diagnostic.md). 8 stays until the policies train on whole long chunks.
         max_decimals: digits after the point (language actions carry 3).
     """
 
-    def __init__(self, max_rows: int = 16, max_decimals: int = 3):
+    def __init__(self, max_rows: int = 8, max_decimals: int = 3):
         self.max_rows, self.max_decimals = int(max_rows), int(max_decimals)
         row = 1 + 3 * (2 + self.max_decimals + 1 + 2) + (1 + 1 + self.max_decimals) + 1  # '[-0.ddd, ' x3 'g.ddd]'
         self.max_length = 2 + self.max_rows * row + 2 * (self.max_rows - 1)
