@@ -70,8 +70,8 @@ class ActionChunkGrammar(CharGrammar):
         max_rows: the most rows a chunk may have. The teleoperation-style demonstrations' merged
             chunks have 1 to 28 (their jitter closes a merged action at each sign change), 19% of
             them more than 8; but the policies' training rows stop at 512 tokens (about 10 rows), so
-            a model never learns to end a long chunk, and 16 rows made greedy chunks overshoot
-            (docs/policy_diagnostic.md). 8 stays until the policies train on whole long chunks.
+            a model never learns to end a long chunk, and 16 rows made the chunks overshoot and the
+            policy diagnostic worse (docs/policy_diagnostic.md). 8 stays until the policies train on whole long chunks.
         max_decimals: digits after the point (language actions carry 3).
     """
 
