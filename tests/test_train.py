@@ -238,7 +238,8 @@ def test_kind_repeats_give_the_policy_stages_more_rows_and_are_part_of_the_run(t
     cfg = replace(PRESETS["quick"], kinds=("subtask", "action"), kind_repeats={"action": 2})
     run = finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / "rep", progress=False)
     config = json.loads((run / "config.json").read_text())
-    once = len(build_examples(split_dlan(dlan, cfg.val_fraction, 0)[0], kinds=cfg.kinds, pil=False))
-    assert config["kind_repeats"] == {"action": 2} and config["n_train_rows"] > once
+    once = build_examples(split_dlan(dlan, cfg.val_fraction, 0)[0], kinds=cfg.kinds, pil=False)
+    assert config["kind_repeats"] == {"action": 2}
+    assert config["n_train_rows"] == len(once) + sum(r["kind"] == "action" for r in once)
     with pytest.raises(SettingsMismatch, match="kind_repeats"):
         finetune(tiny_base, dlan, "lora", "language", replace(cfg, kind_repeats={"action": 3}), seed=0, out_dir=tmp_path / "rep", progress=False)
