@@ -239,3 +239,29 @@ def test_random_policy_is_seeded():
         out.append(env._ee().tolist())
         env.close()
     assert a == b
+
+
+def test_a_model_policy_fingerprint_follows_its_weights_and_settings(tiny, tmp_path):
+    import copy
+
+    import torch
+
+    from vlm2vla_lab.evaluate import policy_fingerprint, run_suite
+
+    model, processor = tiny
+    first = HierarchicalPolicy(model, processor, constrained=True, verifier=OracleVerifier(), name="p")
+    assert policy_fingerprint(first) == first.fingerprint == HierarchicalPolicy(model, processor, constrained=True, verifier=OracleVerifier(), name="p").fingerprint
+    assert HierarchicalPolicy(model, processor, constrained=False, verifier=OracleVerifier(), name="p").fingerprint != first.fingerprint
+    assert HierarchicalPolicy(model, processor, constrained=True, verifier=ModelVerifier(model, processor), name="p").fingerprint != first.fingerprint
+    other = copy.deepcopy(model)
+    with torch.no_grad():
+        next(other.parameters()).add_(1e-3)  # another model: the same settings, other weights
+    changed = HierarchicalPolicy(other, processor, constrained=True, verifier=OracleVerifier(), name="p")
+    assert changed.fingerprint != first.fingerprint
+
+    out = tmp_path / "rows.jsonl"
+    rows = run_suite({"p": first}, ["pick_up_carrot"], trials=1, out=out, image_size=16, max_steps=3, progress=False)
+    assert list(rows.fingerprint) == [first.fingerprint]
+    run_suite({"p": changed}, ["pick_up_carrot"], trials=1, out=out, image_size=16, max_steps=3, progress=False)
+    cached = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["fingerprint"] for r in cached] == [changed.fingerprint]  # run again for the other model, the stale row dropped

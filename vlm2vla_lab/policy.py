@@ -424,6 +424,27 @@ class _ModelPolicy(Policy):
             self.name = name
         self._calls = 0
 
+    @functools.cached_property
+    def fingerprint(self) -> str:
+        """A short hash of what this policy is: its class, settings, codec, verifier and oracles (by
+        type) and the model's weights. ``evaluate.run_suite`` reuses a cached episode row only under the
+        same one, so rows of another model under the same policy name are run again. Computed on first use."""
+        import hashlib
+
+        import torch
+
+        def describe(value):
+            if value is None or isinstance(value, (bool, int, float, str, dict, tuple, list, Sampling, TokenActionCodec)):
+                return repr(value)
+            return getattr(value, "__qualname__", type(value).__qualname__)  # a verifier or an oracle: what it is
+
+        settings = sorted((k, describe(v)) for k, v in vars(self).items() if k not in ("generate", "_oracle", "_calls", "fingerprint"))
+        h = hashlib.sha256(repr((type(self).__name__, settings)).encode())
+        for key, tensor in sorted(self.generate.model.state_dict().items()):
+            h.update(key.encode())
+            h.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+        return h.hexdigest()[:16]
+
     def _temperature(self, first: float, attempt: int) -> float:
         """A greedy stage resamples its retries at ``retry_temperature`` (greedy would repeat itself)."""
         return first if (attempt == 0 or first > 0) else self.sampling.retry_temperature
