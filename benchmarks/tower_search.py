@@ -57,15 +57,23 @@ def main():
     model, _ = build_micro(proc.tokenizer, cfg, seed=args.model_seed)
     init_vision_positions(model, args.position_init)
     t0 = time.perf_counter()
-    pred = tower_predict(model, states.images[~test], y[~test], states.images[test], epochs=args.epochs, lr=args.lr, seed=args.model_seed,
+    # the held-out rows and as many training rows, predicted by the same net: a training error far below
+    # the held-out one says more scenes (free: they are rendered) would help; about equal, that the tower is stuck
+    seen = np.flatnonzero(~test)[: int(test.sum())]
+    both = np.concatenate([states.images[test], states.images[seen]])
+    pred = tower_predict(model, states.images[~test], y[~test], both, epochs=args.epochs, lr=args.lr, seed=args.model_seed,
                          progress=True)
+    held, fit = pred[: int(test.sum())], pred[int(test.sum()):]
     print(f"fresh tower ({args.image_size} px, {args.patch_size} px patches, width {args.vision_hidden}, {args.vision_layers} layers, "
           f"{args.position_init} positions, {args.epochs} epochs, model seed {args.model_seed}, states from {args.seed}): "
-          f"{np.linalg.norm(pred - y[test], axis=1).mean():.2f} cm in {time.perf_counter() - t0:.0f} s", flush=True)
+          f"{np.linalg.norm(held - y[test], axis=1).mean():.2f} cm held out, {np.linalg.norm(fit - y[seen], axis=1).mean():.2f} cm on "
+          f"{len(seen)} training rows, in {time.perf_counter() - t0:.0f} s", flush=True)
     if args.cnn_epochs:
         t0 = time.perf_counter()
-        pred = cnn_predict(states.images[~test], y[~test], states.images[test], epochs=args.cnn_epochs)
-        print(f"pixel CNN ({args.cnn_epochs} epochs): {np.linalg.norm(pred - y[test], axis=1).mean():.2f} cm in {time.perf_counter() - t0:.0f} s")
+        pred = cnn_predict(states.images[~test], y[~test], both, epochs=args.cnn_epochs)
+        held, fit = pred[: int(test.sum())], pred[int(test.sum()):]
+        print(f"pixel CNN ({args.cnn_epochs} epochs): {np.linalg.norm(held - y[test], axis=1).mean():.2f} cm held out, "
+              f"{np.linalg.norm(fit - y[seen], axis=1).mean():.2f} cm on training rows, in {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":
