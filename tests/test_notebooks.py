@@ -96,3 +96,40 @@ def test_inner_progress_reads_the_trainers_html_bar():
     msg = {"msg_type": "update_display_data", "content": {"data": {"text/html": page}}}
     assert inner_progress_text(msg)[0] == "[ 45/184 00:10 < 00:12, 3.90 it/s, Epoch 0.73/3]"
     assert inner_progress_text({"msg_type": "display_data", "content": {"data": {"text/html": "<b>[1/2]</b>"}}})[0] is None
+
+
+def _runs_writes(path):
+    """(folder expression under RUNS, the call that writes it) for every ``out_dir=RUNS / ...`` in a notebook's code."""
+    import ast
+
+    import nbformat
+
+    found = []
+    for cell in nbformat.read(path, as_version=4).cells:
+        if cell.cell_type != "code":
+            continue
+        try:
+            tree = ast.parse(cell.source)
+        except SyntaxError:
+            continue
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            for kw in node.keywords:
+                v = kw.value
+                if kw.arg == "out_dir" and isinstance(v, ast.BinOp) and isinstance(v.op, ast.Div) and ast.unparse(v.left) == "RUNS":
+                    others = sorted(ast.unparse(k) for k in node.keywords if k.arg not in ("out_dir", "progress"))
+                    found.append((ast.unparse(v.right), (ast.unparse(node.func), tuple(others))))
+    return found
+
+
+def test_notebooks_that_share_the_runs_folder_never_write_one_subfolder_two_ways():
+    """make figures runs every notebook against one runs/ folder: a subfolder written by two different calls
+    (other image size, shard size) makes the second notebook refuse it (SettingsMismatch) on a fresh clone."""
+    writers: dict[str, set] = {}
+    for path in NOTEBOOKS:
+        for folder, call in _runs_writes(path):
+            writers.setdefault(folder, set()).add(call)
+    assert writers, "no notebook writes under RUNS: the check finds nothing"
+    clashes = {folder: calls for folder, calls in writers.items() if len(calls) > 1}
+    assert not clashes, clashes
