@@ -201,7 +201,8 @@ def _worker_run(name, spec, task, trial, seed, image_size, max_steps):
 def policy_fingerprint(spec) -> str | None:
     """A short hash of what a policy spec is, so that cached episode rows are reused only for the
     same policy: for a ``make_policy`` factory, its arguments and its run folder's config, codec and
-    weights; for a ``Policy`` object, its ``fingerprint`` attribute (None: rows reused by name)."""
+    weights; for a ``Policy`` object, its ``fingerprint`` attribute (the model policies hash their settings
+    and weights; None, as for a policy without one: rows reused by name)."""
     import hashlib
 
     if not hasattr(spec, "func"):
