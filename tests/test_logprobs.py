@@ -7,7 +7,7 @@ import torch
 from vlm2vla_lab.actions import TokenActionCodec
 from vlm2vla_lab.logprobs import (
     action_examples, atomic_in_actions, completion_logprobs, frequent_tokens_codec, last_ids_codec, least_likely_tokens,
-    logprob_gap, score_representations, token_scores,
+    logprob_gap, score_representations, shared_prompt_logprobs, token_scores,
 )
 from vlm2vla_lab.models import MicroConfig, build_micro, chat_prompt, load
 
@@ -84,6 +84,28 @@ def test_batched_logprobs_match_an_unbatched_log_softmax_text_lm(tiny_lm):
     ids = tok(COMPLETIONS[0], add_special_tokens=False)["input_ids"]
     as_ids = completion_logprobs(model, tok, PROMPTS[:1], [ids])
     assert abs(as_ids[0]["logprob_sum"] - got[0]["logprob_sum"]) < 1e-6
+
+
+OTHERS = ["[[0.5, 0.5, 0.5, 0.0], [0.1, 0.2, 0.3, 1.0], [0.0, 0.0, 0.0, 0.0]]", "no", "[[1.0, 1.0, 1.0, 1.0]]"]
+
+
+@pytest.mark.parametrize("which", ["tiny_vlm", "tiny_lm"])
+def test_shared_prompt_logprobs_equal_scoring_each_set_alone(which, request):
+    """The prompt's cache, left padded and reused, gives completion_logprobs' scores in the caller's order."""
+    model, processor = request.getfixturevalue(which)
+    rng = np.random.default_rng(1)
+    images = [[rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)] for _ in PROMPTS] if which == "tiny_vlm" else None
+    sets = {"a": COMPLETIONS, "b": OTHERS}
+    got = shared_prompt_logprobs(model, processor, PROMPTS, sets, images, batch_size=2)
+    for name, comps in sets.items():
+        want = completion_logprobs(model, processor, PROMPTS, comps, images, batch_size=1)
+        for g, w in zip(got[name], want):
+            assert g["n_tokens"] == w["n_tokens"]
+            assert np.allclose(g["token_logprobs"], w["token_logprobs"], atol=1e-4)
+    with pytest.raises(ValueError, match="3 prompts but 2 completions in 'b'"):
+        shared_prompt_logprobs(model, processor, PROMPTS, {"a": COMPLETIONS, "b": OTHERS[:2]}, images)
+    with pytest.raises(ValueError, match="empty one in 'b'"):
+        shared_prompt_logprobs(model, processor, PROMPTS, {"a": COMPLETIONS, "b": ["", "x", "y"]}, images)
 
 
 def test_logprobs_reject_mismatched_inputs(tiny_lm):

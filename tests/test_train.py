@@ -11,7 +11,7 @@ from vlm2vla_lab.actions import TokenActionCodec
 from vlm2vla_lab.models import MicroConfig, build_micro, load, save_micro
 from vlm2vla_lab.relabel import RuleAnnotator, annotate_trajectory
 from vlm2vla_lab.train import (
-    PRESETS, adapter_bytes, checkpoints, finetune, launch_command, load_checkpoint, load_run, lora_target_regex, merge_and_export,
+    PRESETS, adapter_bytes, checkpoints, compare_variants, finetune, launch_command, load_checkpoint, load_run, lora_target_regex, merge_and_export,
     read_run_metrics, score_chunks, ship_run, split_dlan, sweep_lr,
 )
 
@@ -157,6 +157,22 @@ def test_sweep_picks_the_lowest_validation_loss(tiny_base, dlan, tmp_path):
     assert best == table.lr[table.val_loss.idxmin()]
     again, table2 = sweep_lr(tiny_base, dlan, "lora", "language", "quick", out_root=tmp_path)  # finished points are reused
     assert again == best and table2.equals(table)
+
+
+def test_compare_variants_in_two_processes_matches_one_after_the_other(tiny_base, dlan, tmp_path):
+    """workers=2 trains the variants in spawned processes: the same runs, rates and sweep table as
+    in this process (up to the float rounding of another thread count), and a rerun reuses them."""
+    variants = [("lora", "language"), ("full", "tokens")]
+    runs1, best1, sweeps1 = compare_variants(tiny_base, dlan, "quick", 0, root=tmp_path / "one", variants=variants, progress=False)
+    runs2, best2, sweeps2 = compare_variants(tiny_base, dlan, "quick", 0, root=tmp_path / "two", variants=variants, progress=False, workers=2)
+    assert list(runs2) == variants and best1 == best2
+    assert list(sweeps2.variant) == list(sweeps1.variant) and np.allclose(sweeps2.val_loss, sweeps1.val_loss, rtol=1e-3)
+    for key in variants:
+        d1, d2 = (json.loads((r[key] / "DONE").read_text()) for r in (runs1, runs2))
+        assert d1["steps"] == d2["steps"] and abs(d1["val_loss"] - d2["val_loss"]) < 1e-3 * abs(d1["val_loss"])
+    stamp = (runs2[variants[0]] / "DONE").stat().st_mtime_ns
+    again, _, _ = compare_variants(tiny_base, dlan, "quick", 0, root=tmp_path / "two", variants=variants, progress=False, workers=2)
+    assert again == runs2 and (again[variants[0]] / "DONE").stat().st_mtime_ns == stamp
 
 
 def test_paper_preset_is_app_e_and_the_launch_command_is_well_formed():

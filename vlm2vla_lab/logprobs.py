@@ -55,6 +55,16 @@ def _prompt_batch(processor, prompts, images, chat):
     return ids, pixels
 
 
+def _accepts(model, name: str) -> bool:
+    """Whether ``model.forward`` takes the keyword ``name`` (transformers' ``logits_to_keep``, say)."""
+    import inspect
+
+    try:
+        return name in inspect.signature(model.forward).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def completion_logprobs(model, processor, prompts: Sequence[str], completions: Sequence, images=None, batch_size: int = 8,
                         chat: bool = True, progress: bool = False) -> list[dict]:
     """Teacher-forced log-probabilities of ``completions[i]`` after ``prompts[i]``.
@@ -84,13 +94,18 @@ def completion_logprobs(model, processor, prompts: Sequence[str], completions: S
     image_token = getattr(model.config, "image_token_id", None)
     pad = tok.pad_token_id if tok.pad_token_id is not None else 0
     device = next(model.parameters()).device
-    out = []
+    # Batches of similar length: completions range from a few to hundreds of tokens, and a batch is
+    # padded to its longest row. The examples are scored in order of completion length and the results
+    # returned in the caller's order (the scores do not depend on the batch a row is in).
+    order = sorted(range(len(prompts)), key=lambda i: (len(comp_ids[i]), i))
+    out = [None] * len(prompts)
     was_training = model.training
     model.eval()
     for start in tqdm(range(0, len(prompts), batch_size), desc="log-probs", disable=not progress):
-        sl = slice(start, start + batch_size)
-        p_ids, pixels = _prompt_batch(processor, prompts[sl], None if images is None else images[sl], chat)
-        seqs = [p + c for p, c in zip(p_ids, comp_ids[sl])]
+        batch = order[start : start + batch_size]
+        p_ids, pixels = _prompt_batch(processor, [prompts[i] for i in batch], None if images is None else [images[i] for i in batch], chat)
+        c_ids = [comp_ids[i] for i in batch]
+        seqs = [p + c for p, c in zip(p_ids, c_ids)]
         n = max(len(s) for s in seqs)
         ids = torch.full((len(seqs), n), pad, dtype=torch.long)
         mask = torch.zeros((len(seqs), n), dtype=torch.long)
@@ -104,13 +119,106 @@ def completion_logprobs(model, processor, prompts: Sequence[str], completions: S
                 raise ValueError("within a batch, either every prompt has images or none has")
             kw["pixel_values"] = torch.cat(px).to(device, dtype=next(model.parameters()).dtype)
             kw["token_type_ids"] = (ids == image_token).long().to(device)
+        # Only the positions that predict a completion token need the vocabulary projection: the last
+        # ``keep`` positions of the batch (from the shortest prompt's last token on).
+        keep = n - (min(len(p) for p in p_ids) - 1)
+        if _accepts(model, "logits_to_keep"):
+            kw["logits_to_keep"] = keep
         with torch.no_grad():
             logits = model(**kw).logits
-        for r, (p, c) in enumerate(zip(p_ids, comp_ids[sl])):
-            rows = logits[r, len(p) - 1 : len(p) + len(c) - 1].float()  # position t predicts token t + 1
+        offset = logits.shape[1] - n  # -(n - keep) when the model kept the tail, else 0
+        for r, (p, c) in enumerate(zip(p_ids, c_ids)):
+            rows = logits[r, offset + len(p) - 1 : offset + len(p) + len(c) - 1].float()  # position t predicts token t + 1
             lp = torch.log_softmax(rows, dim=-1).gather(1, torch.tensor(c, device=rows.device)[:, None])[:, 0].cpu().numpy()
-            out.append({"logprob_sum": float(lp.sum()), "logprob_per_token": float(lp.mean()), "n_tokens": len(c),
-                        "token_logprobs": [float(v) for v in lp]})
+            out[batch[r]] = {"logprob_sum": float(lp.sum()), "logprob_per_token": float(lp.mean()), "n_tokens": len(c),
+                             "token_logprobs": [float(v) for v in lp]}
+    model.train(was_training)
+    return out
+
+
+def shared_prompt_logprobs(model, processor, prompts: Sequence[str], completion_sets: dict, images=None, batch_size: int = 8,
+                           chat: bool = True, progress: bool = False) -> dict:
+    """``completion_logprobs`` for several completions of each prompt, the prompt run once.
+
+    ``completion_sets``: ``{name: completions}``, each a list as long as ``prompts`` (strings or
+    token-id lists), e.g. one action chunk written as language and through each codec. Each batch of
+    prompts (left padded, images included) is run once into a key-value cache; every set's
+    completions then continue from a copy of it. The scores equal ``completion_logprobs``' up to
+    float rounding, at the cost of the completions alone plus one prompt pass.
+    Returns ``{name: [one dict per example, as completion_logprobs]}``.
+    """
+    import copy
+
+    import torch
+    from tqdm.auto import tqdm
+
+    if not completion_sets:
+        raise ValueError("completion_sets is empty: pass {name: completions}")
+    for name, comps in completion_sets.items():
+        if len(comps) != len(prompts):
+            raise ValueError(f"{len(prompts)} prompts but {len(comps)} completions in {name!r}")
+    if images is not None and len(images) != len(prompts):
+        raise ValueError(f"{len(prompts)} prompts but {len(images)} image lists")
+    tok = tokenizer_of(processor)
+    sets = {name: [list(c) if not isinstance(c, str) else tok(c, add_special_tokens=False)["input_ids"] for c in comps]
+            for name, comps in completion_sets.items()}
+    for name, comps in sets.items():
+        if any(not c for c in comps):
+            raise ValueError(f"every completion needs at least one token (an empty one in {name!r})")
+    image_token = getattr(model.config, "image_token_id", None)
+    pad = tok.pad_token_id if tok.pad_token_id is not None else 0
+    device = next(model.parameters()).device
+    cache_arg = "cache" if _accepts(model, "cache") else "past_key_values"  # transformers 5 renamed it
+    longest = [max(len(c[i]) for c in sets.values()) for i in range(len(prompts))]
+    order = sorted(range(len(prompts)), key=lambda i: (longest[i], i))
+    out = {name: [None] * len(prompts) for name in sets}
+    was_training = model.training
+    model.eval()
+    for start in tqdm(range(0, len(prompts), batch_size), desc="log-probs", disable=not progress):
+        batch = order[start : start + batch_size]
+        p_ids, pixels = _prompt_batch(processor, [prompts[i] for i in batch], None if images is None else [images[i] for i in batch], chat)
+        n_p = max(len(p) for p in p_ids)
+        ids = torch.full((len(batch), n_p), pad, dtype=torch.long)
+        mask = torch.zeros((len(batch), n_p), dtype=torch.long)
+        for r, p in enumerate(p_ids):  # left padding: every prompt ends at position n_p - 1
+            ids[r, n_p - len(p):] = torch.tensor(p)
+            mask[r, n_p - len(p):] = 1
+        kw = {"input_ids": ids.to(device), "attention_mask": mask.to(device),
+              "position_ids": (mask.cumsum(1) - 1).clamp(min=0).to(device), "use_cache": True}
+        px = [p for p in pixels if p is not None]
+        if px:
+            if len(px) != len(pixels):
+                raise ValueError("within a batch, either every prompt has images or none has")
+            kw["pixel_values"] = torch.cat(px).to(device, dtype=next(model.parameters()).dtype)
+            kw["token_type_ids"] = (ids == image_token).long().to(device)
+        if _accepts(model, "logits_to_keep"):
+            kw["logits_to_keep"] = 1
+        with torch.no_grad():
+            prefill = model(**kw)
+        cache = getattr(prefill, cache_arg)
+        first = torch.log_softmax(prefill.logits[:, -1].float(), dim=-1)  # predicts each completion's first token
+        lengths = torch.tensor([len(p) for p in p_ids])
+        for name, comps in sets.items():
+            c_ids = [comps[i] for i in batch]
+            n_c = max(len(c) for c in c_ids)
+            cids = torch.full((len(batch), n_c), pad, dtype=torch.long)
+            cmask = torch.zeros((len(batch), n_c), dtype=torch.long)
+            for r, c in enumerate(c_ids):
+                cids[r, : len(c)] = torch.tensor(c)
+                cmask[r, : len(c)] = 1
+            ckw = {"input_ids": cids.to(device), "attention_mask": torch.cat([mask, cmask], 1).to(device),
+                   "position_ids": (lengths[:, None] + torch.arange(n_c)[None]).to(device),
+                   cache_arg: copy.deepcopy(cache), "use_cache": True}
+            if px:
+                ckw["token_type_ids"] = torch.zeros_like(cids).to(device)
+            with torch.no_grad():
+                logits = model(**ckw).logits
+            for r, c in enumerate(c_ids):
+                target = torch.tensor(c, device=logits.device)
+                rest = torch.log_softmax(logits[r, : len(c) - 1].float(), dim=-1).gather(1, target[1:, None])[:, 0]
+                lp = torch.cat([first[r, target[:1]], rest]).cpu().numpy()
+                out[name][batch[r]] = {"logprob_sum": float(lp.sum()), "logprob_per_token": float(lp.mean()), "n_tokens": len(c),
+                                       "token_logprobs": [float(v) for v in lp]}
     model.train(was_training)
     return out
 
@@ -257,6 +365,7 @@ def score_representations(model, processor, examples: Sequence[dict], codecs: di
     ``examples``: dicts with ``prompt`` (text), ``completion`` (the language chunk), optional
     ``images`` (list) and ``example_id``. ``codecs``: ``{representation name: TokenActionCodec}``.
     ``with_images``: default True for a VLM's processor, False for a text-only tokenizer.
+    Each prompt is run once for all the representations (``shared_prompt_logprobs``).
     Returns a DataFrame: ``model``, ``representation``, ``example_id``, ``logprob_sum``,
     ``logprob_per_token``, ``n_tokens``.
     """
@@ -269,10 +378,11 @@ def score_representations(model, processor, examples: Sequence[dict], codecs: di
     prompts = [ex["prompt"] for ex in examples]
     images = [ex.get("images") for ex in examples] if with_images else None
     ids = [ex.get("example_id", i) for i, ex in enumerate(examples)]
+    sets = {name: [ex["completion"] if codec is None else codec.encode(ex["completion"]) for ex in examples]
+            for name, codec in {"language": None, **codecs}.items()}
+    scored = shared_prompt_logprobs(model, processor, prompts, sets, images, batch_size=batch_size, progress=progress)
     rows = []
-    for name, codec in {"language": None, **codecs}.items():
-        completions = [ex["completion"] if codec is None else codec.encode(ex["completion"]) for ex in examples]
-        scores = completion_logprobs(model, processor, prompts, completions, images, batch_size=batch_size, progress=progress)
+    for name, scores in scored.items():
         for i, s in zip(ids, scores):
             rows.append({"model": model_name, "representation": name, "example_id": i, "logprob_sum": s["logprob_sum"],
                          "logprob_per_token": s["logprob_per_token"], "n_tokens": s["n_tokens"]})

@@ -551,20 +551,54 @@ def simulated_dlan(n_demos: int, seed: int = 0, out_dir: str | os.PathLike | Non
     return [annotate_trajectory(t, annotator) for t in trajectories]
 
 
-def compare_variants(base, dlan, preset: str = "teach", seed: int = 0, root: str | os.PathLike = "runs", variants=tuple(VARIANTS), progress: bool = True):
+def _variant(base, dlan, method: str, rep: str, preset, seed: int, root: Path, progress: bool, threads: int | None = None):
+    """One variant of ``compare_variants``: its sweep, then its run at the best rate."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    cfg = train_config(preset)
+    lr, table = sweep_lr(base, dlan, method, rep, preset, seed, out_root=root / "sweep")
+    run = finetune(base, dlan, method, rep, cfg, seed, lr=lr, progress=progress,
+                   out_dir=run_dir(base, method, rep, cfg, seed, root=root / "finetune"))
+    return lr, table, run
+
+
+def compare_variants(base, dlan, preset: str = "teach", seed: int = 0, root: str | os.PathLike = "runs", variants=tuple(VARIANTS), progress: bool = True,
+                     workers: int = 1):
     """Sweep, then train, each variant on the same D_lan (finished sweeps and runs are reused).
+
+    ``workers > 1`` trains that many variants at once in spawned processes, the cores shared among
+    them (``os.cpu_count() // workers`` threads each): a micro model's small matrices keep two
+    threads only partly busy, so on 2 cores two one-thread runs finish about 1.2 times sooner than
+    one after the other. A run's numbers depend on its thread count only through float rounding.
     Returns ``(runs {(method, representation): run folder}, best learning rates, sweep table)``."""
     import pandas as pd
 
     root = Path(root)
-    cfg = train_config(preset)
+    variants = list(variants)
+    results = {}
+    if workers <= 1 or len(variants) <= 1:
+        for method, rep in variants:
+            results[method, rep] = _variant(base, dlan, method, rep, preset, seed, root, progress)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        from tqdm.auto import tqdm
+
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with ProcessPoolExecutor(min(workers, len(variants)), mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(_variant, base, dlan, *key, preset, seed, root, False, threads): key for key in variants}
+            with tqdm(total=len(futures), desc=f"variants ({workers} at once)", disable=not progress) as bar:
+                for future in as_completed(futures):
+                    results[futures[future]] = future.result()
+                    bar.update(1)
     runs, best, sweeps = {}, {}, []
     for method, rep in variants:
-        lr, table = sweep_lr(base, dlan, method, rep, preset, seed, out_root=root / "sweep")
-        best[method, rep] = lr
+        lr, table, run = results[method, rep]
+        best[method, rep], runs[method, rep] = lr, run
         sweeps.append(table.assign(method=method, representation=rep, variant=VARIANTS[method, rep]))
-        runs[method, rep] = finetune(base, dlan, method, rep, cfg, seed, lr=lr, progress=progress,
-                                     out_dir=run_dir(base, method, rep, cfg, seed, root=root / "finetune"))
     return runs, best, pd.concat(sweeps, ignore_index=True)
 
 
