@@ -7,9 +7,11 @@ For LoRA and full fine-tuning of the shipped ``micro`` base on D_lan from simula
 - bare loop, live data: the same dataloader (TRL's collator) feeding forward/backward/AdamW;
 - bare loop, pre-collated: the same batches collated beforehand (compute only);
 - the vision tower's share of a step (frozen under LoRA, so its features could be cached);
+- one whole epoch with shuffled batches against length-grouped ones (``TrainConfig.group_by_length``):
+  the share of each batch that is padding, and the wall time of the epoch (the same rows and steps);
 - trainable parameters and the process's peak memory.
 
-Run: ``python benchmarks/bench_train.py [--steps 30] [--demos 16] [--threads 2]``.
+Run: ``python benchmarks/bench_train.py [--steps 30] [--demos 16] [--threads 2] [--epoch-only]``.
 """
 from __future__ import annotations
 
@@ -35,11 +37,34 @@ def _bare(model, batches, lr):
     return time.perf_counter() - t0
 
 
+def _epoch(dlan, cfg):
+    """One epoch of LoRA + language, shuffled then length-grouped batches: padding share and wall time."""
+    from vlm2vla_lab import train
+
+    epoch = dataclasses.replace(cfg, max_steps=-1, epochs=1.0)
+    print(f"\none epoch, LoRA + language, batches of {cfg.batch_size}:")
+    times = {}
+    for grouped in (False, True):
+        with tempfile.TemporaryDirectory() as tmp:
+            job = train.build_trainer("micro", dlan, "lora", "language", dataclasses.replace(epoch, group_by_length=grouped), seed=0,
+                                      out_dir=tmp, progress=False)
+            real = padded = 0
+            for b in job["trainer"].get_train_dataloader():
+                real, padded = real + int(b["attention_mask"].sum()), padded + b["input_ids"].numel()
+            out = job["trainer"].train()
+            times[grouped] = out.metrics["train_runtime"]
+            name = "length-grouped" if grouped else "shuffled"
+            print(f"  {name:<15} {job['total']} steps  padding {100 * (1 - real / padded):4.1f}% of the batch tokens  "
+                  f"{times[grouped]:6.1f} s  loss {out.metrics['train_loss']:.3f}")
+    print(f"  speed-up of length-grouped batches: {times[False] / times[True]:.2f}x")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--demos", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--epoch-only", action="store_true", help="only the shuffled vs length-grouped epoch")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     from vlm2vla_lab import train
@@ -47,7 +72,7 @@ def main():
     dlan = train.simulated_dlan(a.demos, seed=0)
     cfg = dataclasses.replace(train.PRESETS["teach"], max_steps=a.steps, save_steps=10**6, eval_actions=0, logging_steps=a.steps, name="bench")
     print(f"{len(dlan)} trajectories; {a.steps} steps of {cfg.batch_size}; {a.threads} threads")
-    for method in ("lora", "full"):
+    for method in () if a.epoch_only else ("lora", "full"):
         with tempfile.TemporaryDirectory() as tmp:
             job = train.build_trainer("micro", dlan, method, "language", cfg, seed=0, out_dir=tmp, progress=False)
             trainer = job["trainer"]
@@ -87,6 +112,7 @@ def main():
         print(f"  trainer overhead vs bare loop with the same data pipeline: {100 * (t_trainer / t_live - 1):+.1f}%")
         print(f"  data pipeline (collation + image processing) share of the bare loop: {100 * (1 - t_pre / t_live):.1f}%")
         print(f"  vision tower forward: {100 * t_vis / t_pre:.1f}% of a pre-collated step (what caching its features could save at most)")
+    _epoch(dlan, cfg)
     print(f"\npeak memory (process): {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 

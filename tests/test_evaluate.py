@@ -166,6 +166,18 @@ def test_choose_setting_keeps_the_base_first_then_acts():
     assert choose_setting(weak) == "lr 3e-4"
 
 
+def test_a_new_rate_adds_a_tradeoff_point_and_a_rerun_replaces_its_own():
+    from vlm2vla_lab.evaluate import merge_points
+
+    earlier = pd.DataFrame([{"lr": 3e-3, "setting": "a", "success": 0.1}, {"lr": 3e-4, "setting": "b", "success": 0.0}])
+    added = merge_points(earlier, pd.DataFrame([{"lr": 1e-4, "setting": "c", "success": 0.2}]))
+    assert list(added.setting) == ["a", "b", "c"] and list(added.lr) == [3e-3, 3e-4, 1e-4]
+    rerun = merge_points(added, pd.DataFrame([{"lr": 3e-4, "setting": "b2", "success": 0.5}]))
+    assert list(rerun.setting) == ["a", "b2", "c"]
+    with pytest.raises(ValueError, match="'lr' column"):
+        merge_points(pd.DataFrame({"x": [1]}), added)
+
+
 def test_tradeoff_figure_puts_each_setting_where_its_data_says():
     from vlm2vla_lab.plotting import plot_tradeoff
 

@@ -11,7 +11,7 @@ from vlm2vla_lab.actions import TokenActionCodec
 from vlm2vla_lab.models import MicroConfig, build_micro, load, save_micro
 from vlm2vla_lab.relabel import RuleAnnotator, annotate_trajectory
 from vlm2vla_lab.train import (
-    PRESETS, adapter_bytes, checkpoints, compare_variants, finetune, launch_command, load_checkpoint, load_run, lora_target_regex, merge_and_export,
+    PRESETS, adapter_bytes, build_trainer, checkpoints, compare_variants, finetune, launch_command, load_checkpoint, load_run, lora_target_regex, merge_and_export,
     read_run_metrics, score_chunks, ship_run, split_dlan, sweep_lr,
 )
 
@@ -173,6 +173,26 @@ def test_compare_variants_in_two_processes_matches_one_after_the_other(tiny_base
     stamp = (runs2[variants[0]] / "DONE").stat().st_mtime_ns
     again, _, _ = compare_variants(tiny_base, dlan, "quick", 0, root=tmp_path / "two", variants=variants, progress=False, workers=2)
     assert again == runs2 and (again[variants[0]] / "DONE").stat().st_mtime_ns == stamp
+
+
+def test_length_grouped_batches_hold_every_row_once_with_less_padding(tiny_base, dlan, tmp_path):
+    """TrainConfig.group_by_length: the same rows in one epoch, batched by length, so that far less
+    of each batch is padding than with shuffled batches; the run trains and finishes as any other."""
+    from dataclasses import replace
+
+    stats = {}
+    for grouped in (False, True):
+        cfg = replace(PRESETS["quick"], max_steps=-1, epochs=1.0, batch_size=4, group_by_length=grouped, eval_actions=0)
+        job = build_trainer(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / str(grouped), progress=False)
+        real = padded = rows = 0
+        for batch in job["trainer"].get_train_dataloader():
+            real, padded, rows = real + int(batch["attention_mask"].sum()), padded + batch["input_ids"].numel(), rows + len(batch["input_ids"])
+        stats[grouped] = (rows, real, 1 - real / padded)
+    assert stats[True][:2] == stats[False][:2]  # the same rows and tokens
+    assert stats[True][2] < 0.5 * stats[False][2], stats  # padding share at least halved
+    cfg = replace(PRESETS["quick"], group_by_length=True)
+    run = finetune(tiny_base, dlan, "lora", "language", cfg, out_dir=tmp_path / "run", progress=False)
+    assert json.loads((run / "config.json").read_text())["group_by_length"] is True and (run / "DONE").exists()
 
 
 def test_paper_preset_is_app_e_and_the_launch_command_is_well_formed():

@@ -327,7 +327,7 @@ def policies(
 @app.command()
 def tradeoff(
     name: str = typer.Option("vlm2vla", help="the policy recipe (train.POLICY_RECIPES) whose learning rate is varied"),
-    lr: list[float] = typer.Option([3e-3, 3e-4], help="learning rates, one trade-off point each"),
+    lr: list[float] = typer.Option([3e-3, 3e-4, 1e-4], help="learning rates, one trade-off point each"),
     root: Path = typer.Option(Path("runs/policies"), help="working folder: demonstrations and run folders (resumable)"),
     trials: int = typer.Option(30, min=1, help="closed-loop episodes per in-distribution task"),
     seed: int = typer.Option(1000, min=0, help="first episode seed (1000+: seen by no tuning)"),
@@ -336,19 +336,27 @@ def tradeoff(
 ):
     """The retention-success trade-off of a policy recipe over learning rates: trains each setting
     (resumable), scores it on MiniBench and in closed loop, writes one row per setting and names
-    the one the stated rule picks (evaluate.choose_setting)."""
+    the one the stated rule picks (evaluate.choose_setting). Rows already in OUT for other rates
+    are kept, so `--lr R` adds one point without retraining the others."""
     import pandas as pd
 
     from .evaluate import RETENTION_BAR, choose_setting, tradeoff_point
     from .train import train_policy
 
     out = _writable(out)
+    if out.exists():
+        if "lr" not in pd.read_csv(out).columns:
+            raise typer.BadParameter(f"{out} is not a trade-off table (no 'lr' column); pass another --out", param_hint="--out")
     points = []
     for rate in lr:
         run = train_policy(name, _writable(root, folder=True), lr=rate)
         typer.echo(f"== {run.name}: scoring")
         points.append({"lr": rate, **tradeoff_point(run.name, run, task, trials, seed, out_dir=root / "tradeoff")})
     points = pd.DataFrame(points)
+    if out.exists():  # earlier points for other rates stay (the figure shows every setting tried)
+        from .evaluate import merge_points
+
+        points = merge_points(pd.read_csv(out), points)
     from .storage import atomic_path
 
     with atomic_path(out) as tmp:

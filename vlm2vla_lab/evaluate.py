@@ -469,6 +469,17 @@ def tradeoff_point(name: str, run: str | os.PathLike, tasks=ID_TASKS, trials: in
     return point
 
 
+def merge_points(earlier, new):
+    """The trade-off table after new points: ``earlier``'s rows for other learning rates, then
+    ``new``, highest rate first (a rerun of one rate replaces its row)."""
+    import pandas as pd
+
+    if "lr" not in earlier.columns or "lr" not in new.columns:
+        raise ValueError(f"both tables need an 'lr' column, got {list(earlier.columns)} and {list(new.columns)}")
+    kept = earlier[~earlier["lr"].isin(new["lr"])]
+    return pd.concat([kept, new], ignore_index=True).sort_values("lr", ascending=False, ignore_index=True)
+
+
 def choose_setting(points, bar: dict = RETENTION_BAR) -> str:
     """The stated rule for picking a fine-tuning setting (learning rate, rank): among the settings
     that keep the base (``bar``: overall and every category), the one with the highest closed-loop

@@ -77,6 +77,11 @@ class TrainConfig:
     # LoRA only: also train the embedding rows (tied to the LM head) of the tokens that the robot rows
     # use and the base never saw in pretraining (PEFT's trainable_token_indices; ``new_token_ids``)
     new_token_rows: bool = False
+    # batches of rows of similar length (transformers' LengthGroupedSampler: megabatches of 50
+    # batches, shuffled, each sorted by length). D_lan's rows run from a short subtask answer to a
+    # chunk of hundreds of tokens, so a shuffled batch is more than half padding; grouping skips most
+    # of it (the rows and their number of steps are the same, their order is not)
+    group_by_length: bool = False
 
 
 PRESETS = {
@@ -84,7 +89,7 @@ PRESETS = {
                          eval_actions=256, save_steps=500, logging_steps=10, fused_loss=True, gradient_checkpointing=True, sweep_lrs={"lora": (5e-5,), "full": (5e-5,)}),
     "teach": TrainConfig(name="teach", default_lr={"lora": 1e-3, "full": 3e-4}, epochs=1.0, batch_size=8, max_length=512,
                          eval_actions=48, save_steps=50, logging_steps=10, sweep_steps=40,
-                         sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)}),
+                         sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)}, group_by_length=True),
     "quick": TrainConfig(name="quick", default_lr={"lora": 1e-3, "full": 3e-4}, max_steps=6, batch_size=2, max_length=384, eval_actions=2,
                          save_steps=3, logging_steps=1, sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)}, sweep_steps=2),
 }
@@ -253,19 +258,27 @@ def run_dir(base: str, method: str, representation: str, cfg: TrainConfig, seed:
     return Path(root) / f"{tag}_{method}_{representation}_{cfg.name}_s{seed}"
 
 
-def _model_loss_trainer():
-    """TRL's ``SFTTrainer`` (its data preparation, vision collator, completion-only labels, PEFT) with
-    the model's own cross-entropy as the loss (``transformers.Trainer.compute_loss``), normalised by
-    the same number of completion tokens, instead of TRL's chunked LM head and its extra metrics."""
+def _trainer_class(model_loss: bool = True, length_column: str | None = None):
+    """TRL's ``SFTTrainer`` (its data preparation, vision collator, completion-only labels, PEFT),
+    with, if ``model_loss``, the model's own cross-entropy as the loss (``transformers.Trainer.
+    compute_loss``), normalised by the same number of completion tokens, instead of TRL's chunked LM
+    head and its extra metrics; and with ``length_column`` kept for the length-grouped sampler
+    (TRL keeps only a vision dataset's message and image columns)."""
     from transformers import Trainer
     from trl import SFTTrainer
 
-    class ModelLossSFTTrainer(SFTTrainer):
-        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-            inputs["use_cache"] = False
-            return Trainer.compute_loss(self, model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch)
+    class VLM2VLASFTTrainer(SFTTrainer):
+        if model_loss:
+            def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+                inputs["use_cache"] = False
+                return Trainer.compute_loss(self, model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch)
 
-    return ModelLossSFTTrainer
+        def _set_signature_columns_if_needed(self):
+            super()._set_signature_columns_if_needed()
+            if length_column and length_column not in self._signature_columns:
+                self._signature_columns = [*self._signature_columns, length_column]
+
+    return VLM2VLASFTTrainer
 
 
 def build_trainer(base="micro", data=None, method: str = "lora", representation: str = "language", preset: str | TrainConfig = "teach",
@@ -285,10 +298,10 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
     """
     import torch
     from transformers import TrainerCallback
-    from trl import SFTConfig, SFTTrainer
+    from trl import SFTConfig
 
     from .models import load
-    from .sft import build_examples, examples_to_dataset
+    from .sft import build_examples
 
     if method not in METHODS:
         raise UnknownName(f"method must be one of {METHODS}, got {method!r}")
@@ -366,6 +379,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
         logging_steps=cfg.logging_steps, save_strategy="steps", save_steps=cfg.save_steps or total, save_total_limit=None,
         seed=seed, data_seed=seed, report_to=[], use_cpu=not cuda, bf16=cuda, dataloader_num_workers=0,
         disable_tqdm=not progress, completion_only_loss=True, activation_checkpointing=cfg.gradient_checkpointing, eval_strategy="no", save_only_model=False,
+        train_sampling_strategy="group_by_length" if cfg.group_by_length else "random",
     )
     quality_every = cfg.eval_every
 
@@ -386,8 +400,8 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
             if quality_every and state.global_step % quality_every == 0 and state.global_step < total:
                 _quality(state.global_step)
 
-    trainer_cls = SFTTrainer if cfg.fused_loss else _model_loss_trainer()
-    trainer = trainer_cls(model=model, args=args, train_dataset=examples_to_dataset(train_rows), processing_class=processor,
+    trainer_cls = _trainer_class(model_loss=not cfg.fused_loss, length_column=args.length_column_name if cfg.group_by_length else None)
+    trainer = trainer_cls(model=model, args=args, train_dataset=_dataset(train_rows, processor, cfg.group_by_length), processing_class=processor,
                           peft_config=peft_config, callbacks=[Record()])
     if not progress:  # quiet: no printed log dicts either (metrics.jsonl has them)
         from transformers.trainer_callback import PrinterCallback
@@ -406,13 +420,29 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
             "val_rows": val_rows, "quality": _quality, "metrics": metrics, "method": method}
 
 
+def row_lengths(rows, processor) -> list[int]:
+    """Each SFT row's text length in tokens (prompt and completion, images not counted: every row
+    of one D_lan has the same image tokens), for length-grouped batches."""
+    from .sft import completion_text, prompt_text
+
+    tok = getattr(processor, "tokenizer", processor)
+    return [len(tok(prompt_text(r) + completion_text(r), add_special_tokens=False)["input_ids"]) for r in rows]
+
+
+def _dataset(rows, processor, grouped: bool):
+    """The trainer's dataset of SFT rows; with ``grouped``, a ``length`` column for the length-grouped
+    samplers (transformers groups the evaluation batches by length too)."""
+    from .sft import examples_to_dataset
+
+    data = examples_to_dataset(rows)
+    return data.add_column("length", row_lengths(rows, processor)) if grouped else data
+
+
 def finetune(base="micro", data=None, method: str = "lora", representation: str = "language", preset: str | TrainConfig = "teach",
              seed: int = 0, out_dir: str | os.PathLike | None = None, lr: float | None = None, codec: TokenActionCodec | None = None,
              progress: bool = True, eval_every: int | None = None, stop_at: int | None = None) -> Path:
     """Fine-tune ``base`` on D_lan ``data``; returns the run folder (resumes if it holds a checkpoint;
     returns at once if the run finished). Arguments as ``build_trainer``."""
-    from .sft import examples_to_dataset
-
     job = build_trainer(base, data, method, representation, preset, seed, out_dir, lr, codec, progress, eval_every, stop_at)
     out = job["out"]
     if job["done"]:
@@ -434,7 +464,8 @@ def finetune(base="micro", data=None, method: str = "lora", representation: str 
     if trainer.state.global_step < job["total"]:
         return out  # stopped early (stop_at): resume with the same call
     val_rows = job["val_rows"]
-    val_loss = trainer.evaluate(examples_to_dataset(val_rows))["eval_loss"] if val_rows else float("nan")
+    grouped = trainer.args.train_sampling_strategy == "group_by_length"
+    val_loss = trainer.evaluate(_dataset(val_rows, processor, grouped))["eval_loss"] if val_rows else float("nan")
     append_jsonl(metrics, {"event": "val", "step": trainer.state.global_step, "val_loss": val_loss})
     job["quality"](trainer.state.global_step)
     with atomic_dir(out / ("adapter" if method == "lora" else "model")) as final:  # a kill mid-save leaves no half model
@@ -655,11 +686,14 @@ class PolicyRecipe:
     # the policy's own stages (subtask, motion and action rows; the reactive rows) this many times per
     # epoch, App. A.2's augmentations (completion, direction) once (``TrainConfig.kind_repeats``)
     stage_repeats: int = 1
+    # the shipped policies were trained on shuffled batches (TrainConfig.group_by_length off); True
+    # trains about twice as fast on these rows (a new recipe: its run folder says so)
+    group_by_length: bool = False
 
     def config(self) -> TrainConfig:
         repeats = {k: self.stage_repeats for k in STAGE_KINDS if k in self.kinds} if self.stage_repeats != 1 else {}
         return replace(PRESETS["teach"], name=f"policy-n{self.n_demos}-e{self.epochs:g}", epochs=self.epochs, eval_actions=20, kinds=self.kinds,
-                       new_token_rows=self.new_token_rows, kind_repeats=repeats)
+                       new_token_rows=self.new_token_rows, kind_repeats=repeats, group_by_length=self.group_by_length)
 
 
 #: The policies notebook 05 evaluates, as ``make policies`` trains them (names as in its tables).
