@@ -80,7 +80,10 @@ class TrainConfig:
     # batches of rows of similar length (transformers' LengthGroupedSampler: megabatches of 50
     # batches, shuffled, each sorted by length). D_lan's rows run from a short subtask answer to a
     # chunk of hundreds of tokens, so a shuffled batch is more than half padding; grouping skips most
-    # of it (the rows and their number of steps are the same, their order is not)
+    # of it (the rows and their number of steps are the same, their order is not): an epoch 2.8x
+    # sooner here (benchmarks/bench_train.py). Off by default: each batch then holds mostly one kind
+    # of row, and in notebook 03's teach runs the 40-step sweeps picked other rates and full
+    # fine-tuning ended at validation loss 1.81 instead of 0.68 (LoRA + language 2.51 instead of 2.31)
     group_by_length: bool = False
 
 
@@ -89,7 +92,7 @@ PRESETS = {
                          eval_actions=256, save_steps=500, logging_steps=10, fused_loss=True, gradient_checkpointing=True, sweep_lrs={"lora": (5e-5,), "full": (5e-5,)}),
     "teach": TrainConfig(name="teach", default_lr={"lora": 1e-3, "full": 3e-4}, epochs=1.0, batch_size=8, max_length=512,
                          eval_actions=48, save_steps=50, logging_steps=10, sweep_steps=40,
-                         sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)}, group_by_length=True),
+                         sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)}),
     "quick": TrainConfig(name="quick", default_lr={"lora": 1e-3, "full": 3e-4}, max_steps=6, batch_size=2, max_length=384, eval_actions=2,
                          save_steps=3, logging_steps=1, sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)}, sweep_steps=2),
 }
@@ -678,7 +681,9 @@ class PolicyRecipe:
     representation: str
     n_demos: int = 512  # training-family demonstrations (continuous layouts, teleoperation style)
     epochs: float = 1.0
-    lr: float = 3e-4  # picked by evaluate.choose_setting over 3e-3 and 3e-4 (figures/data/04_tradeoff.csv)
+    # picked by evaluate.choose_setting over 3e-3 and 3e-4 (figures/data/04_tradeoff.csv); with 1e-4
+    # added the rule picks 1e-4 (no rate keeps the text category), not reshipped yet
+    lr: float = 3e-4
     seed: int = 0
     image_size: int = 64
     kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
@@ -686,8 +691,8 @@ class PolicyRecipe:
     # the policy's own stages (subtask, motion and action rows; the reactive rows) this many times per
     # epoch, App. A.2's augmentations (completion, direction) once (``TrainConfig.kind_repeats``)
     stage_repeats: int = 1
-    # the shipped policies were trained on shuffled batches (TrainConfig.group_by_length off); True
-    # trains about twice as fast on these rows (a new recipe: its run folder says so)
+    # the shipped policies were trained on shuffled batches; True trains faster and differently
+    # (TrainConfig.group_by_length; a new recipe: its run folder's name says so)
     group_by_length: bool = False
 
     def config(self) -> TrainConfig:
