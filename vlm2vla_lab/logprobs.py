@@ -55,6 +55,33 @@ def _prompt_batch(processor, prompts, images, chat):
     return ids, pixels
 
 
+def _padded(seqs, pad: int, left: bool = False):
+    """``(ids, mask)`` tensors of token-id lists padded to the longest (on the left if ``left``)."""
+    import torch
+
+    n = max(len(q) for q in seqs)
+    ids = torch.full((len(seqs), n), pad, dtype=torch.long)
+    mask = torch.zeros((len(seqs), n), dtype=torch.long)
+    for r, q in enumerate(seqs):
+        where = slice(n - len(q), n) if left else slice(0, len(q))
+        ids[r, where] = torch.tensor(q, dtype=torch.long)
+        mask[r, where] = 1
+    return ids, mask
+
+
+def _with_images(kw: dict, pixels, ids, model, device) -> dict:
+    """Add a batch's pixel values and image-token types to the forward keywords ``kw`` (a VLM)."""
+    import torch
+
+    px = [p for p in pixels if p is not None]
+    if px:
+        if len(px) != len(pixels):
+            raise ValueError("within a batch, either every prompt has images or none has")
+        kw["pixel_values"] = torch.cat(px).to(device, dtype=next(model.parameters()).dtype)
+        kw["token_type_ids"] = (ids == getattr(model.config, "image_token_id", None)).long().to(device)
+    return kw
+
+
 def _accepts(model, name: str) -> bool:
     """Whether ``model.forward`` takes the keyword ``name`` (transformers' ``logits_to_keep``, say)."""
     import inspect
@@ -91,7 +118,6 @@ def completion_logprobs(model, processor, prompts: Sequence[str], completions: S
     comp_ids = [list(c) if not isinstance(c, str) else tok(c, add_special_tokens=False)["input_ids"] for c in completions]
     if any(not c for c in comp_ids):
         raise ValueError("every completion needs at least one token")
-    image_token = getattr(model.config, "image_token_id", None)
     pad = tok.pad_token_id if tok.pad_token_id is not None else 0
     device = next(model.parameters()).device
     # Batches of similar length: completions range from a few to hundreds of tokens, and a batch is
@@ -105,20 +131,9 @@ def completion_logprobs(model, processor, prompts: Sequence[str], completions: S
         batch = order[start : start + batch_size]
         p_ids, pixels = _prompt_batch(processor, [prompts[i] for i in batch], None if images is None else [images[i] for i in batch], chat)
         c_ids = [comp_ids[i] for i in batch]
-        seqs = [p + c for p, c in zip(p_ids, c_ids)]
-        n = max(len(s) for s in seqs)
-        ids = torch.full((len(seqs), n), pad, dtype=torch.long)
-        mask = torch.zeros((len(seqs), n), dtype=torch.long)
-        for r, s in enumerate(seqs):
-            ids[r, : len(s)] = torch.tensor(s)
-            mask[r, : len(s)] = 1
-        kw = {"input_ids": ids.to(device), "attention_mask": mask.to(device)}
-        px = [p for p in pixels if p is not None]
-        if px:
-            if len(px) != len(pixels):
-                raise ValueError("within a batch, either every prompt has images or none has")
-            kw["pixel_values"] = torch.cat(px).to(device, dtype=next(model.parameters()).dtype)
-            kw["token_type_ids"] = (ids == image_token).long().to(device)
+        ids, mask = _padded([p + c for p, c in zip(p_ids, c_ids)], pad)
+        n = ids.shape[1]
+        kw = _with_images({"input_ids": ids.to(device), "attention_mask": mask.to(device)}, pixels, ids, model, device)
         # Only the positions that predict a completion token need the vocabulary projection: the last
         # ``keep`` positions of the batch (from the shortest prompt's last token on).
         keep = n - (min(len(p) for p in p_ids) - 1)
@@ -165,7 +180,6 @@ def shared_prompt_logprobs(model, processor, prompts: Sequence[str], completion_
     for name, comps in sets.items():
         if any(not c for c in comps):
             raise ValueError(f"every completion needs at least one token (an empty one in {name!r})")
-    image_token = getattr(model.config, "image_token_id", None)
     pad = tok.pad_token_id if tok.pad_token_id is not None else 0
     device = next(model.parameters()).device
     cache_arg = "cache" if _accepts(model, "cache") else "past_key_values"  # transformers 5 renamed it
@@ -177,20 +191,10 @@ def shared_prompt_logprobs(model, processor, prompts: Sequence[str], completion_
     for start in tqdm(range(0, len(prompts), batch_size), desc="log-probs", disable=not progress):
         batch = order[start : start + batch_size]
         p_ids, pixels = _prompt_batch(processor, [prompts[i] for i in batch], None if images is None else [images[i] for i in batch], chat)
-        n_p = max(len(p) for p in p_ids)
-        ids = torch.full((len(batch), n_p), pad, dtype=torch.long)
-        mask = torch.zeros((len(batch), n_p), dtype=torch.long)
-        for r, p in enumerate(p_ids):  # left padding: every prompt ends at position n_p - 1
-            ids[r, n_p - len(p):] = torch.tensor(p)
-            mask[r, n_p - len(p):] = 1
-        kw = {"input_ids": ids.to(device), "attention_mask": mask.to(device),
-              "position_ids": (mask.cumsum(1) - 1).clamp(min=0).to(device), "use_cache": True}
-        px = [p for p in pixels if p is not None]
-        if px:
-            if len(px) != len(pixels):
-                raise ValueError("within a batch, either every prompt has images or none has")
-            kw["pixel_values"] = torch.cat(px).to(device, dtype=next(model.parameters()).dtype)
-            kw["token_type_ids"] = (ids == image_token).long().to(device)
+        ids, mask = _padded(p_ids, pad, left=True)  # left padding: every prompt ends at the last position
+        kw = _with_images({"input_ids": ids.to(device), "attention_mask": mask.to(device),
+                           "position_ids": (mask.cumsum(1) - 1).clamp(min=0).to(device), "use_cache": True}, pixels, ids, model, device)
+        px = "pixel_values" in kw
         if _accepts(model, "logits_to_keep"):
             kw["logits_to_keep"] = 1
         with torch.no_grad():
@@ -200,12 +204,8 @@ def shared_prompt_logprobs(model, processor, prompts: Sequence[str], completion_
         lengths = torch.tensor([len(p) for p in p_ids])
         for name, comps in sets.items():
             c_ids = [comps[i] for i in batch]
-            n_c = max(len(c) for c in c_ids)
-            cids = torch.full((len(batch), n_c), pad, dtype=torch.long)
-            cmask = torch.zeros((len(batch), n_c), dtype=torch.long)
-            for r, c in enumerate(c_ids):
-                cids[r, : len(c)] = torch.tensor(c)
-                cmask[r, : len(c)] = 1
+            cids, cmask = _padded(c_ids, pad)
+            n_c = cids.shape[1]
             ckw = {"input_ids": cids.to(device), "attention_mask": torch.cat([mask, cmask], 1).to(device),
                    "position_ids": (lengths[:, None] + torch.arange(n_c)[None]).to(device),
                    cache_arg: copy.deepcopy(cache), "use_cache": True}
