@@ -344,19 +344,19 @@ def tradeoff(
     from .train import train_policy
 
     out = _writable(out)
-    if out.exists():
-        if "lr" not in pd.read_csv(out).columns:
-            raise typer.BadParameter(f"{out} is not a trade-off table (no 'lr' column); pass another --out", param_hint="--out")
+    earlier = pd.read_csv(out) if out.exists() else None  # its points for other rates stay (the figure shows every setting tried)
+    if earlier is not None and "lr" not in earlier.columns:  # said before hours of training, not after
+        raise typer.BadParameter(f"{out} is not a trade-off table (no 'lr' column); pass another --out", param_hint="--out")
     points = []
     for rate in lr:
         run = train_policy(name, _writable(root, folder=True), lr=rate)
         typer.echo(f"== {run.name}: scoring")
         points.append({"lr": rate, **tradeoff_point(run.name, run, task, trials, seed, out_dir=root / "tradeoff")})
     points = pd.DataFrame(points)
-    if out.exists():  # earlier points for other rates stay (the figure shows every setting tried)
+    if earlier is not None:
         from .evaluate import merge_points
 
-        points = merge_points(pd.read_csv(out), points)
+        points = merge_points(earlier, points)
     from .storage import atomic_path
 
     with atomic_path(out) as tmp:
