@@ -38,6 +38,8 @@ def main():
     ap.add_argument("--position-init", choices=("random", "sincos2d"), default="sincos2d")
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--schedule", choices=("constant", "cosine"), default="constant",
+                    help="the learning rate over the steps: constant, or warm-up then cosine decay to zero")
     ap.add_argument("--episodes", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=200_000, help="first episode seed of the states")
     ap.add_argument("--model-seed", type=int, default=0, help="seed of the fresh tower's initialisation and of its training order")
@@ -62,10 +64,10 @@ def main():
     seen = np.flatnonzero(~test)[: int(test.sum())]
     both = np.concatenate([states.images[test], states.images[seen]])
     pred = tower_predict(model, states.images[~test], y[~test], both, epochs=args.epochs, lr=args.lr, seed=args.model_seed,
-                         progress=True)
+                         progress=True, schedule=args.schedule)
     held, fit = pred[: int(test.sum())], pred[int(test.sum()):]
     print(f"fresh tower ({args.image_size} px, {args.patch_size} px patches, width {args.vision_hidden}, {args.vision_layers} layers, "
-          f"{args.position_init} positions, {args.epochs} epochs, model seed {args.model_seed}, states from {args.seed}): "
+          f"{args.position_init} positions, {args.epochs} epochs ({args.schedule} lr {args.lr:g}), model seed {args.model_seed}, states from {args.seed}): "
           f"{np.linalg.norm(held - y[test], axis=1).mean():.2f} cm held out, {np.linalg.norm(fit - y[seen], axis=1).mean():.2f} cm on "
           f"{len(seen)} training rows, in {time.perf_counter() - t0:.0f} s", flush=True)
     if args.cnn_epochs:

@@ -166,10 +166,26 @@ def test_chunk_breakdown_measures_direction_and_length_per_kind_of_step():
         {"stage": "motion", "subtask": "Move Down to the Carrot", "predicted": "Primarily downward (-dz).", "expected": "Primarily downward (-dz)."},
     ])
     got = chunk_breakdown(items).set_index("step")
-    assert list(got.index) == ["Move", "Lower"]  # the unparsable chunk and the motion plan are left out
-    assert got.loc["Move", "predicted_cm"] == pytest.approx(4.0) and got.loc["Move", "expert_cm"] == pytest.approx(8.0)
-    assert got.loc["Move", "cosine"] == pytest.approx(1.0) and got.loc["Move", "error_cm"] == pytest.approx(4.0)
+    assert list(got.index) == ["Move Down", "Lower"]  # the unparsable chunk and the motion plan are left out
+    assert got.loc["Move Down", "predicted_cm"] == pytest.approx(4.0) and got.loc["Move Down", "expert_cm"] == pytest.approx(8.0)
+    assert got.loc["Move Down", "cosine"] == pytest.approx(1.0) and got.loc["Move Down", "error_cm"] == pytest.approx(4.0)
     assert got.loc["Lower", "cosine"] == pytest.approx(-1.0) and got.loc["Lower", "error_cm"] == pytest.approx(6.0)
+    assert np.isnan(got.loc["Lower", "blind_error_cm"])  # one item: no other item of its kind to average
+
+
+def test_blind_baseline_is_the_leave_one_out_mean_of_the_kind():
+    import pandas as pd
+
+    from vlm2vla_lab.diagnose import chunk_breakdown, step_kind
+
+    assert [step_kind(s) for s in ("Move Above the Carrot", "Move Down to the Fish", "Move the Carrot to the Yellow Plate", "Retract", "Grasp the Fish")] == [
+        "Move Above", "Move Down", "Move to", "Retract", "Grasp"]
+    items = pd.DataFrame([{"stage": "action", "subtask": f"Move Above the {o}", "predicted": "[[0.0, 0.0, 0.0, 1.0]]", "expected": e}
+                          for o, e in (("Carrot", "[0.10, 0.0, 0.0]"), ("Fish", "[0.0, 0.10, 0.0]"), ("Eggplant", "[0.0, -0.10, 0.0]"))])
+    got = chunk_breakdown(items).set_index("step").loc["Move Above"]
+    # leave one out: for the carrot the others average (0, 0, 0), 10 cm off; for the fish they average (0.05, -0.05, 0), 15.8 cm off
+    want = np.mean([10.0, 100 * np.hypot(0.05, 0.15), 100 * np.hypot(0.05, 0.15)])
+    assert got.blind_error_cm == pytest.approx(want) and got.error_cm == pytest.approx(10.0) and got.n == 3
 
 
 def test_summary_of_closed_loop_rungs_alone_or_of_teacher_forcing_alone():

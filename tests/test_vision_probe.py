@@ -121,3 +121,16 @@ def test_image_tokens_normalise_as_the_processor_does():
     ours, theirs = image_tokens(model, images), image_tokens(model, images, processor=processor)
     assert ours.shape == (len(images), model.config.mm_tokens_per_image, model.config.text_config.hidden_size)
     assert np.allclose(ours, theirs, atol=1e-4)
+
+
+def test_error_by_distance_splits_by_the_true_distance():
+    from vlm2vla_lab.vision_probe import error_by_distance
+
+    truth = np.array([[1.0, 0.0], [2.0, 0.0], [20.0, 0.0], [0.0, 30.0]])
+    pred = truth + np.array([[4.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    got = error_by_distance(pred, truth).set_index("distance_cm")
+    assert list(got.index) == ["0-3", "15-25", "25-inf"]  # empty bins are left out
+    assert got.loc["0-3", "states"] == 2 and got.loc["0-3", "error_cm"] == pytest.approx(2.5)
+    assert got.loc["0-3", "within_3_cm"] == pytest.approx(0.5) and got.loc["25-inf", "error_cm"] == 0.0
+    with pytest.raises(ValueError, match="differ in shape"):
+        error_by_distance(pred[:, :1], truth)

@@ -319,11 +319,26 @@ class PolicyDiagnostic:
         return cls(*(pd.read_csv(out / f"{name}.csv") for name in (f"{stem}_items", f"{stem}_episodes", stem)))
 
 
+def step_kind(subtask: str) -> str:
+    """The kind of an annotator step, without its objects: the first word ('Grasp', 'Lift', 'Lower',
+    'Release', 'Retract'), or for the three moves 'Move Above', 'Move Down' and 'Move to' (carrying
+    an object to a container)."""
+    words = str(subtask).split()
+    if not words:
+        return ""
+    if words[0] == "Move" and len(words) > 1:
+        return f"Move {words[1]}" if words[1] in ("Above", "Down") else "Move to"
+    return words[0]
+
+
 def chunk_breakdown(items):
-    """Where the action chunks miss, by kind of step (the subtask's first word: Move, Lower, Lift, ...):
+    """Where the action chunks miss, by kind of step (``step_kind``: Move Above, Move Down, Lift, ...):
     per kind, the number of teacher-forced chunk items, the length of the predicted and of the expert
     step's total displacement (cm), the cosine between them (1: the right direction; 0 or below: the
-    chunk goes elsewhere), and the mean displacement error (cm). ``items`` is
+    chunk goes elsewhere), the mean displacement error (cm), and ``blind_error_cm``: the error of a
+    predictor that never looks at the image and always answers the mean expert displacement of the
+    other items of the same kind (leave one out). A chunk model that uses the image beats it; one
+    whose error is above it has not learned even the average step. ``items`` is
     ``PolicyDiagnostic.items``; unparsed predictions are left out."""
     import ast
 
@@ -339,11 +354,19 @@ def chunk_breakdown(items):
         pred = pred[:, :3].sum(0) if pred.ndim == 2 else pred[:3]
         true = true[:, :3].sum(0) if true.ndim == 2 else true[:3]
         norm = np.linalg.norm(pred) * np.linalg.norm(true)
-        rows.append({"step": str(r.subtask).split()[0], "predicted_cm": 100 * np.linalg.norm(pred), "expert_cm": 100 * np.linalg.norm(true),
+        rows.append({"step": step_kind(r.subtask), "true": true, "predicted_cm": 100 * np.linalg.norm(pred), "expert_cm": 100 * np.linalg.norm(true),
                      "cosine": float(pred @ true / norm) if norm > 0 else np.nan, "error_cm": 100 * float(np.linalg.norm(pred - true))})
-    df = pd.DataFrame(rows, columns=["step", "predicted_cm", "expert_cm", "cosine", "error_cm"])
+    df = pd.DataFrame(rows, columns=["step", "true", "predicted_cm", "expert_cm", "cosine", "error_cm"])
+    blind = np.full(len(df), np.nan)
+    for _, idx in df.groupby("step", sort=False).groups.items():
+        idx = np.asarray(list(idx))
+        if len(idx) > 1:
+            truths = np.stack(df.loc[idx, "true"].to_list())
+            others = (truths.sum(0) - truths) / (len(idx) - 1)
+            blind[idx] = 100 * np.linalg.norm(others - truths, axis=1)
+    df["blind_error_cm"] = blind
     out = df.groupby("step", sort=False).agg(n=("error_cm", "size"), predicted_cm=("predicted_cm", "mean"), expert_cm=("expert_cm", "mean"),
-                                              cosine=("cosine", "mean"), error_cm=("error_cm", "mean"))
+                                              cosine=("cosine", "mean"), error_cm=("error_cm", "mean"), blind_error_cm=("blind_error_cm", "mean"))
     return out.reset_index()
 
 

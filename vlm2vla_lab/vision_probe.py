@@ -35,7 +35,10 @@ import numpy as np
 #: First episode seed of the probe's scenes (training-task layouts): disjoint from the robot data's
 #: seeds (100,000+), the evaluation seeds (0-89, 1,000+) and the policy diagnostic's (5,000+).
 VISION_PROBE_SEED = 7000
-#: How close the fingers must be centred over an object for a grasp to hold it (cm).
+#: The probe's tolerance (cm): the share of predictions this close to the truth is ``within_tolerance``.
+#: It is conservative. Measured in the simulator (``sim.grasp.grasp_capture``), the fingers lift the
+#: carrot with the grasp point up to 3.0 cm from its centre in every direction (5 cm along it), and
+#: the eggplant and the fish up to 2.0 cm.
 GRASP_TOLERANCE_CM = 1.5
 #: The readers, in the table's order.
 READERS = ("mean of the training rows", "frozen image tokens, linear", "frozen image tokens, transformer", "vision tower trained end to end",
@@ -138,22 +141,39 @@ def ridge_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, 
     return predict(fit(x_train, y_train, alpha), x_test), alpha
 
 
-def _train_regressor(net, x, y, x_test, epochs: int, seed: int, batch_size: int, desc: str, progress: bool, lr: float = 1e-3):
-    """Fit ``net`` to standardised targets with the mean squared error (Adam, ``lr``); test predictions."""
+def _train_regressor(net, x, y, x_test, epochs: int, seed: int, batch_size: int, desc: str, progress: bool, lr: float = 1e-3,
+                     schedule: str = "constant"):
+    """Fit ``net`` to standardised targets with the mean squared error (Adam, ``lr``); test predictions.
+    ``schedule``: "constant" (the probe's tables), or "cosine": a linear warm-up over the first 5% of the
+    steps, then a cosine decay to zero, as towers are trained from scratch."""
     import torch
     from tqdm.auto import tqdm
 
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
     y = torch.from_numpy(np.asarray(y, np.float32))
     mean, scale = y.mean(0), y.std(0) + 1e-6  # every axis counts alike
     opt = torch.optim.Adam(net.parameters(), lr=lr)
+    per_epoch = max(1, len(x) // batch_size)
+    total, warmup = epochs * per_epoch, max(1, epochs * per_epoch // 20)
+
+    def factor(step):
+        if schedule == "constant":
+            return 1.0
+        if step < warmup:
+            return (step + 1) / warmup
+        return 0.5 * (1 + np.cos(np.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     rng = np.random.default_rng(seed)
     for _ in tqdm(range(epochs), desc=desc, disable=not progress):
         net.train()
-        for idx in np.array_split(rng.permutation(len(x)), max(1, len(x) // batch_size)):
+        for idx in np.array_split(rng.permutation(len(x)), per_epoch):
             loss = ((net(x[idx]) - (y[idx] - mean) / scale) ** 2).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            sched.step()
     net.eval()
     with torch.no_grad():
         return torch.cat([net(x_test[i:i + 512]) for i in range(0, len(x_test), 512)]).mul(scale).add(mean).numpy()
@@ -198,7 +218,7 @@ def token_reader_predict(tokens_train: np.ndarray, y_train: np.ndarray, tokens_t
 
 
 def tower_predict(model, images_train: np.ndarray, y_train: np.ndarray, images_test: np.ndarray, epochs: int = 8, seed: int = 0,
-                  batch_size: int = 64, lr: float = 3e-4, progress: bool = False) -> np.ndarray:
+                  batch_size: int = 64, lr: float = 3e-4, progress: bool = False, schedule: str = "constant") -> np.ndarray:
     """A copy of ``model``'s vision tower and projector with a ``token_reader`` on top, all trained on
     the target (Adam, ``lr``): the ceiling of this tower's architecture on the probe. ``model`` is untouched."""
     import copy
@@ -223,7 +243,7 @@ def tower_predict(model, images_train: np.ndarray, y_train: np.ndarray, images_t
 
     net = Net()
     return _train_regressor(net, normalise_images(images_train), y_train, normalise_images(images_test), epochs, seed, batch_size, "vision tower",
-                            progress, lr=lr)
+                            progress, lr=lr, schedule=schedule)
 
 
 def cnn_predict(images_train: np.ndarray, y_train: np.ndarray, images_test: np.ndarray, epochs: int = 20, seed: int = 0,
@@ -285,6 +305,26 @@ def vision_probe(model="micro", n_episodes: int = 3000, seed: int = VISION_PROBE
             rows.append({"quantity": q, "reader": reader, "error_cm": float(err.mean()), "median_cm": float(np.median(err)),
                          "within_tolerance": float((err <= GRASP_TOLERANCE_CM).mean()), "n_train": int((~test).sum()),
                          "n_test": int(test.sum()), "ridge_alpha": alpha if reader == READERS[1] else float("nan")})
+    return pd.DataFrame(rows)
+
+
+def error_by_distance(predicted: np.ndarray, truth: np.ndarray, edges_cm=(0, 3, 6, 10, 15, 25, np.inf), within_cm: float = 3.0):
+    """The probe's error split by how far the carrot truly is from the gripper (``truth`` is the
+    displacement, cm): a closed loop converges only if the error shrinks as the gripper gets close,
+    so the first bins are the ones that decide a grasp. One row per bin: states, mean and median
+    error, and the share within ``within_cm`` (the carrot's measured capture radius by default)."""
+    import pandas as pd
+
+    predicted, truth = np.asarray(predicted, float), np.asarray(truth, float)
+    if predicted.shape != truth.shape:
+        raise ValueError(f"predicted {predicted.shape} and truth {truth.shape} differ in shape")
+    err, dist = np.linalg.norm(predicted - truth, axis=1), np.linalg.norm(truth, axis=1)
+    rows = []
+    for lo, hi in zip(edges_cm[:-1], edges_cm[1:]):
+        m = (dist >= lo) & (dist < hi)
+        if m.any():
+            rows.append({"distance_cm": f"{lo:g}-{hi:g}", "states": int(m.sum()), "error_cm": float(err[m].mean()),
+                         "median_cm": float(np.median(err[m])), f"within_{within_cm:g}_cm": float((err[m] <= within_cm).mean())})
     return pd.DataFrame(rows)
 
 
