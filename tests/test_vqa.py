@@ -248,3 +248,18 @@ def test_policy_retention_scores_the_deployed_policy_beside_its_base(bench, tmp_
     assert set(long.category) == {*direct["categories"], "overall"} and set(long.model) == {"base", "vlm2vla"}
     assert main(["retention", "no-such-policy"]) == 2
     assert "neither a policy name" in capsys.readouterr().err
+
+
+def test_policy_retention_reuses_given_base_scores_and_merged_adapters_answer_alike(bench):
+    from vlm2vla_lab.evaluate import shipped_policies
+    from vlm2vla_lab.models import load
+
+    run = shipped_policies()["vlm2vla"]
+    small = bench.select(range(0, len(bench), 48))
+    base_long = vqa.minibench_scores({"micro base": load("micro")}, small)
+    plain, long_plain = vqa.policy_retention({"vlm2vla": run}, benchmark=small)
+    reused, long_reused = vqa.policy_retention({"vlm2vla": run}, benchmark=small, base_scores=base_long, merge=True)
+    assert list(reused.scores.index) == ["base", "vlm2vla"] and set(long_reused.model) == {"base", "vlm2vla"}
+    pd.testing.assert_frame_equal(plain.scores, reused.scores)  # merging the adapter changes no answer here
+    with pytest.raises(ValueError, match="one model's rows"):
+        vqa.policy_retention({"vlm2vla": run}, benchmark=small, base_scores=long_plain)

@@ -656,14 +656,16 @@ def checkpoints(run: str | os.PathLike) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
-def load_checkpoint(run: str | os.PathLike, checkpoint: str | os.PathLike):
-    """``(model, processor)`` at a trainer checkpoint of a run (LoRA: the base plus that step's adapter)."""
+def load_checkpoint(run: str | os.PathLike, checkpoint: str | os.PathLike, merge: bool = False):
+    """``(model, processor)`` at a trainer checkpoint of a run (LoRA: the base plus that step's
+    adapter, folded into the base if ``merge``)."""
     from .models import load
 
     run, checkpoint = Path(run), Path(checkpoint)
     cfg = json.loads((run / "config.json").read_text())
     if (checkpoint / "adapter_config.json").exists():
-        return load(cfg["base"], adapter=checkpoint)
+        model, processor = load(cfg["base"], adapter=checkpoint)
+        return (model.merge_and_unload(), processor) if merge else (model, processor)
     return load(str(checkpoint))  # a full run's checkpoint holds the weights and the processor
 
 

@@ -208,21 +208,35 @@ def minibench_scores(models: dict, benchmark=None, engine: str = "builtin", prog
     return pd.DataFrame(long)
 
 
-def policy_retention(policies: dict, base: str = "micro", benchmark=None, engine: str = "builtin", progress: bool = False):
+def policy_retention(policies: dict, base: str = "micro", benchmark=None, engine: str = "builtin", progress: bool = False,
+                     base_scores=None, merge: bool = False):
     """The MiniBench retention of deployed policies: ``(RetentionTable, long scores)`` with the base
     (``base``, a ``models.load`` name) as the first row, named 'base'. ``policies`` maps a name to a
-    fine-tuning run folder (``train.load_run``)."""
+    fine-tuning run folder (``train.load_run``).
+
+    ``base_scores``: the base's rows of ``minibench_scores`` on the same ``benchmark``, when they are
+    already at hand (their model name is replaced by 'base'), so the base is not scored twice.
+    ``merge``: fold each LoRA adapter into its base before scoring (``load_run(merge=True)``: the
+    same model, evaluated faster)."""
     import functools
+
+    import pandas as pd
 
     from .models import load
     from .train import load_run
 
     def run_model(run):
-        model, processor, _ = load_run(run)
+        model, processor, _ = load_run(run, merge=merge)
         return model, processor
 
-    models = {"base": functools.partial(load, base), **{k: functools.partial(run_model, v) for k, v in policies.items()}}
-    long = minibench_scores(models, benchmark, engine, progress)
+    models = {k: functools.partial(run_model, v) for k, v in policies.items()}
+    if base_scores is None:
+        long = minibench_scores({"base": functools.partial(load, base), **models}, benchmark, engine, progress)
+    else:
+        given = pd.DataFrame(base_scores)
+        if given["model"].nunique() != 1 or not {"category", "accuracy", "n"} <= set(given.columns):
+            raise ValueError("base_scores must be one model's rows of minibench_scores (model, category, accuracy, n)")
+        long = pd.concat([given.assign(model="base"), minibench_scores(models, benchmark, engine, progress)], ignore_index=True)
     scores = long.pivot_table(index="model", columns="category", values="accuracy", sort=False) * 100
     return retention_table(scores, base="base"), long
 
