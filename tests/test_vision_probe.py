@@ -134,3 +134,31 @@ def test_error_by_distance_splits_by_the_true_distance():
     assert got.loc["0-3", "within_3_cm"] == pytest.approx(0.5) and got.loc["25-inf", "error_cm"] == 0.0
     with pytest.raises(ValueError, match="differ in shape"):
         error_by_distance(pred[:, :1], truth)
+
+
+def test_regressor_schedule_is_checked_and_cosine_decays_to_zero():
+    import torch
+
+    from vlm2vla_lab.vision_probe import _train_regressor
+
+    x, y = torch.randn(64, 3), np.random.default_rng(0).normal(size=(64, 2))
+    with pytest.raises(ValueError, match="schedule must be"):
+        _train_regressor(torch.nn.Linear(3, 2), x, y, x, 1, 0, 16, "t", False, schedule="linear")
+    seen = []
+    real = torch.optim.Adam.step
+
+    def spy(self, *a, **k):
+        seen.append(self.param_groups[0]["lr"])
+        return real(self, *a, **k)
+
+    torch.optim.Adam.step = spy
+    try:
+        _train_regressor(torch.nn.Linear(3, 2), x, y, x, 5, 0, 16, "t", False, lr=0.1, schedule="cosine")
+        cosine = list(seen)
+        seen.clear()
+        _train_regressor(torch.nn.Linear(3, 2), x, y, x, 5, 0, 16, "t", False, lr=0.1)
+    finally:
+        torch.optim.Adam.step = real
+    assert len(cosine) == 20 and cosine[0] == pytest.approx(0.1) and max(cosine) == pytest.approx(0.1)  # 1 warm-up step of 20
+    assert cosine[-1] < 0.01 and all(a >= b for a, b in zip(cosine, cosine[1:]))
+    assert seen == [pytest.approx(0.1)] * 20  # the constant default

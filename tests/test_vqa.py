@@ -250,15 +250,26 @@ def test_policy_retention_scores_the_deployed_policy_beside_its_base(bench, tmp_
     assert "neither a policy name" in capsys.readouterr().err
 
 
-def test_policy_retention_reuses_given_base_scores_and_merged_adapters_answer_alike(bench):
+def test_policy_retention_reuses_given_base_scores_and_merged_adapters_answer_alike(bench, monkeypatch):
     from vlm2vla_lab.evaluate import shipped_policies
     from vlm2vla_lab.models import load
 
     run = shipped_policies()["vlm2vla"]
     small = bench.select(range(0, len(bench), 48))
+    from vlm2vla_lab import train
+
     base_long = vqa.minibench_scores({"micro base": load("micro")}, small)
     plain, long_plain = vqa.policy_retention({"vlm2vla": run}, benchmark=small)
+    merged, real = [], train.load_run
+
+    def spy(run, merge=False):
+        model, processor, codec = real(run, merge=merge)
+        merged.append(not hasattr(model, "peft_config"))  # merge_and_unload returns the plain model
+        return model, processor, codec
+
+    monkeypatch.setattr(train, "load_run", spy)
     reused, long_reused = vqa.policy_retention({"vlm2vla": run}, benchmark=small, base_scores=base_long, merge=True)
+    assert merged == [True]  # one policy loaded, its adapter folded in
     assert list(reused.scores.index) == ["base", "vlm2vla"] and set(long_reused.model) == {"base", "vlm2vla"}
     pd.testing.assert_frame_equal(plain.scores, reused.scores)  # merging the adapter changes no answer here
     with pytest.raises(ValueError, match="one model's rows"):
