@@ -1,4 +1,6 @@
 """The mini-internet, MiniBench, both evaluation engines, the lmms-eval plugin, Table 1."""
+import dataclasses
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -274,3 +276,39 @@ def test_policy_retention_reuses_given_base_scores_and_merged_adapters_answer_al
     pd.testing.assert_frame_equal(plain.scores, reused.scores)  # merging the adapter changes no answer here
     with pytest.raises(ValueError, match="one model's rows"):
         vqa.policy_retention({"vlm2vla": run}, benchmark=small, base_scores=long_plain)
+
+
+def test_continuation_items_cut_a_window_of_a_text_into_question_and_answer():
+    import types
+
+    texts = ["one two three four five six seven eight nine ten eleven twelve", "alpha beta gamma", "solo"]
+    scenes = [types.SimpleNamespace(image=np.zeros((2, 2, 3), np.uint8), seed=s) for s in (10, 11)]
+    items = world.continuation_items(texts, 60, scenes, seed=3, min_words=2, max_words=5)
+    assert items == world.continuation_items(texts, 60, scenes, seed=3, min_words=2, max_words=5)  # same seed, same items
+    assert items != world.continuation_items(texts, 60, scenes, seed=4, min_words=2, max_words=5)
+    for k, it in enumerate(items):
+        assert it["question"].startswith("Continue the text: ") and it["answer"]
+        assert (it["category"], it["family"], it["scene_seed"]) == ("web", "continue", 10 + k % 2)
+        window = it["question"][len("Continue the text: "):] + " " + it["answer"]
+        source = next(t for t in texts if window in t or t == "solo")
+        assert len(window.split()) <= 5 or source == "solo"
+        if source != "solo":
+            assert f" {window} " in f" {source} "  # whole words, in the text's order
+    assert {it["answer"] for it in items if it["question"] == "Continue the text: solo"} <= {"solo"}  # a one-word text repeats itself
+    with pytest.raises(ValueError, match="at least one scene"):
+        world.continuation_items(texts, 1, [])
+    with pytest.raises(ValueError, match="min_words"):
+        world.continuation_items(texts, 1, scenes, min_words=6, max_words=5)
+    assert world.continuation_items([], 0, scenes) == []
+
+
+def test_pretraining_takes_extra_items_into_its_corpus(tmp_path):
+    """``pretrain(extra_items=)``: the items join the corpus, so a continued run trains on them."""
+    from vlm2vla_lab.pretrain import PRESETS, pretrain, read_metrics
+
+    cfg = dataclasses.replace(PRESETS["quick"], out_root=str(tmp_path), steps=6, eval_every=100, log_every=3, n_scenes=4)
+    scenes = world.render_scenes(range(4), 64)
+    extra = world.continuation_items(["the cat sat on the mat and looked at the dog for a long time"], 400, scenes, seed=0)
+    plain = read_metrics(pretrain(dataclasses.replace(cfg, name="plain"), seed=0, progress=False))[0].loss.tolist()
+    more = read_metrics(pretrain(dataclasses.replace(cfg, name="more"), seed=0, progress=False, extra_items=extra))[0].loss.tolist()
+    assert plain != more  # the batches hold the extra items (they are most of this small corpus)

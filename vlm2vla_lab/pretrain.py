@@ -398,11 +398,13 @@ def eval_subset(n: int):
 
 
 def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str | os.PathLike | None = None, model=None, processor=None,
-             progress: bool = True, stop_at: int | None = None) -> Path:
+             progress: bool = True, stop_at: int | None = None, extra_items=None) -> Path:
     """Pretrain on the mini-internet; returns the run folder (resumes if it holds a checkpoint).
 
     ``stop_at`` ends this call after that many steps in total (checkpointed), to continue later:
-    a run done in pieces is identical to one done at once. When all ``steps + tune_steps`` are done the
+    a run done in pieces is identical to one done at once. ``extra_items`` (question-answer items with
+    ``image`` and ``scene_seed``, e.g. ``world.continuation_items``) join the corpus; pass the same ones
+    when resuming. With ``model`` (e.g. a loaded base) the run continues that model's training. When all ``steps + tune_steps`` are done the
     model and processor are saved to ``<run>/final`` (loadable with ``models.load``).
     """
     import torch
@@ -429,7 +431,7 @@ def pretrain(config: PretrainConfig | str = "teach", seed: int = 0, out_dir: str
     ckpt, vision_ckpt, metrics = out / "checkpoint.pt", out / "vision_stage.pt", out / "metrics.jsonl"
     run_stage1 = bool(cfg.vision_steps) and not ckpt.exists() and not vision_ckpt.exists()
     scenes = render_scenes(range(cfg.n_scenes), image_size, progress, labels=run_stage1 and not cfg.vision_scenes)
-    data = QADataset(pretraining_items(cfg, scenes, image_size), processor)
+    data = QADataset(pretraining_items(cfg, scenes, image_size) + list(extra_items or ()), processor)
     bench = eval_subset(cfg.eval_items)
     pools = _phase_pools(cfg, data)
 

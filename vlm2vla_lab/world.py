@@ -360,6 +360,32 @@ def text_items(n: int, scenes, seed: int = 0, exclude=()) -> list[dict]:
     return out
 
 
+def continuation_items(texts, n: int, scenes, seed: int = 0, min_words: int = 8, max_words: int = 32) -> list[dict]:
+    """``n`` language-modelling items from ``texts``: a window of up to ``max_words`` words of a text
+    (it starts at least ``min_words`` before the text's end, where the text is that long), cut at a
+    random word, asked as 'Continue the text: <first part>' with the rest as the answer (category
+    ``web``, family ``continue``), each attached to a scene image in turn. This is how plain prose
+    joins a question-answer corpus; which texts it may hold is the caller's rule (the mini-internet:
+    never trajectories, subtask lists or motion plans). Words are split at single spaces."""
+    texts = [str(t).split(" ") for t in texts]
+    if n and not texts:
+        raise ValueError("continuation_items needs at least one text")
+    if n and not len(scenes):
+        raise ValueError("continuation_items needs at least one scene to attach its items to")
+    if not 1 <= min_words <= max_words:
+        raise ValueError(f"need 1 <= min_words <= max_words, got {min_words} and {max_words}")
+    rng, out = np.random.default_rng(seed), []
+    for k in range(n):
+        words = texts[int(rng.integers(len(texts)))]
+        start = int(rng.integers(max(1, len(words) - min_words))) if len(words) > min_words else 0
+        window = words[start : start + int(rng.integers(min_words, max_words + 1))]
+        cut = int(rng.integers(1, max(2, len(window))))
+        sc = scenes[k % len(scenes)]
+        out.append({"question": "Continue the text: " + " ".join(window[:cut]), "answer": " ".join(window[cut:]) or window[-1],
+                    "category": "web", "family": "continue", "language": "en", "image": sc.image, "scene_seed": sc.seed})
+    return out
+
+
 def mini_internet_text(n_scenes: int = 2000, n_text: int = 4000, seed: int = 0) -> list[str]:
     """The text of the mini-internet, as pretraining shows it (questions with their answers about the
     layouts of scene seeds ``seed .. seed + n_scenes``, plain-text questions, ``text_corpus``), from
