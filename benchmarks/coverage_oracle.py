@@ -37,6 +37,27 @@ def oracle_texts(dlan) -> list[str]:
     return sorted({t for r in rows for t in (prompt_text(r), completion_text(r))})
 
 
+def write_figure_tables(arm: str, chunks, long, data_dir: Path = Path("figures/data")):
+    """The committed tables: this arm's chunks by kind of step beside the shipped policy's (from its
+    committed diagnostic items) and the blind baseline; MiniBench of the continued base and its
+    policy beside the shipped base, with what the policy keeps of each."""
+    import pandas as pd
+
+    from vlm2vla_lab.diagnose import chunk_breakdown
+
+    shipped = chunk_breakdown(pd.read_csv(data_dir / "05_policy_diagnostic_items.csv"))
+    table = shipped[["step", "n", "expert_cm", "blind_error_cm", "error_cm", "cosine"]].rename(
+        columns={"error_cm": "shipped_error_cm", "cosine": "shipped_cosine"}).merge(
+        chunks[["step", "error_cm", "cosine"]].rename(columns={"error_cm": f"{arm}_base_error_cm", "cosine": f"{arm}_base_cosine"}), on="step")
+    table.to_csv(data_dir / "05_coverage_oracle_chunks.csv", index=False)
+    scores = long.pivot_table(index="model", columns="category", values="accuracy", sort=False) * 100
+    scores = scores.rename(index={"continued base": f"continued ({arm}) base", arm: f"{arm}-base policy (LoRA 3e-4)"})
+    policy, base = scores.loc[f"{arm}-base policy (LoRA 3e-4)"], scores.loc[f"continued ({arm}) base"]
+    scores.loc["policy kept (% of shipped base)"] = 100 * policy / scores.loc["shipped base"]
+    scores.loc["policy kept (% of continued base)"] = 100 * policy / base
+    scores.round(2).to_csv(data_dir / "05_coverage_oracle_minibench.csv")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arm", choices=("oracle", "control"), required=True)
@@ -44,6 +65,7 @@ def main():
     ap.add_argument("--items", type=int, default=16000, help="oracle continuation items")
     ap.add_argument("--root", default="runs/cov")
     ap.add_argument("--smoke", action="store_true", help="a few steps of each stage, one episode per task")
+    ap.add_argument("--figures", action="store_true", help="also write figures/data/05_coverage_oracle_*.csv (the committed tables)")
     args = ap.parse_args()
 
     import pandas as pd
@@ -91,6 +113,8 @@ def main():
     print(scores.round(1).to_string())
     print(chunks.round(2).to_string(index=False))
     print(diag.table.round(2).to_string(index=False))
+    if args.figures:
+        write_figure_tables(args.arm, chunks, long)
     (out / "summary.json").write_text(json.dumps({"arm": args.arm, "pretrain_run": str(run), "policy": str(policy),
                                                   "minibench_overall": scores["overall"].round(2).to_dict()}, indent=1))
 
