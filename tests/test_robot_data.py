@@ -133,3 +133,67 @@ def test_demonstration_folders_record_their_style(tmp_path):
     assert json.loads((tmp_path / "demos.json").read_text())["styles"] == {"pick_up_carrot": "crisp"}
     with pytest.raises(ValueError, match="style must be one of"):
         generate_demonstrations(["training"], n=1, style="sloppy", progress=False)
+
+
+def test_the_web_family_holds_no_trajectory_step_list_or_plan(dlan24):
+    """``world.web_texts`` (the mini-internet's general prose) never holds a robot action row (four
+    numbers in brackets), a step name, a sentence of D_lan's motion plans about the robot, its gripper
+    or an object, nor a MiniBench question; it is English, and the same seed gives the same texts.
+    Direction clauses in the axis notation ('primarily forward (+dx) and slightly left (+dy)') are
+    general physics prose and may occur: they say nothing about a scene."""
+    from vlm2vla_lab.vqa import load_benchmark
+    from vlm2vla_lab.world import web_texts
+
+    texts = web_texts(3000, seed=0)
+    assert texts == web_texts(3000, seed=0) and texts != web_texts(3000, seed=1)
+    assert len(set(texts)) > 1000, "the family is varied, not a handful of lines"
+    steps = {s.step_description.lower() for t in dlan24 for s in t.steps if " " in s.step_description}  # 'Retract' alone is a word
+    plan_sentences = {p.strip().lower() for t in dlan24 for s in t.steps for p in s.motion_plan.split(". ")
+                      if len(p.split()) > 3 and re.search(r"robot|gripper|the [a-z]+", p.lower())}
+    assert len(steps) > 10 and len(plan_sentences) > 10
+    questions = set(load_benchmark()["question"])
+    number = r"-?\d+(?:\.\d+)?"
+    for text in texts:
+        assert text.isascii(), text
+        assert not re.search(rf"\[\s*{number}\s*,\s*{number}\s*,\s*{number}\s*,\s*{number}\s*\]", text), text
+        low = text.lower()
+        assert not any(s in low for s in steps), text
+        assert not any(p in low for p in plan_sentences), text
+        assert "robot" not in low and text not in questions
+    assert any("[[" in t for t in texts) and any("(+dz)" in t for t in texts) and any("Lift" in t for t in texts)
+
+
+def test_the_web_family_covers_the_words_of_dlan_that_the_scene_questions_never_use(dlan24):
+    """Measured on D_lan's policy rows: of their token occurrences, the scene questions and facts never
+    show about a third; with the web family, almost none stay unread."""
+    from collections import Counter
+
+    from vlm2vla_lab.models import load
+    from vlm2vla_lab.sft import build_examples, completion_text, prompt_text
+    from vlm2vla_lab.world import mini_internet_text, web_texts
+
+    tok = load("micro")[1].tokenizer
+    ids = lambda texts: [i for t in texts for i in tok(t, add_special_tokens=False)["input_ids"]]  # noqa: E731
+    rows = build_examples(dlan24, pil=False, kinds=("subtask", "motion", "action"))
+    used = Counter(ids(prompt_text(r) + " " + completion_text(r) for r in rows))
+    seen = set(ids(mini_internet_text(n_scenes=500, n_text=1000)))
+    web = set(ids(web_texts(4000, seed=0)))
+    unread = lambda known: sum(c for i, c in used.items() if i not in known) / sum(used.values())  # noqa: E731
+    before, after = unread(seen), unread(seen | web)
+    assert before > 0.25 and after < 0.03, (before, after)
+
+
+def test_pretraining_reads_the_web_family_when_asked():
+    from dataclasses import replace
+
+    from vlm2vla_lab.pretrain import PRESETS, pretraining_items
+    from vlm2vla_lab.world import render_scenes
+
+    cfg = replace(PRESETS["quick"], n_scenes=8)
+    scenes = render_scenes(range(8), 16)
+    plain = pretraining_items(cfg, scenes, 16)
+    items = pretraining_items(replace(cfg, web_items=40), scenes, 16)
+    web = [it for it in items if it["family"] == "continue"]
+    assert len(items) == len(plain) + 40 and len(web) == 40
+    assert all(it["question"].startswith("Continue the text: ") and it["answer"] for it in web)
+    assert not any(it["family"] == "continue" for it in plain)

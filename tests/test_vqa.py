@@ -309,6 +309,19 @@ def test_pretraining_takes_extra_items_into_its_corpus(tmp_path):
     cfg = dataclasses.replace(PRESETS["quick"], out_root=str(tmp_path), steps=6, eval_every=100, log_every=3, n_scenes=4)
     scenes = world.render_scenes(range(4), 64)
     extra = world.continuation_items(["the cat sat on the mat and looked at the dog for a long time"], 400, scenes, seed=0)
-    plain = read_metrics(pretrain(dataclasses.replace(cfg, name="plain"), seed=0, progress=False))[0].loss.tolist()
-    more = read_metrics(pretrain(dataclasses.replace(cfg, name="more"), seed=0, progress=False, extra_items=extra))[0].loss.tolist()
-    assert plain != more  # the batches hold the extra items (they are most of this small corpus)
+    plain_run = pretrain(dataclasses.replace(cfg, name="plain"), seed=0, progress=False)
+    more_run = pretrain(dataclasses.replace(cfg, name="more"), seed=0, progress=False, extra_items=extra)
+    assert read_metrics(plain_run)[0].loss.tolist() != read_metrics(more_run)[0].loss.tolist()
+    # the extra items are most of this small corpus: the run that read them fits their answers better
+    import torch
+
+    from vlm2vla_lab.models import load
+    from vlm2vla_lab.pretrain import QADataset
+
+    def loss_on_extra(run):
+        model, processor = load(str(run / "final"))
+        data = QADataset(extra[:16], processor)
+        with torch.no_grad():
+            return float(model(**data.batch(list(range(16)))).loss)
+
+    assert loss_on_extra(more_run) < loss_on_extra(plain_run) - 0.1

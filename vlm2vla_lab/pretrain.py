@@ -90,6 +90,10 @@ class PretrainConfig:
     # extra image-independent text questions (world.text_items) beside the scene items: the plain-text
     # share of the mini-internet, where copying and comparing numbers is learned (0: none)
     text_items: int = 0
+    # web texts (world.web_texts: Python lists, headlines, physics and everyday prose) read as
+    # 'Continue the text' items (world.continuation_items): the words of the paper's prompts that the
+    # scene questions never use (0: none, as in the shipped base)
+    web_items: int = 0
     eval_every: int = 500
     eval_items: int = 280  # MiniBench items (every k-th, so all categories) scored at each evaluation
     checkpoint_every: int = 500
@@ -353,13 +357,17 @@ def _phase_pools(cfg: PretrainConfig, data: QADataset) -> list:
 
 
 def pretraining_items(cfg: PretrainConfig, scenes, image_size: int) -> list[dict]:
-    """The corpus of a run: the scene items of ``world.corpus_items`` and ``cfg.text_items`` extra text
-    questions. With extra text, MiniBench's number-comparison questions (``world.SKILL_FAMILIES``;
+    """The corpus of a run: the scene items of ``world.corpus_items``, ``cfg.web_items`` continuations of
+    ``world.web_texts`` and ``cfg.text_items`` extra text questions. With extra text, MiniBench's number-comparison questions (``world.SKILL_FAMILIES``;
     the question alone fixes the answer) are dropped from both, so the benchmark tests the skill."""
     from .vqa import load_benchmark
     from .world import SKILL_FAMILIES, corpus_items, text_items
 
     items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, scenes=scenes)
+    if cfg.web_items:
+        from .world import continuation_items, web_texts
+
+        items += continuation_items(web_texts(max(1, cfg.web_items // 4), seed=2), cfg.web_items, scenes, seed=3)
     if not cfg.text_items:
         return items
     bench = load_benchmark().select_columns(["question", "family"])

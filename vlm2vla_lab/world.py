@@ -362,7 +362,8 @@ def text_items(n: int, scenes, seed: int = 0, exclude=()) -> list[dict]:
 
 def continuation_items(texts, n: int, scenes, seed: int = 0, min_words: int = 8, max_words: int = 32) -> list[dict]:
     """``n`` language-modelling items from ``texts``: a window of up to ``max_words`` words of a text
-    (it starts at least ``min_words`` before the text's end, where the text is that long), cut at a
+    (in a text longer than ``min_words`` words it starts at least ``min_words + 1`` words before the
+    text's end), cut at a
     random word, asked as 'Continue the text: <first part>' with the rest as the answer (category
     ``web``, family ``continue``), each attached to a scene image in turn. This is how plain prose
     joins a question-answer corpus; which texts it may hold is the caller's rule (the mini-internet:
@@ -411,3 +412,146 @@ def text_corpus() -> list[str]:
     for card, word in CARD_WORDS.items():
         lines.append(f"The card with {card} has the word {word} printed on it.")
     return lines
+
+
+# -- the web family: plain prose in the words a web-scale corpus holds -------------------------------
+# Measured (docs/policy_diagnostic.md, 'Is it the language?'): the scene questions and facts above use
+# 232 token types; D_lan's prompts and targets use 272, and 37% of their occurrences are of types the
+# mini-internet never shows (title case, nested Python lists, 'primarily', 'downward', 'concise', ...).
+# A real VLM has read all of them in unrelated text. The family below writes such text: programming
+# notes with Python lists, headlines in title case, physics prose with the axis notation, writing
+# advice. It never holds a robot's trajectory (no row of four numbers), a list of steps, or a plan for
+# a gripper: ``tests/test_vqa.py`` asserts it.
+
+_WEB_OBJECTS = sorted(NAMES) + ["pot", "pan", "plate", "sink", "bowl", "cup", "towel", "cloth", "lid", "kettle"]
+_WEB_MOVERS = ("ball", "drone", "kite", "toy car", "boat", "cart", "bird", "puck", "sled", "elevator", "balloon", "train")
+_WEB_AXES = {"x": ("forward", "backward"), "y": ("left", "right"), "z": ("upward", "downward")}
+_WEB_TITLE = {  # headline templates; {O} an object in title case, {P} a plural noun in title case
+    "Lift": ("Lift Your Mood With {O} Soup", "Lift the Lid Slowly: Why Steam Burns", "How to Lift Heavy Boxes Without Back Pain"),
+    "Lower": ("Lower the Heat Before the {O} Burns", "Lower Prices on {P} This Week", "Lower Your Voice in the Library"),
+    "Grasp": ("Grasp the Basics of Python Lists", "Grasp the Handle, Not the {O}", "Students Grasp New Ideas Faster With Pictures"),
+    "Release": ("Release Notes for Version {n}.{m}", "Release the Brake Before You Drive", "Catch and Release: A Fishing Guide"),
+    "Retract": ("How to Retract a Comment Online", "Cats Retract Their Claws When They Relax", "Retract the Antenna Before Storage"),
+    "Move": ("Move Fast, Cook Slow", "Move the Meeting to Friday", "Why {P} Move Left in the Wind"),
+    "Above": ("Above the Clouds: A Pilot's Diary", "The Shelf Above the {O}", "Rise Above the Noise"),
+    "Down": ("Slow Down and Taste the {O}", "Count Down to the New Year", "Down by the River"),
+    "High": ("High Tide, Low Tide", "The High Shelf in the Kitchen", "A High {O} Harvest"),
+    "Left": ("Turn Left at the {O} Stand", "Left Behind: A Short Story", "Who Is Left in the Race?"),
+    "Pot": ("One Pot Pasta for Busy Nights", "The Pot and the Sink: Kitchen Hygiene", "A Pot of Green Pepper Stew"),
+    "Sink": ("Sink or Swim: Learning to Code", "Fix a Slow Kitchen Sink", "Why Some {P} Sink and Others Float"),
+}
+_WEB_ADVICE = (
+    "Be concise and do not skip steps when you describe a recipe.",
+    "Give your output as a list, and be specific about each item.",
+    "Provide accurate, specific reasoning before you give the answer.",
+    "Based on the current state of the project, describe the remaining work.",
+    "Here is an example of a good summary: it is short, specific and accurate.",
+    "Start with the overall task, then break it into sub-tasks that are each easy to check.",
+    "A high-level plan says what to do; a low-level plan says exactly how.",
+    "You must read the question twice. Do not guess what is required.",
+    "Describe the image in one sentence, then give your reasoning.",
+    "When you are programming, take the time to name each variable well.",
+    "PROVIDE ONLY THE ANSWER. Example format: a single word.",
+    "Given the data, what is the overall trend? Be concise.",
+    "This sequence of numbers is sorted; that one is not.",
+    "Your code should print the list and nothing else.",
+)
+_WEB_FACTS = (
+    "A 4-DoF arm has four degrees of freedom; a human arm has seven DoF.",
+    "In Python, a list of lists is a simple way to store a table of numbers.",
+    "The python programming language uses square brackets for lists.",
+    "A translation moves every point of a shape by the same amount; a rotation turns it.",
+    "The state of a system is what you need to know to predict what it does next.",
+    "A sink drains through a trap that stays full of water.",
+    "A pot is deeper than a pan, and a plate is flatter than a bowl.",
+    "On a map, the top is usually north, so moving up the page is moving north.",
+    "Primarily a fishing town, the village (population about 900) also grows carrots.",
+    "Read the PYTHON LIST TUTORIAL: how to make, sort and print a list, starting from an empty one.",
+    "The verb 'put' is short; so is 'set'. The matrix [[1, 0], [0, 1]] is the identity.",
+    "Good spatial sense helps: bring the map, carry a torch, close the gate (and lock it), and say \"thanks\".",
+    "Spatial reasoning is the skill of thinking about where things are (and where they will be).",
+    "The word \"grip\" means a firm hold; \"gripper\" is a tool that grips.",
+    "The Gripper Glove: a review of gloves for gardening (and for climbing).",
+    "Most actions needed to complete a form are simple: read it, fill it in, sign it.",
+    "Starting from the station, walk north for ten minutes.",
+    "The recipe's key': use fresh tomatoes.",
+    "A Yellow Banana Cake (with lemon) is easy to bake.",
+)
+_WEB_EVERYDAY = (  # people, birds and machines doing things: the verbs and prepositions of everyday prose
+    "Hold the cup with both hands until the tea cools.",
+    "Close the lid while the water boils, then open it and let the steam out.",
+    "A crane can raise a load and lower it onto a truck.",
+    "The bird will descend directly onto the branch between two leaves.",
+    "A climber's fingers surround each hold almost without thinking.",
+    "The bridge clears the river by ten metres.",
+    "A good grip needs dry fingers; a wet grip changes with every move.",
+    "Move the chair away from the fire to a safe position.",
+    "Put the book onto the shelf below the window.",
+    "Carry the bowl to the table and set it down gently.",
+    "The cat sits on the mat while the dog sleeps.",
+    "Bring a coat: it will be cold, and the rain has already started.",
+    "A significant change needs a reason; a small one needs only a note.",
+    "Close the door. Open the window. Let the air in.",
+    "If you grasp the idea, you will succeed at the exercise.",
+)
+
+
+def _num(rng) -> str:
+    places = int(rng.integers(1, 4))
+    scale = (0.02, 0.5, 3.0)[int(rng.integers(3))] if places == 3 else (0.5, 3.0)[int(rng.integers(2))]
+    return repr(round(float(rng.normal(0, scale)), places)).replace("-0.0", "0.0")
+
+
+def _web_text(kind: int, rng) -> str:
+    pick = lambda seq: seq[int(rng.integers(len(seq)))]  # noqa: E731
+    obj = pick(_WEB_OBJECTS)
+    if kind == 0:  # a programming note with a nested list of numbers (rows of 2, 3, 5 or 6: never an action's 4)
+        width, rows = pick((2, 3, 5, 6)), int(rng.integers(1, 5))
+        table = "[" + ", ".join("[" + ", ".join(_num(rng) for _ in range(width)) + "]" for _ in range(rows)) + "]"
+        name = pick(("readings", "scores", "prices", "weights", "samples", "points"))
+        return pick((f"In Python, the {name} can be stored as a list of lists: {table}. Each inner list is one row.",
+                     f"Example format: {table}. This is a list of {rows} rows of {width} numbers each.",
+                     f"The script prints {table}, the {name} of the {obj} shop, one list per day."))
+    if kind == 1:  # a list of names, titles or words in Python notation
+        names = [" ".join(w.capitalize() for w in pick(_WEB_OBJECTS).split()) for _ in range(int(rng.integers(2, 6)))]
+        listed = "[" + ", ".join(f"'{n}'" for n in names) + "]"
+        return pick((f"The shopping list is {listed}.", f"In Python: items = {listed}. The list has {len(names)} items.",
+                     f"She typed {listed} and the program sorted it.", f"The menu lists: {listed}."))
+    if kind == 2:  # a headline in title case, with a sentence of the article
+        word = pick(sorted(_WEB_TITLE))
+        title = pick(_WEB_TITLE[word]).format(O=" ".join(w.capitalize() for w in obj.split()),
+                                               P=pick(("Carrots", "Boats", "Leaves", "Stones", "Prices", "Birds")),
+                                               n=int(rng.integers(1, 9)), m=int(rng.integers(0, 20)))
+        return pick((f"Headline: {title}.", f"The article '{title}' was read by many people.",
+                     f"{title}. A short guide for the home.", f"Chapter {int(rng.integers(1, 20))}: {title}"))
+    if kind == 3:  # physics prose in the axis notation
+        mover = pick(_WEB_MOVERS)
+        axes = [a for a in "xyz" if rng.random() < 0.6] or [pick("xyz")]
+        parts = []
+        for a in axes:
+            i = int(rng.integers(2))
+            parts.append(f"{_WEB_AXES[a][i]} ({'+-'[i]}d{a})")
+        main, rest = parts[0], parts[1:]
+        text = f"A {mover} that moves primarily {main}" + (f" and slightly {' and '.join(rest)}" if rest else "") + " has a simple path."
+        steady = [a for a in "xyz" if a not in axes]
+        if steady:
+            text += f" Its movement stays level in d{steady[0]}, and its speed remains about the same."
+        return text + pick((" This translation requires no rotation.", " Friction slows it down.", " The wind pushes it.", ""))
+    if kind == 4:
+        return pick(_WEB_ADVICE) + " " + pick(_WEB_ADVICE)
+    if kind == 5:
+        return pick(_WEB_FACTS) + " " + pick(_WEB_ADVICE)
+    return pick(_WEB_EVERYDAY) + " " + pick(_WEB_EVERYDAY)
+
+
+WEB_KINDS = 7
+
+
+def web_texts(n: int, seed: int = 0) -> list[str]:
+    """``n`` short web texts (seeded): programming notes with Python lists, lists of names, headlines in
+    title case, physics prose in the axis notation, writing advice and facts. Plain English prose of the
+    kinds a web corpus holds, written so that the words of the paper's prompts are not new to the base;
+    never a robot trajectory, subtask list or motion plan. Pretraining reads them as
+    ``continuation_items`` (``PretrainConfig.web_items``)."""
+    rng = np.random.default_rng(seed)
+    return [_web_text(k % WEB_KINDS, rng) for k in range(n)]
