@@ -67,7 +67,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arm", choices=("oracle", "control", "web"), required=True)
     ap.add_argument("--steps", type=int, default=1500, help="further pretraining steps of the shipped base")
-    ap.add_argument("--items", type=int, default=16000, help="oracle continuation items")
+    ap.add_argument("--items", type=int, default=16000, help="continuation items of the oracle arm (D_lan text) or of the web arm (web texts)")
     ap.add_argument("--stage-repeats", type=int, default=1,
                     help="the policy's own rows (subtask, motion, action) this many times per epoch (PolicyRecipe.stage_repeats)")
     ap.add_argument("--root", default="runs/cov")
