@@ -29,8 +29,63 @@ def test_notebook_runs_in_quick_preset(path, tmp_path):
         data = tmp_path / "data" / image.stem
         assert data.with_suffix(".csv").exists() or data.with_suffix(".json").exists(), image.name
     WRITTEN[path.stem] = {p.name for p in images}
+    if path.stem.startswith("02_"):
+        assert_one_trajectory_per_walkthrough(tmp_path / "data")
     missing = WRITTEN[path.stem] - gallery()
     assert not missing, f"{path.name} writes {sorted(missing)}, which the README's gallery does not show"
+
+
+def walkthrough_trajectories(data_dir: Path) -> dict[str, set[str]]:
+    """Notebook 02's figure data that name the trajectory they show: file -> the trajectory ids in it."""
+    import json
+
+    import pandas as pd
+
+    named = {}
+    for name in ("02_trajectory_frames.json", "02_rule_segmentation.json"):
+        named[name] = {json.loads((data_dir / name).read_text()).get("trajectory_id")}
+    for name in ("02_trajectory_actions.csv", "02_merge_counts.csv"):
+        named[name] = set(pd.read_csv(data_dir / name)["trajectory_id"]) if "trajectory_id" in pd.read_csv(data_dir / name) else {None}
+    return named
+
+
+def assert_one_trajectory_per_walkthrough(data_dir: Path):
+    """Notebook 02's walkthrough figures all show the one trajectory it follows, with its own steps."""
+    import json
+
+    import pandas as pd
+
+    named = walkthrough_trajectories(data_dir)
+    ids = set().union(*named.values())
+    assert len(ids) == 1 and None not in ids, named
+    segmentation = json.loads((data_dir / "02_rule_segmentation.json").read_text())
+    counts = pd.read_csv(data_dir / "02_merge_counts.csv")
+    assert counts["subtask"].tolist() == segmentation["steps"], "the merge counts are not the walkthrough trajectory's subtasks"
+    assert len(pd.read_csv(data_dir / "02_trajectory_actions.csv")) == counts["raw actions"].sum()
+
+
+def test_the_committed_walkthrough_figures_show_one_trajectory():
+    """The committed notebook-02 figures (``make figures``) agree on the trajectory they show."""
+    assert_one_trajectory_per_walkthrough(ROOT / "figures" / "data")
+
+
+def test_the_walkthrough_check_catches_a_shadowed_trajectory(tmp_path):
+    """The check fails on what notebook 02 once wrote: merge counts of another demonstration's steps."""
+    import json
+
+    import pandas as pd
+
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "02_trajectory_frames.json").write_text(json.dumps({"trajectory_id": "a", "frames": [0]}))
+    (data / "02_rule_segmentation.json").write_text(json.dumps({"trajectory_id": "a", "steps": ["Grasp the Spoon"]}))
+    pd.DataFrame({"dx": [0.0], "trajectory_id": "a"}).to_csv(data / "02_trajectory_actions.csv", index=False)
+    pd.DataFrame({"trajectory_id": ["a"], "subtask": ["Grasp the Green Pepper"], "raw actions": [1]}).to_csv(data / "02_merge_counts.csv", index=False)
+    with pytest.raises(AssertionError, match="subtasks"):
+        assert_one_trajectory_per_walkthrough(data)
+    pd.DataFrame({"trajectory_id": ["b"], "subtask": ["Grasp the Spoon"], "raw actions": [1]}).to_csv(data / "02_merge_counts.csv", index=False)
+    with pytest.raises(AssertionError):
+        assert_one_trajectory_per_walkthrough(data)
 
 
 @pytest.mark.notebook

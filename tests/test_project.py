@@ -37,6 +37,44 @@ def test_notebooks_have_title_goal_expected_result_and_config_cell():
         assert any("".join(c["source"]).startswith("# CONFIG") for c in cells if c["cell_type"] == "code"), f"{path.name}: needs a CONFIG cell"
 
 
+def test_each_notebook_has_one_papermill_parameters_cell_of_inputs_only():
+    """One cell tagged ``parameters`` (papermill's convention) per notebook: PRESET and SEED and the
+    user's other choices, assigned as constants; everything computed from them comes after it."""
+    import ast
+
+    for path in sorted((ROOT / "notebooks").glob("[0-9][0-9]*.ipynb")):
+        cells = [c for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code"]
+        tagged = [c for c in cells if "parameters" in c.get("metadata", {}).get("tags", [])]
+        assert len(tagged) == 1, f"{path.name}: {len(tagged)} cells tagged 'parameters'"
+        tree = ast.parse("".join(tagged[0]["source"]))
+        names = [t.id for node in tree.body if isinstance(node, ast.Assign) for t in node.targets]
+        assert names[:2] == ["PRESET", "SEED"], f"{path.name}: the parameters cell assigns {names}"
+        for node in tree.body:
+            assert isinstance(node, (ast.Assign, ast.ImportFrom, ast.Import)), f"{path.name}: the parameters cell only assigns inputs"
+            if isinstance(node, ast.Assign) and node.targets[0].id != "PRESET":
+                assert isinstance(node.value, ast.Constant), f"{path.name}: {node.targets[0].id} is derived; move it below the parameters cell"
+
+
+@pytest.mark.notebook
+def test_papermill_sets_a_notebooks_preset_and_seed(tmp_path, monkeypatch):
+    """``papermill notebooks/02_... out.ipynb -p PRESET quick`` runs, and the values reach the notebook."""
+    import pandas as pd
+    import papermill
+
+    monkeypatch.setenv("VLM2VLA_FIGURES_DIR", str(tmp_path / "figures"))
+    monkeypatch.setenv("VLM2VLA_PRESET", "teach")  # papermill's value must win over the environment's
+    out = tmp_path / "02.ipynb"
+    papermill.execute_notebook(str(ROOT / "notebooks" / "02_relabeling_walkthrough.ipynb"), str(out), parameters={"PRESET": "quick", "SEED": 1},
+                               cwd=str(ROOT / "notebooks"), kernel_name="python3", progress_bar=False)
+    cells = json.loads(out.read_text())["cells"]
+    injected = [c for c in cells if "injected-parameters" in c["metadata"].get("tags", [])]
+    assert len(injected) == 1 and "PRESET = \"quick\"" in "".join(injected[0]["source"])
+    text = "".join("".join(o.get("text", "")) for c in cells for o in c.get("outputs", []) if o.get("output_type") == "stream")
+    assert "over 20 trajectories" in text  # the quick preset's N_SCORED
+    scores = pd.read_csv(tmp_path / "figures" / "data" / "02_segmentation_scores.csv")
+    assert len(scores) == 20
+
+
 def test_environment_yml_lists_the_same_dependencies_as_pyproject():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     wanted = {_name(r) for r in project["dependencies"]}

@@ -102,6 +102,70 @@ def test_grasp_needs_the_object_between_the_fingers(carrot_env):
     assert get_task("pick_up_carrot").score(carrot_env.episode) < 1.0
 
 
+# --- gymnasium conventions ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("task", [*TASKS, "training"])
+def test_every_task_is_registered_and_passes_gymnasiums_check_env(task):
+    import warnings
+
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    from vlm2vla_lab.sim import ENV_IDS
+
+    env = gym.make(ENV_IDS[task], image_size=32)
+    assert env.unwrapped.task.name == task and env.unwrapped.render_mode == "rgb_array"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    assert [str(w.message) for w in caught if "gymnasium" in w.filename] == []
+    obs, _ = env.reset(seed=0)
+    assert obs["image"].shape == (32, 32, 3) and env.render().shape == (32, 32, 3)
+    env.close()
+
+
+def test_gym_make_builds_the_same_episode_as_make_env():
+    import gymnasium as gym
+
+    a = gym.make("vlm2vla_lab/PickUpCarrot-v0", image_size=32)
+    obs_a, info_a = a.reset(seed=5)
+    b = make_env("pick_up_carrot", seed=5, image_size=32)
+    obs_b, _, _, _, info_b = b.step([0, 0, 0, 1.0])
+    obs_a, _, _, _, info_a = a.step([0, 0, 0, 1.0])
+    np.testing.assert_array_equal(obs_a["image"], obs_b["image"])
+    assert info_a["trial"].variant == info_b["trial"].variant
+
+
+def test_the_reward_is_the_change_of_the_rubric_score():
+    """Per step, the reward is what the step added to the score; an episode's rewards sum to it."""
+    env = KitchenEnv("pick_up_carrot", image_size=32, render=False)
+    rewards, scores = [], []
+    original = env.step
+
+    def recording(action):
+        out = original(action)
+        rewards.append(out[1])
+        scores.append(out[4]["score"])
+        return out
+
+    env.step = recording
+    traj = run_expert(env, seed=0)
+    assert traj.metadata["success"] and scores[-1] == traj.metadata["score"] == 1.0
+    assert sum(rewards) == pytest.approx(scores[-1])
+    np.testing.assert_allclose(np.cumsum(rewards), scores)
+    assert sum(r > 0 for r in rewards) >= 2 and rewards.count(0.0) > len(rewards) // 2  # partial credit, not the score repeated
+
+
+def test_render_mode_none_renders_nothing_and_a_bad_mode_is_refused():
+    from vlm2vla_lab.errors import UserInputError
+
+    env = KitchenEnv("pick_up_carrot", image_size=32, render_mode=None)
+    env.reset(seed=0)
+    assert env.render() is None
+    with pytest.raises(UserInputError, match="render_mode"):
+        KitchenEnv("pick_up_carrot", image_size=32, render_mode="human")
+
+
 # --- the expert --------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("task", [*TASKS, "training"])

@@ -155,3 +155,10 @@ def preset() -> str:
     if value not in PRESETS:
         raise ValueError(f"VLM2VLA_PRESET must be one of {PRESETS}, got {value!r}")
     return value
+
+
+def check_preset(value) -> str:
+    """``value`` if it names a preset (a notebook's PRESET, also when papermill's ``-p PRESET`` set it)."""
+    if value not in PRESETS:
+        raise ValueError(f"PRESET must be one of {PRESETS}, got {value!r}")
+    return value

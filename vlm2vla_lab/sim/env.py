@@ -54,8 +54,10 @@ class KitchenEnv(gym.Env):
     """One task of the mini-kitchen. Build with ``make_env``.
 
     Observation: dict ``image`` (H, W, 3) uint8 from the robot-right camera, ``ee_pos`` (3,) metres,
-    ``gripper`` (1,) finger opening in [0, 1] (1 open). The reward is the task's (non-planning)
-    partial-credit score so far; ``terminated`` is full success. ``info``: ``instruction``,
+    ``gripper`` (1,) finger opening in [0, 1] (1 open). The reward of a step is the change of the
+    task's (non-planning) partial-credit rubric score (App. C.1) that the step made, so the rewards of
+    an episode sum to its final score; ``info['score']`` is the score so far and ``terminated`` is
+    full success. ``render_mode`` is ``'rgb_array'`` (``render()`` returns the camera image) or None. ``info``: ``instruction``,
     ``objects`` (name -> position), ``object_poses`` (name -> [x, y, z, qw, qx, qy, qz]),
     ``containers``, ``cards``, ``contacts`` (objects a finger touches now),
     ``grasped`` (name or None), ``touching_counter``, ``touching_wall``, ``episode`` (the
@@ -64,8 +66,13 @@ class KitchenEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    def __init__(self, task="pick_up_carrot", image_size: int = 128, safety_filter: bool = True, max_steps: int | None = None, render: bool = True):
+    def __init__(self, task="pick_up_carrot", image_size: int = 128, safety_filter: bool = True, max_steps: int | None = None, render: bool = True,
+                 render_mode: str | None = "rgb_array"):
         import mujoco
+
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise UserInputError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
 
         self.mj = mujoco
         self.task = get_task(task)
@@ -109,7 +116,8 @@ class KitchenEnv(gym.Env):
         self.observation_space = spaces.Dict(
             {
                 "image": spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8),
-                "ee_pos": spaces.Box(-np.inf, np.inf, (3,), np.float64),
+                # the grasp point tracks a target clipped to the workspace; 10 cm of slack for tracking
+                "ee_pos": spaces.Box(np.array([WORKSPACE[k][0] - 0.1 for k in "xyz"]), np.array([WORKSPACE[k][1] + 0.1 for k in "xyz"]), (3,), np.float64),
                 "gripper": spaces.Box(0.0, 1.0, (1,), np.float64),
             }
         )
@@ -189,6 +197,7 @@ class KitchenEnv(gym.Env):
         self.episode = Episode(self.task.name, self.trial.instruction, target=self.trial.target, seed=seed)
         self._rest_z = {n: self._obj_pos(n)[2] for n in lay.objects}
         self._approach_ref = {n: np.linalg.norm(self._ee() - self._obj_pos(n)) for n in lay.objects}
+        self._score = float(self.task.score(self.episode))
         obs, info = self._observe()
         return obs, info
 
@@ -248,7 +257,10 @@ class KitchenEnv(gym.Env):
         obs, info = self._observe()
         terminated = bool(self.task.success(self.episode))
         truncated = self._t >= self.max_steps
-        return obs, float(self.task.score(self.episode)), terminated, truncated, info
+        score = float(self.task.score(self.episode))
+        reward, self._score = score - self._score, score
+        info["score"] = score
+        return obs, reward, terminated, truncated, info
 
     # --- grasping -------------------------------------------------------------------------
     def _attach(self, name):
@@ -294,8 +306,13 @@ class KitchenEnv(gym.Env):
                     ep.placed_in.pop(n, None)
 
     # --- observation --------------------------------------------------------------------------
-    def render(self) -> np.ndarray:
-        """The robot-right camera image, (image_size, image_size, 3) uint8."""
+    def render(self) -> np.ndarray | None:
+        """The robot-right camera image, (image_size, image_size, 3) uint8 (None when ``render_mode`` is None)."""
+        if self.render_mode is None:
+            return None
+        return self._camera()
+
+    def _camera(self) -> np.ndarray:
         if self._renderer is None:
             self._renderer = self.mj.Renderer(self.model, self.image_size, self.image_size)
         self._renderer.update_scene(self.data, camera="robot_right")
@@ -318,7 +335,7 @@ class KitchenEnv(gym.Env):
         left, right, hand, counter, wall = self._contacts()
         fingers = np.mean([self.data.qpos[q] for q in self._finger_q]) / FINGER_OPEN
         obs = {
-            "image": self.render() if self.render_images else np.zeros((self.image_size, self.image_size, 3), np.uint8),
+            "image": self._camera() if self.render_images else np.zeros((self.image_size, self.image_size, 3), np.uint8),
             "ee_pos": self._ee(),
             "gripper": np.array([float(np.clip(fingers, 0, 1))]),
         }
@@ -335,6 +352,7 @@ class KitchenEnv(gym.Env):
             "episode": self.episode,
             "trial": self.trial,
             "target_pos": self._target.copy(),
+            "score": self._score,
         }
         return obs, info
 
