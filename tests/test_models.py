@@ -157,3 +157,15 @@ def test_smollm2_loads_from_the_packaged_gguf():
     assert 130e6 < sum(p.numel() for p in model.parameters()) < 140e6
     answer = generate(model, tok, "Complete: one, two, three, four,", max_new_tokens=4)
     assert isinstance(answer, str) and answer  # a real pretrained model answers with text
+
+
+def test_loading_a_small_checkpoint_shows_no_progress_bar_and_leaves_the_setting_as_it_was(capsys):
+    """A bar that is gone a moment later leaves a dead widget in a notebook; big checkpoints keep theirs."""
+    from transformers.utils import logging as hf_logging
+
+    from vlm2vla_lab.models import load
+
+    assert hf_logging.is_progress_bar_enabled()
+    load("micro")
+    assert "Loading weights" not in capsys.readouterr().err
+    assert hf_logging.is_progress_bar_enabled()

@@ -75,21 +75,55 @@ def test_papermill_sets_a_notebooks_preset_and_seed(tmp_path, monkeypatch):
     assert len(scores) == 20
 
 
-def test_environment_yml_lists_the_same_dependencies_as_pyproject():
+def _environment_yml():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("environment_yml", ROOT / "requirements" / "environment_yml.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_environment_yml_installs_the_tested_versions_of_pyproject_dependencies():
+    """environment.yml is what ``make constraints`` writes: every direct dependency of [all] at its pin."""
+    env_yml = _environment_yml()
+    assert (ROOT / "environment.yml").read_text() == env_yml.render(), "environment.yml is out of date: run make constraints"
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     wanted = {_name(r) for r in project["dependencies"]}
-    for group, reqs in project["optional-dependencies"].items():
-        wanted |= {_name(r) for r in reqs if not r.startswith("vlm2vla-lab")}
+    for group in ("sim", "train", "eval", "llm", "notebooks", "dev"):
+        wanted |= {_name(r) for r in project["optional-dependencies"][group]}
     env = yaml.safe_load((ROOT / "environment.yml").read_text())
     pip = next(d for d in env["dependencies"] if isinstance(d, dict))["pip"]
-    have = {_name(r) for r in pip if not r.startswith("-e")}
-    assert wanted - have == set(), f"missing from environment.yml: {sorted(wanted - have)}"
-    assert have - wanted == set(), f"in environment.yml but not pyproject.toml: {sorted(have - wanted)}"
+    have = {_name(r): r.split("==", 1)[1] for r in pip if "==" in r}
+    assert set(have) == wanted, (sorted(wanted - set(have)), sorted(set(have) - wanted))
+    pins = env_yml.pins()
+    assert all(pins[n].split("+")[0] == v for n, v in have.items()), "environment.yml and the constraints disagree"
+    # the step pip cannot express in a conda file is the Makefile's own
+    makefile = (ROOT / "Makefile").read_text()
+    assert f"--no-deps {' '.join(env_yml.NO_DEPS)}" in makefile and f"--no-deps {' '.join(env_yml.NO_DEPS)}" in (ROOT / "environment.yml").read_text()
+
+
+def test_constraints_are_a_lock_with_a_reason_for_every_pin_within_pyprojects_floors():
+    from packaging.requirements import Requirement
+    from packaging.version import Version
+
+    lines = [line for line in (ROOT / "requirements" / "constraints.txt").read_text().splitlines() if line and not line.startswith("#")]
+    assert "make constraints" in (ROOT / "requirements" / "constraints.txt").read_text()  # generated, not frozen by hand
+    assert all("# via" in line for line in lines), [line for line in lines if "# via" not in line][:3]
+    pins = _environment_yml().pins()
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    reqs = [Requirement(r) for r in project["dependencies"]]
+    reqs += [Requirement(r) for g, rs in project["optional-dependencies"].items() if g not in ("all", "gpu") for r in rs]
+    for req in reqs:
+        assert Version(pins[_name(req.name)]) in req.specifier, f"{req} but {pins[_name(req.name)]} is pinned"
+    assert project["requires-python"] == ">=3.11"
+    assert "jsonschema" not in {_name(r) for g in project["optional-dependencies"].values() for r in g}  # never imported by the code
+    assert any(_name(r) == "deepspeed" for r in project["optional-dependencies"]["gpu"])
 
 
 def test_constraints_pin_torch_and_exclude_torchvision():
-    lines = (ROOT / "requirements" / "constraints.txt").read_text().splitlines()
-    assert "torch==2.13.0" in lines
+    lines = [line.split("#")[0].strip() for line in (ROOT / "requirements" / "constraints.txt").read_text().splitlines()]
+    assert any(line.startswith("torch==2.13.0") for line in lines)
     assert not any(line.lower().startswith("torchvision") for line in lines)
     import torch
 
@@ -143,10 +177,10 @@ def test_the_pinned_stack_is_what_is_installed():
     """make setup installs exactly the constraints' versions of the stack later issues build on."""
     from importlib.metadata import version
 
-    pins = dict(line.split("==") for line in (ROOT / "requirements" / "constraints.txt").read_text().splitlines() if "==" in line)
-    for pkg in ("transformers", "trl", "peft", "datasets", "mujoco", "lmms_eval", "filelock", "accelerate", "jupyterlab", "ipywidgets"):
-        key = next(k for k in pins if k.lower().replace("_", "-") == pkg.replace("_", "-"))
-        assert version(key) == pins[key], pkg
+    env_yml = _environment_yml()
+    pins = {**env_yml.pins(), **dict(r.split("==") for r in env_yml.NO_DEPS)}  # the --no-deps packages are pinned by the Makefile
+    for pkg in ("transformers", "trl", "peft", "datasets", "mujoco", "lmms-eval", "filelock", "accelerate", "jupyterlab", "ipywidgets", "papermill", "playwright"):
+        assert version(pkg) == pins[pkg], pkg
     import lmms_eval.evaluator  # noqa: F401  (filelock 4.x would break this import)
     import mujoco
 

@@ -17,6 +17,7 @@ Nothing is downloaded when ``HF_HUB_OFFLINE=1``: a hub id that is not in the loc
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from dataclasses import asdict, dataclass
@@ -295,6 +296,28 @@ def resolve(name_or_path: str) -> tuple[str, bool]:
     raise ModelNotFound(f"unknown model {name!r}: use one of {', '.join(KNOWN)}, a local model folder, or a hub id like 'google/gemma-3-4b-it'")
 
 
+SMALL_CHECKPOINT = 2**30  # bytes of weights below which loading shows no progress bar (it takes about a second)
+
+
+@contextlib.contextmanager
+def _loading_bar(source: str):
+    """transformers' 'Loading weights' bar only for checkpoints that take a while: for a small local
+    one (micro, SmolLM2) it is noise, and in a notebook a bar that is gone a moment later leaves an
+    output whose widget no longer exists (the lab logs 'widget model not found')."""
+    from transformers.utils import logging as hf_logging
+
+    folder = Path(source)
+    small = folder.is_dir() and sum(f.stat().st_size for f in folder.glob("*.safetensors")) < SMALL_CHECKPOINT
+    was = hf_logging.is_progress_bar_enabled()
+    if small and was:
+        hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if small and was:
+            hf_logging.enable_progress_bar()
+
+
 def load(name_or_path: str, adapter: str | os.PathLike | None = None, dtype=None, device: str | None = None):
     """``(model, processor)`` for ``micro``, ``smollm2-135m``, a local folder or a hub id, with an
     optional PEFT adapter folder. The model is in eval mode on ``device`` (default: CPU)."""
@@ -305,12 +328,13 @@ def load(name_or_path: str, adapter: str | os.PathLike | None = None, dtype=None
     config = AutoConfig.from_pretrained(source, **kw)
     if dtype is not None:
         kw["dtype"] = dtype
-    if getattr(config, "vision_config", None) is None:  # a text-only language model
-        model = AutoModelForCausalLM.from_pretrained(source, **kw)
-        processor = AutoTokenizer.from_pretrained(source, local_files_only=kw["local_files_only"])
-    else:
-        model = AutoModelForImageTextToText.from_pretrained(source, **kw)
-        processor = AutoProcessor.from_pretrained(source, local_files_only=kw["local_files_only"])
+    with _loading_bar(source):
+        if getattr(config, "vision_config", None) is None:  # a text-only language model
+            model = AutoModelForCausalLM.from_pretrained(source, **kw)
+            processor = AutoTokenizer.from_pretrained(source, local_files_only=kw["local_files_only"])
+        else:
+            model = AutoModelForImageTextToText.from_pretrained(source, **kw)
+            processor = AutoProcessor.from_pretrained(source, local_files_only=kw["local_files_only"])
     if adapter is not None:
         from peft import PeftModel
 

@@ -5,6 +5,9 @@ import io
 
 import numpy as np
 
+#: the widest an explorer's image is drawn (CSS px), so that a laptop screen shows it with its slider and caption
+IMAGE_WIDTH = 320
+
 
 def _png(frame: np.ndarray, scale: int = 4) -> bytes:
     from PIL import Image
@@ -31,8 +34,8 @@ def frame_slider(trajectory, steps=None, scale: int = 4):
 
     n = len(trajectory.images)
     slider = w.IntSlider(value=0, min=0, max=n - 1, step=1, description="t", continuous_update=True)
-    image = w.Image(format="png", value=_png(trajectory.images[0], scale))
-    label = w.HTML()
+    image = w.Image(format="png", value=_png(trajectory.images[0], scale), layout=w.Layout(width=f"{IMAGE_WIDTH}px", max_width="100%", flex="0 0 auto"))
+    label = w.HTML(layout=w.Layout(margin="0 0 0 12px"))
 
     def step_at(t: int):
         if not steps:
@@ -54,7 +57,7 @@ def frame_slider(trajectory, steps=None, scale: int = 4):
 
     slider.observe(update, names="value")
     update()
-    box = w.VBox([slider, image, label])
+    box = w.VBox([slider, w.HBox([image, label])])  # the caption beside the frame, under the slider
     box.slider, box.image, box.label = slider, image, label
     return box
 
@@ -85,7 +88,7 @@ def chunk_explorer(trajectory, steps=None, cap: float | None = None):
                                description="cap [m]", continuous_update=False)
     subtask = w.Dropdown(options=[(f"{i}: {s.step_description}", i) for i, s in enumerate(steps)], value=0, description="subtask")
     summary = w.HTML()
-    plot = w.Image(format="png")
+    plot = w.Image(format="png", layout=w.Layout(width=f"{2 * IMAGE_WIDTH}px", max_width="100%"))
 
     def update(change=None):
         raw = [list(map(float, a)) for a in steps[subtask.value].actions]
@@ -118,7 +121,8 @@ def chunk_explorer(trajectory, steps=None, cap: float | None = None):
 
 def logprob_explorer(model, processor, codec, prompt: str, image=None, chunk: str | None = None):
     """Log-prob explorer: type an action chunk, see its mean log-probability per token as language
-    and through ``codec`` (as tokens) under ``model``, teacher-forced after ``prompt`` (Fig. 3).
+    and through ``codec`` (as tokens) under ``model``, teacher-forced after ``prompt`` (Fig. 3). The
+    scores follow the text box when it loses focus (Tab, or a click outside it).
 
     Returns:
         An ``ipywidgets.VBox`` with attributes ``text`` and ``result`` (for tests); ``result.scores``
@@ -176,8 +180,8 @@ def rollout_player(row, scale: int = 4):
     slider = w.IntSlider(value=0, min=0, max=len(frames) - 1, description="frame", continuous_update=True)
     play = w.Play(value=0, min=0, max=len(frames) - 1, interval=250)
     w.jslink((play, "value"), (slider, "value"))
-    image = w.Image(format="png", value=_png(frames[0], scale))
-    label = w.HTML()
+    image = w.Image(format="png", value=_png(frames[0], scale), layout=w.Layout(width=f"{IMAGE_WIDTH}px", max_width="100%", flex="0 0 auto"))
+    label = w.HTML(layout=w.Layout(margin="0 0 0 12px"))
     head = f"<b>{html.escape(str(row.get('policy', '')))}</b> on {html.escape(str(row.get('task', '')))}: score {row.get('score')}"
 
     def update(change=None):
@@ -189,6 +193,6 @@ def rollout_player(row, scale: int = 4):
 
     slider.observe(update, names="value")
     update()
-    box = w.VBox([w.HBox([play, slider]), image, label])
+    box = w.VBox([w.HBox([play, slider]), w.HBox([image, label])])
     box.slider, box.image, box.label = slider, image, label
     return box
