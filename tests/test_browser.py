@@ -301,6 +301,35 @@ def test_notebook_01_logprob_explorer_follows_an_edit_in_the_browser(lab, browse
         s.close()
 
 
+def test_the_results_page_make_figures_writes_loads_every_image(browser, tmp_path):
+    """``make figures`` writes build/site: the executed notebooks as HTML and an index of their figures
+    and tables; in the browser every image on it loads and every notebook link opens its notebook."""
+    from vlm2vla_lab.notebooks import build_site, execute_notebook, figure_snapshot, written_since
+
+    figures = tmp_path / "figures"
+    before = figure_snapshot(figures)
+    execute_notebook(ROOT / "notebooks" / "02_relabeling_walkthrough.ipynb", "quick", figures_dir=figures, out_dir=tmp_path / "executed")
+    written = written_since(before, figures)
+    index = build_site([(tmp_path / "executed" / "02_relabeling_walkthrough.ipynb", written)], figures, tmp_path / "site", "quick")
+    page = browser.new_page(viewport=LAPTOP)
+    errors = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(index.as_uri())
+    page.wait_for_load_state("load")
+    images = page.eval_on_selector_all("img", "els => els.map(e => [e.getAttribute('src'), e.complete && e.naturalWidth > 0])")
+    assert len(images) == sum(r.endswith(".png") for r in written) == 6
+    assert all(ok for _, ok in images), [src for src, ok in images if not ok]
+    assert page.locator("details table").count() == sum(r.endswith(".csv") for r in written)
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / "site_index.png"))
+    page.locator("a", has_text="the executed notebook").first.click()
+    page.wait_for_load_state("load")
+    assert "Relabeling a robot trajectory" in page.title() + page.locator("h1").first.inner_text()
+    assert page.locator("img").count() >= 6  # the executed notebook's own figures
+    assert errors == []
+    page.close()
+
+
 def test_every_explorer_was_exercised_and_screenshots_written():
     if len(EXERCISED) < 5:
         pytest.skip("runs after the browser tests above, in the same session")

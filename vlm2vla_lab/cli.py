@@ -460,11 +460,13 @@ def probe_vision(
 def figures(preset: str = _preset, root: Path = typer.Option(Path("."), help="the project folder (it holds notebooks/)"),
             only: Optional[str] = typer.Option(None, help="run only the notebooks whose file name contains this"),
             out_dir: Path = typer.Option(Path("build/notebooks"), help="where the executed notebooks are written"),
-            figures_dir: Optional[Path] = typer.Option(None, help="default: figures/ for teach, build/figures-<preset> otherwise")):
-    """Execute the numbered notebooks (what 'make figures' runs) with a progress bar, and write the figures."""
+            figures_dir: Optional[Path] = typer.Option(None, help="default: figures/ for teach, build/figures-<preset> otherwise"),
+            site_dir: Path = typer.Option(Path("build/site"), help="where the results page (index.html, the notebooks as HTML) is written")):
+    """Execute the numbered notebooks (what 'make figures' runs) with a progress bar, write the figures,
+    and a results page: every executed notebook as HTML and an index of its figures and tables."""
     import time
 
-    from .notebooks import execute_notebook, figures_dir_for, notebook_paths
+    from .notebooks import build_site, execute_notebook, figure_snapshot, figures_dir_for, notebook_paths, written_since
 
     root = _need(root, "the project folder", "dir")
     notebooks = [nb for nb in notebook_paths(root) if not only or only in nb.name]
@@ -472,13 +474,17 @@ def figures(preset: str = _preset, root: Path = typer.Option(Path("."), help="th
         where = f"whose name contains {only!r} " if only else ""
         raise UserInputError(f"no numbered notebook {where}under {root / 'notebooks'}; pass --root the project folder")
     figures_dir = (figures_dir or figures_dir_for(preset, root)).resolve()
-    start = time.time()
+    start, executed = time.time(), []
     for nb in notebooks:
         t = time.time()
         typer.echo(f"== {nb} (preset {preset})")
+        before = figure_snapshot(figures_dir)
         execute_notebook(nb, preset, figures_dir=figures_dir, timeout=None, progress=True, out_dir=Path(root) / out_dir)
+        executed.append((Path(root) / out_dir / nb.name, written_since(before, figures_dir)))
         typer.echo(f"   {nb.name}: {time.time() - t:.0f} s")
-    typer.echo(f"{len(notebooks)} notebook(s); figures written to {figures_dir} in {(time.time() - start) / 60:.1f} min")
+    index = build_site(executed, figures_dir, Path(root) / site_dir, preset)
+    typer.echo(f"{len(notebooks)} notebook(s); figures written to {figures_dir} in {(time.time() - start) / 60:.1f} min; "
+               f"the results page is {index}")
 
 
 def _one_line(text: str) -> str:

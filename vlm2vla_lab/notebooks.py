@@ -162,3 +162,89 @@ def check_preset(value) -> str:
     if value not in PRESETS:
         raise ValueError(f"PRESET must be one of {PRESETS}, got {value!r}")
     return value
+
+
+# --- the browsable results page (make figures) --------------------------------------------------------
+
+def figure_snapshot(figures_dir: str | os.PathLike) -> dict[str, float]:
+    """``relative path -> mtime`` of every file under a figures folder (to see what a notebook wrote)."""
+    root = Path(figures_dir)
+    return {str(p.relative_to(root)): p.stat().st_mtime for p in root.rglob("*") if p.is_file()} if root.exists() else {}
+
+
+def written_since(before: dict[str, float], figures_dir: str | os.PathLike) -> list[str]:
+    """The files of ``figures_dir`` that are new or rewritten since ``before`` (``figure_snapshot``)."""
+    now = figure_snapshot(figures_dir)
+    return sorted(p for p, t in now.items() if before.get(p) != t)
+
+
+def _title(nb) -> str:
+    for cell in nb.cells:
+        if cell.cell_type == "markdown" and cell.source.lstrip().startswith("# "):
+            return cell.source.lstrip().splitlines()[0][2:].strip()
+    return ""
+
+
+def _table_html(path: Path, max_rows: int = 12) -> str:
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(path)
+    except Exception as exc:  # noqa: BLE001 - a table that does not parse is linked, not shown
+        return f"<p>(not shown: {html.escape(type(exc).__name__)})</p>"
+    more = f"<p>{len(df) - max_rows} more rows in the file.</p>" if len(df) > max_rows else ""
+    return df.head(max_rows).to_html(index=False, float_format=lambda v: f"{v:.3g}", border=0, classes="table") + more
+
+
+def build_site(executed: list[tuple[str | os.PathLike, list[str]]], figures_dir: str | os.PathLike, site_dir: str | os.PathLike,
+               preset: str = "teach") -> Path:
+    """Write ``site_dir/index.html``: for each executed notebook, in reading order, a link to it as HTML
+    (``site_dir/notebooks/<name>.html``), the figures it wrote and its tables (the data files beside
+    them, the first rows shown). ``executed``: (executed notebook path, files it wrote under
+    ``figures_dir``, as ``written_since`` gives them). The figures are copied into ``site_dir/figures``
+    so the page stands alone. Returns the index path."""
+    import shutil
+
+    import nbformat
+    from nbconvert import HTMLExporter
+
+    site, figures = Path(site_dir), Path(figures_dir)
+    (site / "notebooks").mkdir(parents=True, exist_ok=True)
+    exporter = HTMLExporter(template_name="lab")
+    sections = []
+    for path, written in executed:
+        path = Path(path)
+        nb = nbformat.read(path, as_version=4)
+        body, _ = exporter.from_notebook_node(nb)
+        (site / "notebooks" / f"{path.stem}.html").write_text(body, encoding="utf-8")
+        parts = [f"<h2 id='{path.stem}'>{html.escape(_title(nb) or path.stem)}</h2>",
+                 f"<p><a href='notebooks/{path.stem}.html'>the executed notebook</a> ({html.escape(path.name)})</p>"]
+        for rel in written:
+            src = figures / rel
+            (site / "figures" / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, site / "figures" / rel)
+        for rel in (r for r in written if r.endswith((".png", ".gif"))):
+            parts.append(f"<figure><a href='figures/{rel}'><img src='figures/{rel}' alt='{html.escape(rel)}'></a>"
+                         f"<figcaption>{html.escape(rel)}</figcaption></figure>")
+        for rel in (r for r in written if r.endswith(".csv")):
+            parts.append(f"<details><summary>table <a href='figures/{rel}'>{html.escape(rel)}</a></summary>{_table_html(figures / rel)}</details>")
+        for rel in (r for r in written if r.endswith((".json", ".jsonl"))):
+            parts.append(f"<p>data <a href='figures/{rel}'>{html.escape(rel)}</a></p>")
+        sections.append("\n".join(parts))
+    toc = "".join(f"<li><a href='#{Path(p).stem}'>{html.escape(Path(p).stem)}</a></li>" for p, _ in executed)
+    page = f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>vlm2vla-lab: figures and notebooks ({html.escape(preset)})</title>
+<style>body {{font-family: sans-serif; max-width: 1100px; margin: 2em auto; padding: 0 1em}}
+figure {{display: inline-block; margin: 0.5em; vertical-align: top}} figure img {{max-width: 500px; max-height: 320px}}
+figcaption {{font-size: 0.8em; color: #555}} table {{border-collapse: collapse; font-size: 0.8em}}
+td, th {{padding: 2px 6px; border-bottom: 1px solid #ddd}}</style></head>
+<body><h1>vlm2vla-lab: figures, tables and notebooks</h1>
+<p>Written by <code>make figures</code> (preset <code>{html.escape(preset)}</code>): every notebook executed, in reading order,
+with the figures and tables it wrote. Each figure links to its full size; each table to its data file.</p>
+<ol>{toc}</ol>
+{"".join(f"<section>{s}</section>" for s in sections)}
+</body></html>
+"""
+    index = site / "index.html"
+    index.write_text(page, encoding="utf-8")
+    return index
