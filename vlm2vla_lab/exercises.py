@@ -60,6 +60,22 @@ def _call(name, fn, *args):
         return None, _result(name, False, f"your function raised {type(exc).__name__}: {exc}")
 
 
+def _safe(check):
+    """A check never raises: an answer of a shape it cannot even read fails with what it could not read."""
+    import functools
+
+    @functools.wraps(check)
+    def run(answer, *args, **kwargs):
+        try:
+            return check(answer, *args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - the answer, not the check, is wrong (a NaN id, a string for a number...)
+            name = check.__name__.removeprefix("check_")
+            return _result(name, False, f"your answer could not be checked ({type(exc).__name__}: {exc}); "
+                           "is it of the type and shape the exercise asks for?")
+
+    return run
+
+
 def _missing(name, answer) -> CheckResult | None:
     if answer is None or (isinstance(answer, dict) and any(v is None for v in answer.values())):
         return _result(name, False, "fill in the answer (the stub still holds None)")
@@ -95,20 +111,30 @@ def _toy_items(seed: int):
 def _compare_per_category(name, fn, column, what):
     from .vqa import baselines
 
+    import datasets
+
     for seed in (0, 1):
         train, bench = _toy_items(seed)
-        got, failed = _call(name, fn, train, bench)
+        # as in the notebook: training items a list of dicts, the benchmark a datasets.Dataset
+        got, failed = _call(name, fn, train, datasets.Dataset.from_dict(bench))
         if failed is not None:
             return failed
         want = baselines(train, bench)[column].drop(index="overall").to_dict()
         if not isinstance(got, dict) or set(got) != set(want):
             return _result(name, False, f"return a dict category -> accuracy with the keys {sorted(want)}, got {got!r}")
         for c in want:
-            if not _close(got[c], want[c]):
-                return _result(name, False, f"category {c!r}: expected {want[c]:.3f}, got {got[c]}. {what}")
+            try:
+                value = float(got[c])
+            except (TypeError, ValueError):
+                return _result(name, False, f"category {c!r}: an accuracy is one number between 0 and 1, got {got[c]!r}")
+            if math.isnan(value):
+                return _result(name, False, f"category {c!r} is NaN: was a category left with no items, or a mean taken over nothing?")
+            if not _close(value, want[c]):
+                return _result(name, False, f"category {c!r}: expected {want[c]:.3f}, got {value:.3f}. {what}")
     return _result(name, True, "matches vqa.baselines on two item sets")
 
 
+@_safe
 def check_majority_baseline(fn) -> CheckResult:
     """Exercise 00.1: ``fn(train_items, bench) -> {category: accuracy}`` of the majority baseline."""
     return _compare_per_category("majority_baseline", fn, "majority",
@@ -116,6 +142,7 @@ def check_majority_baseline(fn) -> CheckResult:
                                  "training answer; accuracy is the share of benchmark answers it matches.")
 
 
+@_safe
 def check_blind_baseline(fn) -> CheckResult:
     """Exercise 00.2: ``fn(train_items, bench) -> {category: accuracy}`` of the blind (text-only) baseline."""
     return _compare_per_category("blind_baseline", fn, "blind",
@@ -125,6 +152,7 @@ def check_blind_baseline(fn) -> CheckResult:
 
 # --- 01: actions as language -------------------------------------------------------------------------
 
+@_safe
 def check_mean_logprob(fn) -> CheckResult:
     """Exercise 01.1: ``fn(logits [T, V], targets [T]) -> float``, the mean log-probability per token
     of ``targets`` under teacher forcing (``logits[t]`` scores the token at position t)."""
@@ -156,6 +184,7 @@ def check_mean_logprob(fn) -> CheckResult:
     return _result(name, True, "matches log_softmax -> gather -> mean")
 
 
+@_safe
 def check_token_codec(fn) -> CheckResult:
     """Exercise 01.2: ``fn(tokenizer, order) -> (tokens, ids)``: the first ten ids of ``order`` (least
     likely first) whose tokens can stand for the digits 0-9 (App. A.3 for a new tokenizer)."""
@@ -191,7 +220,7 @@ def check_token_codec(fn) -> CheckResult:
         first = next(k for k, (a, b) in enumerate(zip([int(i) for i in ids], want_ids)) if a != b)
         return _result(name, False, f"digit {first}: expected id {want_ids[first]} ({want_tokens[first]!r}), got {ids[first]}. Walk "
                        "`order` from the start and keep a token unless it is a control token (reserved '<unusedN>' placeholders are "
-                       "fine, the paper uses them), is a digit, holds one of '[]-., ' or a tab or newline, is not printable, "
+                       "fine, the paper uses them), is a number, holds one of '[]-.,', a space (but a leading one), a tab or a newline, is not printable, "
                        "overlaps a token already kept, or re-tokenizes into other ids inside a chunk")
     return _result(name, True, f"the same ten tokens as logprobs.least_likely_tokens would pick: {want_tokens}")
 
@@ -209,6 +238,7 @@ def _micro_tokenizer():
 MERGE_CAPS = (0.02, 0.05, 0.10)
 
 
+@_safe
 def check_merge_counts(answer) -> CheckResult:
     """Exercise 02.1: ``{cap: number of merged actions}`` for the paper's pepper sub-trajectory
     (``paper_examples.PEPPER_RAW``) at each cap of ``MERGE_CAPS``."""
@@ -230,6 +260,7 @@ def check_merge_counts(answer) -> CheckResult:
     return _result(name, True, f"{want}: a larger cap merges more, down to the breaks that the gripper and the sign rule force")
 
 
+@_safe
 def check_merge_chunk(fn) -> CheckResult:
     """Exercise 02.2: ``fn(raw_actions, cap) -> merged actions``, App. A.2's merge (``actions.merge_chunk``)."""
     from .actions import merge_chunk
@@ -260,6 +291,7 @@ def check_merge_chunk(fn) -> CheckResult:
 
 # --- 03: LoRA training -------------------------------------------------------------------------------
 
+@_safe
 def check_grad_accumulation(answer) -> CheckResult:
     """Exercise 03.1: ``{number of GPUs: gradient-accumulation steps}`` that keep App. E's effective
     batch of 8 at one sample per GPU, for 1, 2, 4 and 8 GPUs."""
@@ -288,6 +320,7 @@ def lora_parameter_count(r: int = 8, targets=("q_proj", "v_proj")) -> int:
     return int(sum(p.numel() for p in peft.parameters() if p.requires_grad))
 
 
+@_safe
 def check_lora_params(answer) -> CheckResult:
     """Exercise 03.2: the number of trainable parameters of LoRA r = 8 on ``q_proj`` and ``v_proj`` of
     every layer of the micro base's language model (work it out from the shapes, then check)."""
@@ -313,6 +346,7 @@ def _paper_table():
     return pd.read_csv(REPO_ROOT / "data_samples" / "paper_table1.csv", index_col="model").drop(columns="params")
 
 
+@_safe
 def check_retention(fn) -> CheckResult:
     """Exercise 04.1: ``fn(scores, base) -> DataFrame`` of each model's score as a fraction of the
     ``base`` row's score, per benchmark (the paper's Table 1 in, ``retention_table(...).retention`` out)."""
@@ -328,14 +362,19 @@ def check_retention(fn) -> CheckResult:
         got = got.loc[want.index, want.columns].astype(float)
     except Exception:
         return _result(name, False, f"return a DataFrame with the same rows and columns as the scores ({len(want)} x {len(want.columns)})")
-    bad = (got - want).abs() > 1e-6
-    if bad.any().any():
-        row, col = next((r, c) for r in want.index for c in want.columns if bad.loc[r, c])
+    if got.isna().all().all():
+        return _result(name, False, "every cell is NaN: the division matched no labels. pandas aligns a Series with the frame "
+                       "along the axis you divide on; the base row is indexed by benchmark, so which axis must it be matched on?")
+    bad = ~np.isclose(got.to_numpy(float), want.to_numpy(float), atol=1e-6)  # NaN is never close: a NaN cell is wrong
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        row, col = want.index[r], want.columns[c]
         return _result(name, False, f"{row}, {col}: expected {want.loc[row, col]:.3f}, got {got.loc[row, col]:.3f} "
                        "(divide every row by the base row, column by column)")
     return _result(name, True, "matches vqa.retention_table on the paper's Table 1")
 
 
+@_safe
 def check_lowest_retention(answer) -> CheckResult:
     """Exercise 04.2: on which benchmark does VLM2VLA keep the smallest share of Gemma-3-12B-IT's
     score in the paper's Table 1? Answer with the column name."""
@@ -357,6 +396,7 @@ def check_lowest_retention(answer) -> CheckResult:
 
 # --- 05: closed loop ---------------------------------------------------------------------------------
 
+@_safe
 def check_wilson(fn) -> CheckResult:
     """Exercise 05.1: ``fn(successes, n) -> (low, high)``, the 95% Wilson score interval."""
     from .evaluate import wilson_interval
@@ -391,12 +431,17 @@ DECOMPOSITION_CASES = [
 ]
 
 
+@_safe
 def check_decomposition_rule(fn) -> CheckResult:
     """Exercise 05.2: ``fn(plan_text) -> bool``, App. C.3's rule for a new task, 'put the banana in
     the pot': the plan passes when it names both the banana and the pot (case-insensitive, whole words)."""
     name = "decomposition_rule"
     for text, want in DECOMPOSITION_CASES:
         got, failed = _call(name, fn, text)
+        if failed is not None and text is None and "raised" in failed.message:
+            RESULTS.pop()
+            return _result(name, False, f"{failed.message.removeprefix('your function ')} on a missing plan (None): "
+                           "a policy that produced no subtask list names nothing, so the rule should say False")
         if failed is not None:
             return failed
         if bool(got) != want:
@@ -410,6 +455,7 @@ def check_decomposition_rule(fn) -> CheckResult:
 
 # --- 05a: the mini-kitchen ---------------------------------------------------------------------------
 
+@_safe
 def check_expert_failures(answer) -> CheckResult:
     """Exercise 05a.1: of the expert's first 10 episodes (seeds 0-9) of ``eggplant_in_pan_then_fish``,
     how many end in full success? Predict, then count by running them."""
@@ -426,10 +472,22 @@ def check_expert_failures(answer) -> CheckResult:
     return _result(name, False, f"not {answer}: run `run_expert(env, seed=s)` for s in range(10) and count metadata['success']")
 
 
+def _replay(env, seed: int, actions) -> float:
+    """Reset ``env`` with ``seed``, step it through ``actions`` and return the task's score."""
+    env.reset(seed=seed)
+    for a in actions:
+        env.step(a)
+    return float(env.task.score(env.episode))
+
+
+@_safe
 def check_new_task(task) -> CheckResult:
     """Exercise 05a.2: a new task object, 'put the banana in the pot': ``sample`` lays out the banana
-    and the pot, the expert's plan picks the banana and places it in the pot, and ``score`` gives 1 to
-    the expert's episode and 0 to an episode that does nothing."""
+    and the pot, the expert's plan picks the banana and places it in the pot, and ``score`` gives 1
+    when the banana ends in the pot. The check runs the simulator: the expert's episode must score 1,
+    an episode that waits with the gripper open 0, and one that stops after lifting the banana less
+    than 1 (a rubric that pays for the lift alone, or a layout with the banana already in the pot,
+    fails here)."""
     from .sim import KitchenEnv, run_expert
     from .sim.tasks import Task
 
@@ -446,19 +504,26 @@ def check_new_task(task) -> CheckResult:
             if tuple(trial.plan) != (("pick", "banana"), ("place", "banana", "pot")):
                 return _result(name, False, f"trial {s}: the plan should be (('pick', 'banana'), ('place', 'banana', 'pot')), got {trial.plan}")
         env = KitchenEnv(task, image_size=32, render=False)
-        done = run_expert(env, seed=0)
-        if not done.metadata["success"]:
-            return _result(name, False, f"the expert does not succeed on your task (score {done.metadata.get('score')}); "
-                           "is the banana reachable and the pot free?")
-        env.reset(seed=0)
-        idle = task.score(env.episode)
-        if idle != 0:
-            return _result(name, False, f"an episode that does nothing scores {idle}; it should score 0")
+        for seed in (0, 1):
+            done = run_expert(env, seed=seed)
+            if not done.metadata["success"]:
+                return _result(name, False, f"seed {seed}: the expert does not succeed on your task (score {done.metadata.get('score')}); "
+                               "is the banana reachable and the pot free, and does score() give 1 when the banana is in the pot?")
+            idle = _replay(env, seed, [[0.0, 0.0, 0.0, 1.0]] * 10)
+            if idle != 0:
+                return _result(name, False, f"seed {seed}: an episode that only waits scores {idle}; it should score 0. "
+                               "Does the banana start in (or over) the pot?")
+            lift_end = next((end for step, _, end in done.metadata["segments"] if step.startswith("Lift")), None)
+            if lift_end is not None:
+                lifted = _replay(env, seed, done.actions[:lift_end])
+                if lifted >= 1 or task.success(env.episode):
+                    return _result(name, False, f"seed {seed}: an episode that stops once the banana is lifted scores {lifted}; "
+                                   "the task asks for the banana in the pot, so that is not full success")
     except NotImplementedError:
         return _result(name, False, "not implemented yet: replace the `raise NotImplementedError` with your code")
     except Exception as exc:
         return _result(name, False, f"running your task raised {type(exc).__name__}: {exc}")
-    return _result(name, True, "the expert solves it and doing nothing scores 0")
+    return _result(name, True, "the expert solves it, waiting scores 0 and lifting the banana alone is not success")
 
 
 #: Every exercise: name -> (notebook, level, check).
