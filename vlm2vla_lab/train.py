@@ -256,6 +256,12 @@ def repeat_kinds(rows: list[dict], repeats: dict) -> list[dict]:
     return [r for r in rows for _ in range(repeats.get(r["kind"], 1))]
 
 
+def main_process() -> bool:
+    """True in the one process that writes a run's files: always on one device; rank 0 under
+    ``accelerate launch`` or torchrun (every process trains; only this one records and saves)."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
 def run_dir(base: str, method: str, representation: str, cfg: TrainConfig, seed: int, root: str | os.PathLike = "runs/finetune") -> Path:
     tag = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(str(base)).name)
     return Path(root) / f"{tag}_{method}_{representation}_{cfg.name}_s{seed}"
@@ -331,21 +337,24 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
             return {"done": True, "out": out}  # finished: nothing to do
     model, processor = load(base) if isinstance(base, (str, os.PathLike)) else base
     train_dlan, val_dlan = split_dlan(data, cfg.val_fraction, seed)
+    writer = main_process()
     if representation == "tokens":
         saved = out / "codec.json"
         codec = codec or (TokenActionCodec.from_json(saved.read_text()) if saved.exists() else default_codec(model, processor))
-        atomic_write_text(saved, codec.to_json())
+        if writer:
+            atomic_write_text(saved, codec.to_json())
     else:
         codec = None
     kw = dict(representation=representation, codec=codec, kinds=cfg.kinds, action_prompt=cfg.action_prompt, seed=seed)
     train_rows = repeat_kinds(build_examples(train_dlan, **kw), cfg.kind_repeats)
     val_rows = build_examples(val_dlan, **kw)
     eval_rows = [r for r in val_rows if r["kind"] in ("action", "reactive")][: cfg.eval_actions]
-    record = {**identity, "n_train_rows": len(train_rows), "n_val_rows": len(val_rows),
+    record = {**identity, "n_train_rows": len(train_rows), "n_val_rows": len(val_rows), "processes": int(os.environ.get("WORLD_SIZE", "1")),
               "train_trajectories": [t.trajectory_id for t in train_dlan], "val_trajectories": [t.trajectory_id for t in val_dlan]}
     if old is not None and old.get("train_trajectories", record["train_trajectories"]) != record["train_trajectories"]:
         raise SettingsMismatch(f"{out} holds a run on other D_lan trajectories; pass another out_dir or delete it")
-    atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
+    if writer:
+        atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
     metrics = out / "metrics.jsonl"
     trainer_dir = out / "trainer"
 
@@ -356,7 +365,8 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
         extra = {}
         if cfg.new_token_rows:
             extra["trainable_token_indices"] = record["new_token_ids"] = new_token_ids(processor, train_rows + val_rows)
-            atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
+            if writer:
+                atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
         peft_config = LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout, target_modules=lora_target_regex(model),
                                  task_type="CAUSAL_LM", bias="none", **extra)
     elif cfg.new_token_rows:
@@ -388,7 +398,7 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
 
     class Record(TrainerCallback):
         def on_log(self, a, state, control, logs=None, **k):
-            if logs and "train_runtime" not in logs:  # the end-of-training summary is the train_output record
+            if logs and "train_runtime" not in logs and state.is_world_process_zero:  # the summary is the train_output record
                 append_jsonl(metrics, {"event": "log", "step": state.global_step, **{k2: v for k2, v in logs.items() if isinstance(v, (int, float))}})
 
         def on_save(self, a, state, control, **k):  # the trainer has written the whole checkpoint
@@ -412,6 +422,8 @@ def build_trainer(base="micro", data=None, method: str = "lora", representation:
         trainer.remove_callback(PrinterCallback)
 
     def _quality(step):
+        if not writer:  # generation is local to a process: the writer's sample is the record
+            return
         m = trainer.model
         was = m.training
         m.eval()
@@ -463,12 +475,17 @@ def finetune(base="micro", data=None, method: str = "lora", representation: str 
         train_metrics = {"train_loss": float(np.mean(losses)) if losses else float("nan"), "epoch": trainer.state.epoch}
     else:
         train_metrics = trainer.train(resume_from_checkpoint=str(checkpoint[1]) if checkpoint else None).metrics
-    append_jsonl(metrics, {"event": "train_output", "step": trainer.state.global_step, **{k: v for k, v in train_metrics.items() if isinstance(v, (int, float))}})
+    writer = main_process()
+    if writer:
+        append_jsonl(metrics, {"event": "train_output", "step": trainer.state.global_step, **{k: v for k, v in train_metrics.items() if isinstance(v, (int, float))}})
     if trainer.state.global_step < job["total"]:
         return out  # stopped early (stop_at): resume with the same call
     val_rows = job["val_rows"]
     grouped = trainer.args.train_sampling_strategy == "group_by_length"
+    # every process evaluates (the loss is gathered across them); one records and saves
     val_loss = trainer.evaluate(_dataset(val_rows, processor, grouped))["eval_loss"] if val_rows else float("nan")
+    if not writer:
+        return out
     append_jsonl(metrics, {"event": "val", "step": trainer.state.global_step, "val_loss": val_loss})
     job["quality"](trainer.state.global_step)
     with atomic_dir(out / ("adapter" if method == "lora" else "model")) as final:  # a kill mid-save leaves no half model
