@@ -143,6 +143,13 @@ class Session:
         errors = [e for e in self.errors if not any(b.search(e) for b in BENIGN)]
         return errors if any(not e.startswith("-- after") for e in errors) else []
 
+    def assert_clean(self):
+        """No cell errored (read from the notebook as the page saves it) and the page logged no JavaScript error."""
+        self.step("explorers")
+        assert self.saved_errors() == []
+        self.step("save")
+        assert self.js_errors() == [], self.js_errors()
+
     def step(self, name: str):
         self.errors.append(f"-- after {name}")
 
@@ -250,10 +257,7 @@ def test_notebook_02_runs_in_the_browser_and_its_explorers_answer(lab, browser):
         caption = _frame_explorer_answers(s, "t", "frame slider")[1]
         assert "Spoon" in caption or "Retract" in caption, f"the frame slider labels the spoon demonstration with {caption!r}"
         s.shot("frame_slider")
-        s.step("explorers")
-        assert s.saved_errors() == []
-        s.step("save")
-        assert s.js_errors() == [], s.js_errors()
+        s.assert_clean()
     finally:
         s.close()
 
@@ -264,10 +268,7 @@ def test_notebook_05a_frame_slider_answers_in_the_browser(lab, browser):
         s.run_all(timeout=300)
         _frame_explorer_answers(s, "t", "frame slider")
         s.shot("frame_slider")
-        s.step("explorers")
-        assert s.saved_errors() == []
-        s.step("save")
-        assert s.js_errors() == [], s.js_errors()
+        s.assert_clean()
     finally:
         s.close()
 
@@ -291,12 +292,8 @@ def test_notebook_01_logprob_explorer_follows_an_edit_in_the_browser(lab, browse
         page.keyboard.press("Tab")
         assert "not an action chunk" in _changed(lambda: result.inner_text().strip(), after)
         EXERCISED.append("01: log-prob explorer")
-        s.step("explorer edits")
         s.shot("logprob_explorer")
-        s.step("explorers")
-        assert s.saved_errors() == []
-        s.step("save")
-        assert s.js_errors() == [], s.js_errors()
+        s.assert_clean()
     finally:
         s.close()
 
