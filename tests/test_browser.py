@@ -99,7 +99,8 @@ class Session:
         self.errors: list[str] = []
         self.page.on("pageerror", lambda exc: self.errors.append(f"pageerror: {exc}"))
         self.page.on("console", lambda msg: self.errors.append(f"console: {msg.text}") if msg.type == "error" else None)
-        self.page.goto(f"{lab['url']}/lab/tree/{name}?token={lab['token']}")
+        # a workspace of its own, reset: otherwise the lab restores the notebooks opened before beside this one
+        self.page.goto(f"{lab['url']}/lab/workspaces/{Path(name).stem}/tree/{name}?reset&token={lab['token']}")
         self.page.wait_for_selector(".jp-Notebook .jp-Cell", timeout=60_000)
         self.wait_idle()
 
@@ -144,11 +145,23 @@ class Session:
         return errors if any(not e.startswith("-- after") for e in errors) else []
 
     def assert_clean(self):
-        """No cell errored (read from the notebook as the page saves it) and the page logged no JavaScript error."""
+        """No cell errored (read from the notebook as the page saves it) and the page logged no JavaScript
+        error. One message is judged by what it did instead: the widget manager sometimes logs 'widget
+        model not found' when a progress bar's view is asked for while its model is still being made (a
+        race inside @jupyter-widgets/jupyterlab-manager, seen in about 1 run in 3 on 2 busy cores). A
+        widget that really failed shows 'Error displaying widget' in its output: that fails the test."""
         self.step("explorers")
         assert self.saved_errors() == []
         self.step("save")
-        assert self.js_errors() == [], self.js_errors()
+        errors = self.js_errors()
+        real = [e for e in errors if not e.startswith("-- after") and not e.startswith("console: Error: widget model not found")]
+        assert real == [], errors
+        if errors:  # only the race: every widget output on the page must still have rendered
+            cells = self.page.locator(".jp-Notebook .jp-Cell")
+            for i in range(cells.count()):
+                cells.nth(i).scroll_into_view_if_needed()
+            shown = self.page.locator(".jp-Notebook").first.inner_text()
+            assert "Error displaying widget" not in shown, errors
 
     def step(self, name: str):
         self.errors.append(f"-- after {name}")

@@ -25,6 +25,7 @@ import numpy as np
 
 from .actions import TokenActionCodec
 from .models import tokenizer_of
+from .progress import BAR_DELAY
 
 #: Action chunks for tokenisation checks (every digit, signs, the gripper values).
 _PROBE_CHUNKS = ("[[-0.012, 0.034, -0.056, 1.0], [0.078, -0.009, 0.0, 0.0]]", "[[0.123, -0.045, 0.067, 0.0]]")
@@ -127,7 +128,7 @@ def completion_logprobs(model, processor, prompts: Sequence[str], completions: S
     out = [None] * len(prompts)
     was_training = model.training
     model.eval()
-    for start in tqdm(range(0, len(prompts), batch_size), desc="log-probs", disable=not progress):
+    for start in tqdm(range(0, len(prompts), batch_size), desc="log-probs", disable=not progress, delay=BAR_DELAY):
         batch = order[start : start + batch_size]
         p_ids, pixels = _prompt_batch(processor, [prompts[i] for i in batch], None if images is None else [images[i] for i in batch], chat)
         c_ids = [comp_ids[i] for i in batch]
@@ -188,7 +189,7 @@ def shared_prompt_logprobs(model, processor, prompts: Sequence[str], completion_
     out = {name: [None] * len(prompts) for name in sets}
     was_training = model.training
     model.eval()
-    for start in tqdm(range(0, len(prompts), batch_size), desc="log-probs", disable=not progress):
+    for start in tqdm(range(0, len(prompts), batch_size), desc="log-probs", disable=not progress, delay=BAR_DELAY):
         batch = order[start : start + batch_size]
         p_ids, pixels = _prompt_batch(processor, [prompts[i] for i in batch], None if images is None else [images[i] for i in batch], chat)
         ids, mask = _padded(p_ids, pad, left=True)  # left padding: every prompt ends at the last position

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..data import Trajectory
 from ..errors import SettingsMismatch, UserInputError
+from ..progress import BAR_DELAY
 from ..storage import check_settings, read_pickle, write_pickle
 from .scene import CONTAINERS, OBJECTS
 
@@ -378,7 +379,7 @@ def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed:
         env = KitchenEnv(name, image_size=image_size)
         failed = 0
         shards = _task_shards(out, name) if out is not None else {}
-        bar = tqdm(total=n, desc=f"expert demos: {name}", unit="ep", disable=not progress)
+        bar = tqdm(total=n, desc=f"expert demos: {name}", unit="ep", disable=not progress, delay=BAR_DELAY)
         try:
             for start in range(0, n, shard_size):
                 first, last = seed + start, seed + min(n, start + shard_size) - 1
