@@ -302,8 +302,8 @@ SMALL_CHECKPOINT = 2**30  # bytes of weights below which loading shows no progre
 @contextlib.contextmanager
 def _loading_bar(source: str):
     """transformers' 'Loading weights' bar only for checkpoints that take a while: for a small local
-    one (micro, SmolLM2) it is noise, and in a notebook a bar that is gone a moment later leaves an
-    output whose widget no longer exists (the lab logs 'widget model not found')."""
+    one (micro, SmolLM2) it is noise, and in a notebook a bar displayed at once can meet the widget
+    manager's race (``progress.BAR_DELAY``: 'widget model not found')."""
     from transformers.utils import logging as hf_logging
 
     folder = Path(source)
