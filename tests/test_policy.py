@@ -56,8 +56,36 @@ def test_action_grammar_accepts_the_format_and_only_parseable_text():
         assert 1 <= len(rows) <= 8 and all(r[3] in (0.0, 1.0) and max(map(abs, r[:3])) < 0.1 for r in rows)
 
 
-def test_subtask_grammar_accepts_lists_that_parse():
-    g = SubtaskListGrammar(max_items=6, max_chars=30)
+def test_subtask_grammar_accepts_only_well_formed_step_lists():
+    """The default grammar allows the rule annotator's step names only: fragments (the 'ld' that free
+    decoding once produced), the bare instruction and unknown verbs cannot be decoded; every sentence
+    it can produce parses and names steps the annotator knows."""
+    from vlm2vla_lab.relabel import RuleAnnotator, step_names
+
+    g = SubtaskListGrammar()
+    good = ["Move Above the Carrot", "Move Down to the Carrot", "Grasp the Carrot", "Lift the Carrot"]
+    assert g.matches(repr(good)) and g.well_formed(good)
+    assert g.matches(repr(["Move the Eggplant to the Pan", "Lower the Eggplant into the Pan", "Release the Eggplant", "Retract"]))
+    for bad in (["ld"], ["Move Above the Carrot", "ld"], ["recoger la zanahoria"], ["pick up the carrot"], ["Move Above the"],
+                ["Move Above the Zanahoria"], ["Grasp the carrot"], ["Lift the Carrot "], ["Ld the Carrot"]):
+        assert not g.matches(repr(bad)) and not g.well_formed(bad), bad
+    assert g.is_prefix("['Move Ab") and not g.is_prefix("['ld")
+    assert len(step_names()) == 137 and "Lower the Green Pepper onto the Yellow Plate" in step_names()
+    rng = np.random.default_rng(2)
+    alphabet = "".join(sorted(set("".join(step_names())) | set("'[], ")))
+    ann = RuleAnnotator()
+    for _ in range(30):
+        s = sample_sentence(g, rng, alphabet)
+        names = parse_subtasks(s)
+        assert len(s) <= g.max_length and 1 <= len(names) <= g.max_items and set(names) <= set(step_names())
+        for name in names:
+            ann._parse_name(name, "put the carrot on the yellow plate")  # raises for a name it does not know
+    with pytest.raises(ValueError, match="step names"):
+        SubtaskListGrammar(names=["Grasp the 'Carrot'"])
+
+
+def test_subtask_grammar_with_free_names_accepts_lists_that_parse():
+    g = SubtaskListGrammar(max_items=6, max_chars=30, names=None)
     names = ["Move to the Carrot", "Grasp the Carrot", "Lift the Carrot"]
     assert g.matches(repr(names)) and parse_subtasks(repr(names)) == names
     assert not g.matches("['']") and not g.matches("[Move]") and not g.matches('["Move"]')
@@ -265,3 +293,61 @@ def test_a_model_policy_fingerprint_follows_its_weights_and_settings(tiny, tmp_p
     run_suite({"p": changed}, ["pick_up_carrot"], trials=1, out=out, image_size=16, max_steps=3, progress=False)
     cached = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["fingerprint"] for r in cached] == [changed.fingerprint]  # run again for the other model, the stale row dropped
+
+
+# --- lockstep (batched) evaluation -----------------------------------------------------------------
+
+def _comparable(df):
+    keep = ["task", "seed", "trial", "success", "score", "steps", "cycles", "retries", "fallbacks", "subtask_retries"]
+    rows = df[keep].to_dict("records")
+    for r, plan, subtasks, log in zip(rows, df["plan_text"], df["subtasks"], df["cycle_log"]):
+        r.update(plan=plan, subtasks=list(subtasks), plans=[c["plan"] for c in log], oracle=[c["oracle"] for c in log])
+    return rows
+
+
+@pytest.mark.parametrize("kind", ["hierarchical", "reactive", "tokens"])
+def test_lockstep_episodes_under_greedy_decoding_are_the_one_at_a_time_episodes(tiny, codec, kind):
+    from vlm2vla_lab.evaluate import run_suite
+
+    model, processor = tiny
+    if kind == "reactive":
+        pol = ReactivePolicy(model, processor, sampling=GREEDY, constrained=True)
+    else:
+        pol = HierarchicalPolicy(model, processor, sampling=GREEDY, verifier=OracleVerifier(), constrained=True, max_new_tokens={"motion": 12},
+                                 representation="tokens" if kind == "tokens" else "language", codec=codec if kind == "tokens" else None)
+    tasks = ["pick_up_carrot", "pick_up_carrot_multilingual", "item_above_picture"]
+    one = run_suite({"p": pol}, tasks, trials=2, seed=3, max_steps=10, progress=False)
+    batched = run_suite({"p": pol}, tasks, trials=2, seed=3, max_steps=10, progress=False, batch_size=5)
+    assert len(one) == len(batched) == 10
+    assert _comparable(one) == _comparable(batched)
+    assert one["cycles"].sum() >= 10
+
+
+def test_lockstep_sampled_episodes_are_complete_and_seeded(tiny):
+    from vlm2vla_lab.evaluate import run_suite
+
+    model, processor = tiny
+    pol = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, verifier=OracleVerifier(), constrained=True, max_new_tokens={"motion": 12})
+    a = run_suite({"p": pol}, ["pick_up_carrot", "item_above_picture"], trials=3, seed=0, max_steps=8, progress=False, batch_size=6)
+    b = run_suite({"p": pol}, ["pick_up_carrot", "item_above_picture"], trials=3, seed=0, max_steps=8, progress=False, batch_size=6)
+    assert _comparable(a) == _comparable(b)  # the same seeds, the same batches: the same episodes
+    assert a["steps"].between(1, 8).all() and (a["fallbacks"] == 0).all() and a["cycles"].min() >= 1
+    assert all(parse_subtasks(p) for p in a["plan_text"])
+
+
+def test_lockstep_runs_policies_that_do_not_generate_and_refuses_workers(tiny):
+    from vlm2vla_lab.evaluate import run_suite
+    from vlm2vla_lab.policy import GenRequest
+
+    one = run_suite({"expert": ExpertPolicy(), "random": RandomPolicy()}, ["pick_up_carrot"], trials=3, seed=0, progress=False)
+    batched = run_suite({"expert": ExpertPolicy(), "random": RandomPolicy()}, ["pick_up_carrot"], trials=3, seed=0, progress=False, batch_size=3)
+    assert list(one["success"]) == list(batched["success"]) == [True] * 3 + [False] * 3
+    assert list(one["steps"]) == list(batched["steps"])
+    with pytest.raises(ValueError, match="workers=1"):
+        run_suite({"expert": ExpertPolicy()}, ["pick_up_carrot"], trials=1, progress=False, batch_size=2, workers=2)
+    model, processor = tiny
+    gen = HierarchicalPolicy(model, processor).generate
+    img = np.zeros((64, 64, 3), np.uint8)
+    with pytest.raises(ValueError, match="one kind"):
+        gen.batch([GenRequest("a", (img,), 0.0, 1.0, 1, 4), GenRequest("b", (img,), 0.5, 1.0, 1, 4)])
+    assert gen.batch([]) == []

@@ -1,6 +1,7 @@
 """The robot data covers the scene the evaluation uses, never holds what makes a task out of
 distribution, and looks like teleoperation."""
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -197,3 +198,40 @@ def test_pretraining_reads_the_web_family_when_asked():
     assert len(items) == len(plain) + 40 and len(web) == 40
     assert all(it["question"].startswith("Continue the text: ") and it["answer"] for it in web)
     assert not any(it["family"] == "continue" for it in plain)
+
+
+def test_the_whole_mini_internet_holds_no_trajectory_step_list_or_plan(dlan24):
+    """What the base is pretrained on (the shipped base's recipe: scene questions, extra text questions,
+    the web family) and the plain-text facts hold the knowledge the out-of-distribution tasks need
+    (instruction translations, the 'above <card>' question) and never a robot action row, a step name
+    of the rule annotator (``relabel.step_names``), a subtask list, or a sentence of D_lan's motion
+    plans: the knowledge sits in the base, nowhere in D_lan, and no robot data sits in the base."""
+    import json
+    from dataclasses import fields, replace
+
+    from vlm2vla_lab.pretrain import PretrainConfig, pretraining_items
+    from vlm2vla_lab.relabel import step_names
+    from vlm2vla_lab.world import render_scenes, text_corpus, web_texts
+
+    shipped = json.loads(Path("data_samples/micro_base/pretrain_config.json").read_text())
+    known = {f.name for f in fields(PretrainConfig)}
+    cfg = replace(PretrainConfig(**{k: v for k, v in shipped.items() if k in known and k != "micro"}), n_scenes=60, text_items=3000, web_items=400)
+    scenes = render_scenes(range(60), 16)
+    items = pretraining_items(cfg, scenes, 16)
+    texts = [f"{it['question']} {it['answer']}" for it in items] + text_corpus() + web_texts(1000, seed=2)
+    assert len(items) > 3000
+    read = [f"{it['question']} {it['answer']}" for it in items]
+    for instruction in MULTILINGUAL_INSTRUCTIONS.values():  # what the two tasks need is in what pretraining reads
+        assert f"Translate to English: {instruction} pick up the carrot" in read, instruction
+    assert any(t.startswith("Which object is above Ash Ketchum?") for t in read)
+    steps = {s.lower() for s in step_names() if " " in s}
+    plan_sentences = {p.strip().lower() for t in dlan24 for s in t.steps for p in s.motion_plan.split(". ")
+                      if len(p.split()) > 3 and re.search(r"robot|gripper|the [a-z]+", p.lower())}
+    assert len(steps) > 100 and len(plan_sentences) > 10
+    number = r"-?\d+(?:\.\d+)?"
+    for text in texts:
+        low = text.lower()
+        assert not re.search(rf"\[\s*{number}\s*,\s*{number}\s*,\s*{number}\s*,\s*{number}\s*\]", text), text
+        assert not any(s in low for s in steps), text
+        assert not any(p in low for p in plan_sentences), text
+        assert not re.search(r"\[\s*'[^']*'\s*(,\s*'[^']*'\s*)+\]", text) or not any(s in low for s in ("grasp", "lift", "release")), text

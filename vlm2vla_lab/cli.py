@@ -384,6 +384,7 @@ def evaluate(
     unconstrained: bool = typer.Option(False, help="decode freely (default: grammar-constrained chunks and subtask lists)"),
     image_size: int = typer.Option(64, min=8, max=512, help="camera resolution the policy was trained at"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="step budget per episode (default: each task's own)"),
+    batch_size: int = typer.Option(16, min=1, help="episodes stepped in lockstep, their generations batched (1: one at a time)"),
 ):
     """Closed-loop success of one policy: writes the episode rows and prints the success table (95%
     Wilson intervals) and its breakdown by start layout."""
@@ -393,12 +394,46 @@ def evaluate(
 
     name, factory = resolve_policy(policy, kind=kind, constrained=not unconstrained)
     out = _writable(out or Path("runs") / "evaluate" / f"{name}_s{seed}.jsonl")
-    rows = run_suite({name: factory}, task, trials=trials, seed=seed, out=out, image_size=image_size, max_steps=max_steps)
+    rows = run_suite({name: factory}, task, trials=trials, seed=seed, out=out, image_size=image_size, max_steps=max_steps, batch_size=batch_size)
     with pd.option_context("display.width", 160, "display.precision", 2):
         typer.echo(success_table(rows).drop(columns=["policy"]).to_string(index=False))
         typer.echo("\nby start layout:")
         typer.echo(layout_table(rows).drop(columns=["policy", "ci_low", "ci_high"]).to_string(index=False))
     typer.echo(f"episode rows: {out}")
+
+
+@app.command()
+def transfer(
+    policy: list[str] = typer.Argument(None, help="planning policies: shipped names or run folders (default: vlm2vla)"),
+    task: list[str] = typer.Option(["pick_up_carrot_multilingual", "item_above_picture"], help="out-of-distribution task(s)",
+                                   callback=_choice("pick_up_carrot_multilingual", "item_above_picture")),
+    trials: int = typer.Option(30, min=1, help="trials per task (x3 for the multilingual task)"),
+    seed: int = typer.Option(0, min=0, help="first episode seed (episode i is seeded SEED + i, as notebook 05's suite)"),
+    out_dir: Path = typer.Option(Path("runs/transfer"), help="where the ladder and the decomposition sweep are written (CSV)"),
+    max_steps: Optional[int] = typer.Option(None, min=1, help="step budget per episode (default: each task's own)"),
+    batch_size: int = typer.Option(16, min=1, help="episodes stepped in lockstep"),
+):
+    """The transfer ladder of the out-of-distribution tasks: does the base know what the task needs,
+    does the policy keep it, does its subtask list name the right object (at T = 1.0, 0.5 and greedy),
+    and does it act given a correct decomposition, and as deployed."""
+    import pandas as pd
+
+    from .evaluate import policy_run
+    from .transfer import decomposition_sweep, ladder_verdict, transfer_ladder
+
+    names = list(policy or ["vlm2vla"])
+    runs = {n: policy_run(n, extra=()) for n in names}
+    out_dir = _writable(out_dir, folder=True)
+    ladder = transfer_ladder(runs, task, trials=trials, seed=seed, max_steps=max_steps, batch_size=batch_size)
+    sweep = pd.concat([decomposition_sweep(r, task, trials, seed, name=n) for n, r in runs.items()], ignore_index=True)
+    ladder.to_csv(out_dir / "transfer_ladder.csv", index=False)
+    sweep.to_csv(out_dir / "decomposition_sweep.csv", index=False)
+    with pd.option_context("display.width", 200, "display.precision", 2):
+        typer.echo(ladder.pivot_table(index=["task", "policy"], columns="stage", values="rate", sort=False).reindex(columns=list(dict.fromkeys(ladder.stage))).to_string())
+        typer.echo("\ndecomposition by subtask temperature:")
+        typer.echo(sweep[["task", "policy", "setting", "n", "decomposed", "rate", "well_formed"]].to_string(index=False))
+    typer.echo("chain breaks at: " + "; ".join(f"{t} / {p}: {s or 'holds'}" for (t, p), s in ladder_verdict(ladder).items()))
+    typer.echo(f"written: {out_dir / 'transfer_ladder.csv'}, {out_dir / 'decomposition_sweep.csv'}")
 
 
 @app.command()

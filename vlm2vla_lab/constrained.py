@@ -14,8 +14,9 @@ Two grammars, the two outputs the hierarchical policy must parse:
   writes it and ``actions.parse_actions`` accepts it (1 to ``max_rows`` rows; displacements
   ``-0.0dd``, below 0.1 m, ``actions.MAX_DISPLACEMENT``; the gripper 0 or 1, as ``1.0``);
   with a ``TokenActionCodec`` the digits are the codec's tokens (actions as tokens, App. A.3).
-- ``SubtaskListGrammar``: a Python list of quoted subtask names (``['Move to the Carrot', ...]``),
-  as the subtask examples' targets are written (``repr`` of a list of strings).
+- ``SubtaskListGrammar``: a Python list of quoted step names (``['Move to the Carrot', ...]``),
+  as the subtask examples' targets are written (``repr`` of a list of strings), each name one the
+  rule annotator writes (``relabel.step_names``): a fragment such as 'ld' cannot be decoded.
 
 Allowed-token masks are cached per automaton state, so after the first episode a step costs a
 dictionary look-up. The token texts come from ``token_texts`` (each token decoded after a fixed
@@ -135,11 +136,36 @@ class ActionChunkGrammar(CharGrammar):
         raise ValueError(f"unknown state {state!r}")
 
 
-class SubtaskListGrammar(CharGrammar):
-    """``['Move to the Carrot', 'Grasp the Carrot']``: 1 to ``max_items`` names of 1 to
-    ``max_chars`` characters (no quote, backslash or line break inside a name)."""
+#: ``SubtaskListGrammar``'s default vocabulary: the rule annotator's step names (``relabel.step_names``).
+KITCHEN_STEPS = "kitchen"
+#: Bumped when a grammar's language changes, so that cached episode rows of constrained policies
+#: (``policy._ModelPolicy.fingerprint``) are run again. 2: subtask names from the step vocabulary.
+GRAMMAR_REVISION = 2
 
-    def __init__(self, max_items: int = 12, max_chars: int = 60):
+
+class SubtaskListGrammar(CharGrammar):
+    """``['Move to the Carrot', 'Grasp the Carrot']``: 1 to ``max_items`` well-formed step names.
+
+    Args:
+        names: the step names allowed (default ``KITCHEN_STEPS``: every name the rule annotator,
+            which wrote the policies' D_lan, writes for the kitchen's objects and containers: the
+            format of a step, not which object a task needs); None allows any name of 1 to
+            ``max_chars`` characters (no quote, backslash or line break), for a D_lan relabeled by
+            another annotator.
+        max_items: the most steps in a list (16: two pick-and-place parts of 8 steps each).
+    """
+
+    def __init__(self, max_items: int = 16, max_chars: int = 60, names=KITCHEN_STEPS):
+        if names == KITCHEN_STEPS:
+            from .relabel import step_names
+
+            names = step_names()
+        self.names = frozenset(names) if names is not None else None
+        if self.names is not None:
+            if not self.names or any(not n or "'" in n or "\\" in n or not n.isprintable() or n[0] == " " for n in self.names):
+                raise ValueError("step names must be non-empty printable strings without quotes or backslashes that start with a word")
+            max_chars = max(len(n) for n in self.names)
+            self._prefixes = frozenset(n[:k] for n in self.names for k in range(len(n) + 1))
         self.max_items, self.max_chars = int(max_items), int(max_chars)
         self.max_length = 2 + self.max_items * (self.max_chars + 2) + 2 * (self.max_items - 1)
 
@@ -152,29 +178,38 @@ class SubtaskListGrammar(CharGrammar):
     def step(self, state, ch):
         kind = state[0]
         if kind == "start":
-            return ("quote", 0, 0) if ch == "[" else None
+            return ("quote", 0, "") if ch == "[" else None
         if kind == "end":
             return None
-        _, item, n = state
+        _, item, name = state
         if kind == "quote":
-            return ("in", item, 0) if ch == "'" else None
+            return ("in", item, "") if ch == "'" else None
         if kind == "in":
+            if self.names is not None:
+                if ch == "'":
+                    return ("after", item, "") if name in self.names else None
+                return ("in", item, name + ch) if name + ch in self._prefixes else None
+            n = name or 0  # free names: the state keeps the length only (a few states, each mask cached)
             if ch == "'":
-                return ("after", item, 0) if n >= 1 else None
+                return ("after", item, "") if n else None
             if ch in "\\\n\r" or not ch.isprintable() or n >= self.max_chars:
                 return None
-            if n == 0 and ch == " ":
+            if not n and ch == " ":
                 return None  # names start with a word
             return ("in", item, n + 1)
         if kind == "after":
             if ch == "]":
                 return ("end",)
             if ch == "," and item + 1 < self.max_items:
-                return ("sep", item + 1, 0)
+                return ("sep", item + 1, "")
             return None
         if kind == "sep":
-            return ("quote", item, 0) if ch == " " else None
+            return ("quote", item, "") if ch == " " else None
         raise ValueError(f"unknown state {state!r}")
+
+    def well_formed(self, subtasks) -> bool:
+        """Whether a parsed list (``policy.parse_subtasks``) is one this grammar accepts."""
+        return bool(subtasks) and len(subtasks) <= self.max_items and self.matches(repr(list(subtasks)))
 
 
 def token_texts(tokenizer, codec: TokenActionCodec | None = None) -> list[str | None]:

@@ -87,6 +87,10 @@ def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
     return cls(model, processor, representation=representation, codec=codec, **kw)
 
 
+#: Decoding of the shipped policies that do not decode as the paper's VLM2VLA does (App. C.4): the
+#: OpenVLA- and ECoT-style baselines decode greedily (Sec. 4.2), by name.
+POLICY_SAMPLING = {"openvla-style": "greedy", "ecot-style": "greedy"}
+
 #: Where the shipped, evaluated policies live (one fine-tuning run folder each).
 SHIPPED_POLICIES = Path(__file__).resolve().parent.parent / "data_samples" / "policies"
 
@@ -143,6 +147,10 @@ def resolve_policy(spec: str | os.PathLike, kind: str | None = None, constrained
         kinds = json.loads((run / "config.json").read_text()).get("kinds", ())
         kind = "reactive" if list(kinds) == ["reactive"] else "hierarchical"
     extra = {"verifier": OracleVerifier()} if kind == "hierarchical" else {}
+    if POLICY_SAMPLING.get(run.name) == "greedy":
+        from .policy import GREEDY
+
+        extra["sampling"] = GREEDY
     return run.name if spec not in shipped else spec, functools.partial(make_policy, kind, run=str(run), constrained=constrained, **extra)
 
 
@@ -157,34 +165,74 @@ def _policy(spec):
     return spec if isinstance(spec, Policy) else spec()
 
 
-def run_episode(policy, task: str, trial: int, seed: int, image_size: int = 64, record: bool = False, max_steps: int | None = None) -> dict:
-    """One episode of ``policy`` on ``task`` (episode ``trial``, seeded ``seed``): its row, and with
-    ``record`` the frames and overlays under ``'frames'`` / ``'overlays'``. ``max_steps`` overrides
-    the task's step budget (App. C.1's tasks: 50 to 150 steps)."""
+def _open_episode(task: str, trial: int, seed: int, image_size: int, max_steps: int | None):
     from .sim.env import KitchenEnv
 
     env = KitchenEnv(task, image_size=image_size, max_steps=max_steps)
     try:
         obs, info = env.reset(seed=seed, options={"trial": trial})
-        trial_obj = env.trial
+    except BaseException:
+        env.close()
+        raise
+    return env, obs, info
+
+
+def _episode_row(policy, env, log, seed: int, trial: int, image_size: int, max_steps: int | None, record: bool) -> dict:
+    trial_obj, ep, t = env.trial, env.episode, env.task
+    plan = log.plan_text if policy.planning else None
+    row = {
+        "task": t.name, "policy": policy.name, "seed": seed, "trial": trial, "variant": trial_obj.variant, "target": trial_obj.target,
+        "instruction": trial_obj.instruction, "score": float(t.score(ep, plan)), "success": bool(t.success(ep)),
+        "planning": bool(policy.planning), "plan_text": plan, "subtasks": list(log.subtasks), "subtask_retries": log.subtask_retries,
+        "cycles": len(log.cycles), "steps": int(ep.steps), "retries": int(sum(c.retries for c in log.cycles)),
+        "fallbacks": int(sum(c.fallback for c in log.cycles)), "constrained": bool(getattr(policy, "constrained", False)),
+        "cycle_log": [{k: v for k, v in vars(c).items() if k != "actions"} | {"n_actions": len(c.actions)} for c in log.cycles],
+        "image_size": int(image_size), "max_steps": max_steps,
+    }
+    if record:
+        row["frames"], row["overlays"] = log.frames, log.overlays
+    return row
+
+
+def run_episode(policy, task: str, trial: int, seed: int, image_size: int = 64, record: bool = False, max_steps: int | None = None) -> dict:
+    """One episode of ``policy`` on ``task`` (episode ``trial``, seeded ``seed``): its row, and with
+    ``record`` the frames and overlays under ``'frames'`` / ``'overlays'``. ``max_steps`` overrides
+    the task's step budget (App. C.1's tasks: 50 to 150 steps)."""
+    env, obs, info = _open_episode(task, trial, seed, image_size, max_steps)
+    try:
         log = policy.run_episode(env, obs, info, seed=seed, record=record)
-        ep = env.episode
-        t = env.task
-        plan = log.plan_text if policy.planning else None
-        row = {
-            "task": t.name, "policy": policy.name, "seed": seed, "trial": trial, "variant": trial_obj.variant, "target": trial_obj.target,
-            "instruction": trial_obj.instruction, "score": float(t.score(ep, plan)), "success": bool(t.success(ep)),
-            "planning": bool(policy.planning), "plan_text": plan, "subtasks": list(log.subtasks), "subtask_retries": log.subtask_retries,
-            "cycles": len(log.cycles), "steps": int(ep.steps), "retries": int(sum(c.retries for c in log.cycles)),
-            "fallbacks": int(sum(c.fallback for c in log.cycles)), "constrained": bool(getattr(policy, "constrained", False)),
-            "cycle_log": [{k: v for k, v in vars(c).items() if k != "actions"} | {"n_actions": len(c.actions)} for c in log.cycles],
-            "image_size": int(image_size), "max_steps": max_steps,
-        }
-        if record:
-            row["frames"], row["overlays"] = log.frames, log.overlays
-        return row
+        return _episode_row(policy, env, log, seed, trial, image_size, max_steps, record)
     finally:
         env.close()
+
+
+def run_lockstep(policy, jobs, image_size: int = 64, max_steps: int | None = None, record: bool = False):
+    """Episodes of one policy stepped together: ``jobs`` is a list of ``(task, trial, seed)``; each
+    round, every running episode's pending generation (``policy.Policy.episode``) is gathered, the
+    requests of one kind (``GenRequest.batch_key``: the same stage, grammar and temperature) are
+    generated in one batched call, and each episode is sent its text and runs on to its next request.
+    Yields each episode's row (as ``run_episode`` makes it) as it ends, in the order they end.
+
+    Same prompts and per-episode seeds as ``run_episode``; under greedy decoding the rows are the
+    same, sampled ones are drawn from one stream per batch (``Generator.batch``). A policy that does
+    not generate (expert, random) runs its episodes one after another."""
+    from .policy import lockstep
+
+    envs, steps = {}, {}
+    try:
+        for k, (task, trial, seed) in enumerate(jobs):
+            env, obs, info = _open_episode(task, trial, seed, image_size, max_steps)
+            envs[k] = (env, trial, seed)
+            steps[k] = policy.episode(env, obs, info, seed=seed, record=record)
+        for k, log in lockstep(getattr(policy, "generate", None), steps):
+            env, trial, seed = envs.pop(k)
+            try:
+                yield _episode_row(policy, env, log, seed, trial, image_size, max_steps, record)
+            finally:
+                env.close()
+    finally:
+        for env, *_ in envs.values():
+            env.close()
 
 
 def _worker_run(name, spec, task, trial, seed, image_size, max_steps):
@@ -209,6 +257,10 @@ def policy_fingerprint(spec) -> str | None:
         return getattr(spec, "fingerprint", None)
     kw = dict(spec.keywords or {})
     run = kw.pop("run", None)
+    if kw.get("constrained"):  # the grammars' language is part of what the policy is
+        from .constrained import GRAMMAR_REVISION
+
+        kw["grammar_revision"] = GRAMMAR_REVISION
     h = hashlib.sha256(repr((getattr(spec.func, "__name__", ""), spec.args, sorted((k, repr(v)) for k, v in kw.items()))).encode())
     if run is not None:
         run = Path(run)
@@ -230,7 +282,8 @@ def _check_rows(path: Path, rows: list[dict], image_size: int, max_steps: int | 
 
 
 def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 30, seed: int = 0, workers: int = 1,
-              out: str | os.PathLike | None = None, image_size: int = 64, max_steps: int | None = None, progress: bool = True):
+              out: str | os.PathLike | None = None, image_size: int = 64, max_steps: int | None = None, progress: bool = True,
+              batch_size: int = 1):
     """Every policy on every task; one row per episode (``pandas.DataFrame``).
 
     Args:
@@ -247,10 +300,14 @@ def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 3
             ``policy_fingerprint``; rows of a retrained policy are run again).
         image_size: camera resolution (the micro model's D_lan is rendered at 64 px).
         max_steps: a step budget for every episode instead of each task's own (for quick runs).
+        batch_size: episodes of one policy stepped in lockstep, their generations batched
+            (``run_lockstep``; 1: one episode at a time). Greedy policies give the same rows either
+            way; sampled ones the same rates within sampling noise. Not with ``workers > 1``.
     Returns:
         DataFrame columns: task, policy, seed, trial, variant, target, instruction, score, success,
         planning, plan_text, subtasks, subtask_retries, cycles, steps, retries, fallbacks,
-        constrained, cycle_log.
+        constrained, cycle_log, image_size, max_steps, fingerprint, batch_size (rows cached
+        before it was recorded lack it: they ran one at a time).
     """
     import pandas as pd
     from tqdm.auto import tqdm
@@ -275,12 +332,25 @@ def run_suite(policies: dict, tasks: Iterable[str] = TASK_NAMES, trials: int = 3
 
     def keep(row):
         row["fingerprint"] = fingerprints[row["policy"]]
+        row["batch_size"] = int(batch_size)  # episodes in lockstep: a cycle's time includes the others' share of each batch
         done[row["policy"], row["task"], row["seed"]] = row
         if path is not None:
             append_jsonl(path, row)
         bar.update(1)
 
-    if workers <= 1:
+    if batch_size > 1 and workers > 1:
+        raise ValueError("batch_size > 1 steps episodes in lockstep in this process; use it with workers=1")
+    if batch_size > 1:
+        for name in policies:
+            mine = [(task, trial, s) for n, task, trial, s in todo if n == name]
+            if not mine:
+                continue
+            pol = _policy(policies[name])
+            pol.name = name
+            for start in range(0, len(mine), batch_size):
+                for row in run_lockstep(pol, mine[start:start + batch_size], image_size, max_steps):
+                    keep(row)
+    elif workers <= 1:
         built = {}
         for name, task, trial, s in todo:
             if name not in built:
@@ -354,11 +424,16 @@ def decomposition_table(df):
 
 
 def latency_rows(df):
-    """One row per inference cycle of the model policies: policy, task, seed, cycle, cycle_s, motion_s, action_s, retries, constrained."""
+    """One row per inference cycle of the model policies: policy, task, seed, cycle, cycle_s, motion_s, action_s, retries, constrained.
+    Episodes stepped in lockstep (``batch_size > 1``) are left out: their cycle times include the
+    other episodes' share of each batched call, not what one robot waits."""
     import pandas as pd
 
     rows = []
     for r in df.itertuples():
+        batch = getattr(r, "batch_size", 1)
+        if batch == batch and batch is not None and batch > 1:  # NaN or None: a row from before lockstep, one at a time
+            continue
         for i, c in enumerate(r.cycle_log):
             rows.append({"policy": r.policy, "task": r.task, "seed": r.seed, "cycle": i, "cycle_s": c["cycle_s"], "motion_s": c["motion_s"],
                          "action_s": c["action_s"], "retries": c["retries"], "fallback": c["fallback"], "constrained": r.constrained})
@@ -489,3 +564,66 @@ def choose_setting(points, bar: dict = RETENTION_BAR) -> str:
     if len(kept):
         return str(kept.loc[kept["success"].idxmax(), "setting"])
     return str(points.loc[points["retention"].idxmax(), "setting"])
+
+
+#: The out-of-distribution tasks of Fig. 6 (App. C.1).
+OOD_TASKS = ("pick_up_carrot_multilingual", "item_above_picture")
+
+
+def retention_success_points(retention_long, episodes, names: dict) -> "pd.DataFrame":  # noqa: F821
+    """One row per policy: its MiniBench retention (overall accuracy over the base's, from
+    ``vqa.policy_retention``'s long scores, the base named 'base') and its closed-loop full success pooled
+    over the in-distribution tasks and over the out-of-distribution ones (``episodes``: the suite's
+    rows), each with its 95% Wilson interval.
+
+    Args:
+        names: the policy's name in ``retention_long`` -> its name in ``episodes``.
+    Returns:
+        columns policy, retention, split ('in distribution' / 'out of distribution'), n, successes,
+        success, ci_low, ci_high.
+    """
+    import pandas as pd
+
+    overall = retention_long[retention_long.category == "overall"].set_index("model")["accuracy"]
+    if "base" not in overall:
+        raise ValueError("retention_long needs the base's rows, named 'base' (vqa.policy_retention's long scores)")
+    rows = []
+    for model, pol in names.items():
+        if model not in overall or pol not in set(episodes.policy):
+            continue
+        mine = episodes[episodes.policy == pol]
+        for split, tasks in (("in distribution", ID_TASKS), ("out of distribution", OOD_TASKS)):
+            ok = mine[mine.task.isin(tasks)]["success"]
+            k, n = int(ok.sum()), len(ok)
+            lo, hi = wilson_interval(k, n)
+            rows.append({"policy": pol, "retention": float(overall[model] / overall["base"]), "split": split, "n": n, "successes": k,
+                         "success": k / n if n else float("nan"), "ci_low": lo, "ci_high": hi})
+    return pd.DataFrame(rows)
+
+
+# --- lockstep speed ----------------------------------------------------------------------------
+
+def lockstep_speed(policy, tasks: Iterable[str], trials: int = 1, seed: int = 2000, batch_sizes=(1, 4, 8, 16), name: str = "policy",
+                   max_steps: int | None = None, image_size: int = 64):
+    """Episodes per second of ``policy`` (a ``Policy``) one at a time and in lockstep: the same tasks,
+    trials and seeds at every batch size (``run_suite(batch_size=...)``), timed after a warm-up
+    episode. Returns ``(table, suites)``: a ``pandas.DataFrame`` with policy, batch_size, episodes,
+    seconds, episodes_per_s, speedup (over the first batch size), success, mean_score; and the
+    suite's rows per batch size (to check that they agree)."""
+    import time
+
+    import pandas as pd
+
+    run_suite({name: policy}, [next(iter(tasks))], trials=1, seed=seed + 10_000, batch_size=2, progress=False, max_steps=max_steps,
+              image_size=image_size)  # grammar masks and caches
+    rows, suites = [], {}
+    for b in batch_sizes:
+        t0 = time.perf_counter()
+        df = run_suite({name: policy}, tasks, trials=trials, seed=seed, batch_size=b, progress=False, max_steps=max_steps, image_size=image_size)
+        sec = time.perf_counter() - t0
+        suites[b] = df
+        rows.append({"policy": name, "batch_size": int(b), "episodes": len(df), "seconds": sec, "episodes_per_s": len(df) / sec,
+                     "success": float(df.success.mean()), "mean_score": float(df.score.mean()), "env_steps": int(df.steps.sum())})
+    table = pd.DataFrame(rows)
+    table["speedup"] = table["episodes_per_s"] / table["episodes_per_s"].iloc[0]
+    return table, suites

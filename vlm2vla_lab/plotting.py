@@ -175,7 +175,7 @@ def plot_success_rates(df, x: str = "task", y: str = "success", hue: str | None 
 
 #: One colour per policy in every figure (Fig. 6, Fig. 7); other names take the unused tab10 colours.
 POLICY_COLOURS = {"VLM2VLA (constrained)": "C0", "VLM2VLA-AT (constrained)": "C1", "reactive (full FT, constrained)": "C2",
-                  "expert": "C3", "random": "C4", "VLM2VLA (unconstrained)": "C5"}
+                  "expert": "C3", "random": "C4", "VLM2VLA (unconstrained)": "C5", "OpenVLA-style": "C6", "ECoT-style": "C8"}
 
 
 def plot_rates(table, value: str = "success_rate", low: str = "ci_low", high: str = "ci_high", x: str = "task", hue: str = "policy",
@@ -350,5 +350,94 @@ def plot_vision_probe(table, tolerance_cm: float | None = None, title: str = "Wh
     ax.set_ylabel("held-out error [cm]")
     ax.set_title(title)
     ax.legend(fontsize=7, frameon=False, loc="upper right")
+    fig.tight_layout()
+    return fig
+
+
+def plot_retention_success(points, x_target: float | None = 0.85,
+                           title: str = "What a policy keeps against what it does"):
+    """MiniBench retention (x) against closed-loop full success (y), in distribution and out of
+    distribution side by side, one point per policy (``evaluate.retention_success_points``), with the
+    success's Wilson interval; the dashed line is the 85% retention bar."""
+    import matplotlib.pyplot as plt
+
+    _style()
+    splits = list(dict.fromkeys(points["split"]))
+    fig, axes = plt.subplots(1, len(splits), figsize=(4.4 * len(splits) + 1.8, 3.6), sharey=True, squeeze=False)
+    spare = iter([f"C{k}" for k in range(10) if f"C{k}" not in POLICY_COLOURS.values()] * 10)
+    colour = {p: POLICY_COLOURS.get(p) or next(spare) for p in dict.fromkeys(points["policy"])}
+    for ax, split in zip(axes[0], splits):
+        sub = points[points.split == split]
+        for r in sub.itertuples():
+            ax.errorbar(100 * r.retention, 100 * r.success, yerr=[[100 * (r.success - r.ci_low)], [100 * (r.ci_high - r.success)]], fmt="o",
+                        color=colour[r.policy], capsize=3, label=r.policy)
+        if x_target is not None:
+            ax.axvline(100 * x_target, color="k", ls="--", lw=0.8)
+        ax.set_xlim(0, 105)
+        ax.set_ylim(-3, 103)
+        ax.set_xlabel("MiniBench retention [% of the base]")
+        ax.set_title(f"{split} (n = {int(sub.n.max()) if len(sub) else 0} per policy)", fontsize=9)
+    axes[0][0].set_ylabel("closed-loop full success [%]")
+    axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def plot_transfer_ladder(table, title: str = "The transfer ladder: from what the base knows to what the policy does"):
+    """One panel per out-of-distribution task: the rate of each link of the chain
+    (``transfer.STAGES``) per policy, with Wilson intervals; the base's own knowledge is the first bar."""
+    import matplotlib.pyplot as plt
+
+    from .transfer import STAGES
+
+    _style()
+    tasks = list(dict.fromkeys(table["task"]))
+    policies = [p for p in dict.fromkeys(table["policy"]) if p != "base"]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.6 * len(tasks) + 1.8, 3.4), sharey=True, squeeze=False)
+    spare = iter([f"C{k}" for k in range(10) if f"C{k}" not in POLICY_COLOURS.values()] * 10)
+    colour = {p: POLICY_COLOURS.get(p) or next(spare) for p in policies}
+    width = 0.8 / max(1, len(policies))
+    for ax, task in zip(axes[0], tasks):
+        sub = table[table.task == task]
+        base = sub[sub.policy == "base"]
+        if len(base):
+            r = base.iloc[0]
+            ax.bar(0, r.rate, 0.8, yerr=[[r.rate - r.ci_low], [r.ci_high - r.rate]], color="0.6", capsize=2, label="base", error_kw={"lw": 0.8})
+        for j, pol in enumerate(policies):
+            mine = sub[sub.policy == pol].set_index("stage").reindex(STAGES[1:])
+            pos = np.arange(1, len(STAGES)) - 0.4 + width * (j + 0.5)
+            v = mine["rate"].to_numpy(float)
+            err = np.clip(np.vstack([v - mine["ci_low"].to_numpy(float), mine["ci_high"].to_numpy(float) - v]), 0, None)
+            ax.bar(pos, v, width, yerr=err, color=colour[pol], capsize=2, label=pol, error_kw={"lw": 0.8})
+        ax.set_xticks(np.arange(len(STAGES)), [s.replace(" given", "\ngiven") for s in STAGES], rotation=30, ha="right", fontsize=7)
+        ax.set_ylim(0, 1.05)
+        ax.set_title(f"{task.replace('_', ' ')} (n = {int(sub.n.max())})", fontsize=9)
+    axes[0][0].set_ylabel("rate")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    axes[0][-1].legend(handles, labels, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def plot_batch_speed(table, title: str = "Closed-loop evaluation: episodes in lockstep"):
+    """Episodes per second against the number of episodes stepped in lockstep (``batch_size``, 1: one
+    at a time), one line per policy, from ``benchmarks/bench_batched_eval.py``'s table."""
+    import matplotlib.pyplot as plt
+
+    _style()
+    fig, ax = plt.subplots(figsize=(5.0, 3.2))
+    for k, (pol, g) in enumerate(table.groupby("policy", sort=False)):
+        g = g.sort_values("batch_size")
+        ax.plot(g["batch_size"], g["episodes_per_s"], "o-", color=POLICY_COLOURS.get(pol, PALETTE[k % len(PALETTE)]), label=pol)
+        for r in g.itertuples():
+            ax.annotate(f"{r.speedup:.1f}x", (r.batch_size, r.episodes_per_s), textcoords="offset points", xytext=(4, -10), fontsize=7)
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("episodes in lockstep (batch size)")
+    ax.set_ylabel("episodes / s")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=7, frameon=False)
+    ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import itertools
 import json
 import re
 import time
@@ -129,6 +130,30 @@ def expand_chunk(chunk, max_delta: float = 0.03) -> list[list[float]]:
 
 # --- generation ----------------------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class GenRequest:
+    """One generation a policy's episode asks for: what ``Generator.__call__`` takes. An episode
+    (``Policy.episode``) yields these and is sent back the generated text, so that one episode can be
+    driven alone (``drive``) or many in lockstep, one batched call per round (``evaluate.run_suite``'s
+    ``batch_size``). ``share_prefix``: the request may reuse the key/value cache of its images'
+    prefix computed for an earlier request on the same images (the motion and action prompts of one
+    cycle, ``reuse_prefix=True``); batched generation ignores it."""
+
+    text: str
+    images: tuple
+    temperature: float
+    top_p: float
+    seed: int
+    max_new_tokens: int
+    grammar: str | None = None
+    codec: TokenActionCodec | None = None
+    share_prefix: bool = False
+
+    def batch_key(self) -> tuple:
+        """Requests with the same key can be generated in one batched call."""
+        return (self.grammar, self.codec.to_json() if self.codec is not None else None, self.temperature, self.top_p,
+                self.max_new_tokens, len(self.images))
+
 class Generator:
     """One model's text generation for the policy: a prompt with images, optionally from a cached
     prefix and under a grammar; each call seeded."""
@@ -173,20 +198,13 @@ class Generator:
                  grammar: str | None = None, codec: TokenActionCodec | None = None, prefix=None) -> str:
         import torch
 
-        from .constrained import grammar_processor
         from .models import _stop_ids, tokenizer_of
 
         tok = tokenizer_of(self.processor)
         inputs = self.inputs(text, images)
         gen = dict(max_new_tokens=max_new_tokens, pad_token_id=tok.pad_token_id, eos_token_id=_stop_ids(tok))
         if grammar is not None:
-            key = (grammar, codec.to_json() if codec is not None else None)
-            if key not in self._grammars:
-                self._grammars[key] = grammar_processor(self.processor, grammar, codec)
-            proc = self._grammars[key]
-            proc.reset()
-            gen["logits_processor"] = [proc]
-            gen["max_new_tokens"] = max(max_new_tokens, proc.grammar.max_length + 1)
+            self._processor_for(grammar, codec, max_new_tokens, gen)
         if temperature > 0:
             gen.update(do_sample=True, temperature=temperature, top_p=top_p)
         else:
@@ -200,7 +218,28 @@ class Generator:
         torch.manual_seed(seed)
         with torch.no_grad():
             out = self.model.generate(**inputs, **gen)
-        new = out[0, inputs["input_ids"].shape[1]:]
+        return self._decode(out[0, inputs["input_ids"].shape[1]:], codec)
+
+    def request(self, req: GenRequest, prefix=None) -> str:
+        """``req``'s text, one call."""
+        return self(req.text, list(req.images), req.temperature, req.top_p, req.seed, req.max_new_tokens, grammar=req.grammar, codec=req.codec,
+                    prefix=prefix)
+
+    def _processor_for(self, grammar, codec, max_new_tokens, gen: dict) -> None:
+        from .constrained import grammar_processor
+
+        key = (grammar, codec.to_json() if codec is not None else None)
+        if key not in self._grammars:
+            self._grammars[key] = grammar_processor(self.processor, grammar, codec)
+        proc = self._grammars[key]
+        proc.reset()
+        gen["logits_processor"] = [proc]
+        gen["max_new_tokens"] = max(max_new_tokens, proc.grammar.max_length + 1)
+
+    def _decode(self, new, codec) -> str:
+        from .models import _stop_ids, tokenizer_of
+
+        tok = tokenizer_of(self.processor)
         keep_special = codec is not None  # a codec's tokens may be special tokens of the tokenizer
         text_out = tok.decode(new, skip_special_tokens=not keep_special)
         if keep_special:
@@ -209,6 +248,40 @@ class Generator:
                 if s:
                     text_out = text_out.replace(s, "")
         return text_out.strip()
+
+    def batch(self, requests: Sequence[GenRequest]) -> list[str]:
+        """The texts for several requests of one ``GenRequest.batch_key`` in one batched ``generate``
+        call (left-padded prompts). Greedy requests give what one call each gives; sampled ones are
+        drawn from one stream seeded with the first request's seed, so they differ from one-at-a-time
+        draws in the way two seeds do."""
+        import torch
+        from PIL import Image
+
+        from .models import _stop_ids, chat_prompt, encode, is_multimodal, tokenizer_of
+
+        if not requests:
+            return []
+        keys = {r.batch_key() for r in requests}
+        if len(keys) > 1:
+            raise ValueError(f"a batch needs requests of one kind (grammar, codec, temperature, top_p, max_new_tokens, images); got {len(keys)}")
+        first = requests[0]
+        tok = tokenizer_of(self.processor)
+        multimodal = is_multimodal(self.processor)
+        imgs = [[Image.fromarray(np.asarray(im)) if not hasattr(im, "convert") else im for im in r.images] if multimodal else [] for r in requests]
+        prompts = [chat_prompt(self.processor, r.text, len(i)) for r, i in zip(requests, imgs)]
+        inputs = encode(self.processor, prompts, imgs if any(imgs) else None).to(self.model.device)
+        gen = dict(max_new_tokens=first.max_new_tokens, pad_token_id=tok.pad_token_id, eos_token_id=_stop_ids(tok))
+        if first.grammar is not None:
+            self._processor_for(first.grammar, first.codec, first.max_new_tokens, gen)
+        if first.temperature > 0:
+            gen.update(do_sample=True, temperature=first.temperature, top_p=first.top_p)
+        else:
+            gen.update(do_sample=False)
+        torch.manual_seed(first.seed)
+        with torch.no_grad():
+            out = self.model.generate(**inputs, **gen)
+        n = inputs["input_ids"].shape[1]
+        return [self._decode(out[k, n:], first.codec) for k in range(len(requests))]
 
     def answer_logprobs(self, text: str, images: Sequence, answer: str) -> list[float]:
         """Teacher-forced log-probability of each token of ``answer`` after the prompt (how sure the
@@ -237,6 +310,31 @@ class Generator:
         if n == 0:
             return None
         return n, self.prefix_cache(inputs, n), inputs["input_ids"][0, :n].tolist()
+
+
+def lockstep(generate: Generator, steps: dict):
+    """Drive several generators of ``GenRequest``s together (episodes, or one stage of many): each
+    round, every pending request is gathered, those of one ``GenRequest.batch_key`` are generated in
+    one ``generate.batch`` call, and each generator is sent its text. Yields ``(key, result)`` as
+    each generator returns."""
+    sending = {k: None for k in steps}  # None: start it
+    started = set()
+    while sending:
+        pending = {}
+        for k, text in sending.items():
+            try:
+                req = steps[k].send(text) if k in started else next(steps[k])
+            except StopIteration as stop:
+                yield k, stop.value
+                continue
+            started.add(k)
+            pending[k] = req
+        groups: dict = {}
+        for k, req in pending.items():
+            groups.setdefault(req.batch_key(), []).append(k)
+        sending = {}
+        for keys in groups.values():
+            sending.update(zip(keys, generate.batch([pending[k] for k in keys])))
 
 
 # --- records -------------------------------------------------------------------------------------
@@ -398,7 +496,12 @@ class ModelVerifier:
 # --- policies ------------------------------------------------------------------------------------
 
 class Policy:
-    """The harness's interface: ``run_episode(env, obs, info, seed)`` returns an ``EpisodeLog``."""
+    """The harness's interface: ``run_episode(env, obs, info, seed)`` returns an ``EpisodeLog``.
+
+    A policy that generates text also offers ``episode(...)``: the same episode as a generator that
+    yields each ``GenRequest`` and is sent back its text, so that ``evaluate.run_suite`` can step many
+    episodes in lockstep and generate for all of them in one batched call per round. The default
+    ``episode`` asks for nothing and runs ``run_episode``."""
 
     name = "policy"
     planning = False  # scored with its plan text (App. C.1)
@@ -406,6 +509,16 @@ class Policy:
 
     def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
         raise NotImplementedError
+
+    def episode(self, env, obs, info, seed: int = 0, record: bool = False):
+        return self.run_episode(env, obs, info, seed=seed, record=record)
+        yield  # a generator that asks for no generation
+
+
+def _seed_stream(seed: int) -> Callable[[], int]:
+    """The seeds of one episode's generation calls: ``seed * 100_003 + k`` for the k-th call (k = 1, 2, ...)."""
+    calls = itertools.count(1)
+    return lambda: seed * 100_003 + next(calls)
 
 
 class _ModelPolicy(Policy):
@@ -439,6 +552,10 @@ class _ModelPolicy(Policy):
             return getattr(value, "__qualname__", type(value).__qualname__)  # a verifier or an oracle: what it is
 
         settings = sorted((k, describe(v)) for k, v in vars(self).items() if k not in ("generate", "_oracle", "_calls", "fingerprint"))
+        if self.constrained:
+            from .constrained import GRAMMAR_REVISION
+
+            settings.append(("grammar_revision", repr(GRAMMAR_REVISION)))
         h = hashlib.sha256(repr((type(self).__name__, settings)).encode())
         for key, tensor in sorted(self.generate.model.state_dict().items()):
             h.update(key.encode())
@@ -453,13 +570,38 @@ class _ModelPolicy(Policy):
         self._calls += 1
         return seed * 100_003 + self._calls
 
-    def _chunk(self, text_prompt, image, seed, prefix, gripper) -> tuple[list, int, bool, str | None, str]:
+    def drive(self, steps):
+        """Run a generator of ``GenRequest``s (an ``episode``, a cycle) to its end, one generation at a
+        time; requests marked ``share_prefix`` reuse the prefix cache of the images they share."""
+        cache = None
+        try:
+            req = next(steps)
+            while True:
+                prefix = None
+                if req.share_prefix and req.images:
+                    if cache is None or cache[0] is not req.images[0]:
+                        cache = (req.images[0], self.generate.shared_prefix(list(req.images)))
+                    prefix = cache[1]
+                req = steps.send(self.generate.request(req, prefix))
+        except StopIteration as stop:
+            return stop.value
+
+    def _once(self, steps, prefix=None):
+        """``drive`` with a given prefix cache (the public one-stage calls)."""
+        try:
+            req = next(steps)
+            while True:
+                req = steps.send(self.generate.request(req, prefix if req.share_prefix else None))
+        except StopIteration as stop:
+            return stop.value
+
+    def _chunk_steps(self, text_prompt, image, next_seed, gripper, share_prefix=False):
         """(actions, retries, fallback, last error, raw text) for one action prompt."""
         s = self.sampling
         error, raw = None, ""
         for attempt in range(self.max_retries + 1):
-            raw = self.generate(text_prompt, [image], self._temperature(s.action, attempt), s.top_p, self._seed(seed), self.max_new_tokens["actions"],
-                                grammar="actions" if self.constrained else None, codec=self.codec, prefix=prefix)
+            raw = yield GenRequest(text_prompt, (image,), self._temperature(s.action, attempt), s.top_p, next_seed(), self.max_new_tokens["actions"],
+                                   "actions" if self.constrained else None, self.codec, share_prefix)
             text = self.codec.decode(raw) if self.codec is not None else raw
             try:
                 return parse_actions(text), attempt, False, error, raw
@@ -503,53 +645,67 @@ class HierarchicalPolicy(_ModelPolicy):
         self.subtask_oracle, self.plan_oracle, self.chunk_oracle = subtask_oracle, plan_oracle, chunk_oracle
         self._oracle = OracleVerifier()
 
-    def predict_subtasks(self, image, instruction: str, seed: int, in_distribution: bool = True) -> tuple[list[str], int, str]:
-        """(subtasks, retries, raw text); the instruction alone when no try parses."""
+    def _subtask_steps(self, image, instruction: str, next_seed, in_distribution: bool = True):
         s = self.sampling
         t0 = s.subtask_in if in_distribution else s.subtask_out
         raw = ""
         for attempt in range(self.max_retries + 1):
-            raw = self.generate(SUBTASK_PROMPT.format(task=instruction), [image], self._temperature(t0, attempt), s.top_p, self._seed(seed), self.max_new_tokens["subtasks"],
-                                grammar="subtasks" if self.constrained else None)
+            raw = yield GenRequest(SUBTASK_PROMPT.format(task=instruction), (image,), self._temperature(t0, attempt), s.top_p, next_seed(),
+                                   self.max_new_tokens["subtasks"], "subtasks" if self.constrained else None)
             try:
                 return parse_subtasks(raw), attempt, raw
             except PolicyOutputError:
                 continue
         return [instruction], self.max_retries, raw
 
+    def predict_subtasks(self, image, instruction: str, seed: int, in_distribution: bool = True) -> tuple[list[str], int, str]:
+        """(subtasks, retries, raw text); the instruction alone when no try parses."""
+        return self._once(self._subtask_steps(image, instruction, functools.partial(self._seed, seed), in_distribution))
+
+    def _plan_steps(self, image, subtask: str, next_seed, share_prefix: bool = False):
+        return (yield GenRequest(MOTION_PLANNING_PROMPT.format(subtask=subtask), (image,), self.sampling.motion, self.sampling.top_p, next_seed(),
+                                 self.max_new_tokens["motion"], share_prefix=share_prefix))
+
     def predict_plan(self, image, subtask: str, seed: int, prefix=None) -> str:
         """The motion plan m_i for ``subtask`` from ``image`` (App. C.4's motion-planning prompt)."""
-        return self.generate(MOTION_PLANNING_PROMPT.format(subtask=subtask), [image], self.sampling.motion, self.sampling.top_p,
-                             self._seed(seed), self.max_new_tokens["motion"], prefix=prefix)
+        return self._once(self._plan_steps(image, subtask, functools.partial(self._seed, seed), prefix is not None), prefix)
 
     def predict_chunk(self, image, subtask: str, plan: str, seed: int, gripper: float = 1.0, prefix=None) -> tuple[list, int, bool, str | None, str]:
         """(actions, retries, fallback, last parse error, raw text) of App. C.4's action prompt given ``plan``."""
-        return self._chunk(ACTION_GENERATION_PROMPT.format(subtask=subtask, reasoning=plan), image, seed, prefix, gripper)
+        steps = self._chunk_steps(ACTION_GENERATION_PROMPT.format(subtask=subtask, reasoning=plan), image, functools.partial(self._seed, seed), gripper,
+                                  prefix is not None)
+        return self._once(steps, prefix)
 
-    def cycle(self, image, subtask: str, seed: int, gripper: float = 1.0, plan: str | None = None, chunk: list | None = None) -> Cycle:
-        """One inference cycle: the motion plan (``plan`` given: that one, not the model's), then the
-        action chunk conditioned on it (``chunk`` given: that one)."""
+    def _cycle_steps(self, image, subtask: str, next_seed, gripper: float = 1.0, plan: str | None = None, chunk: list | None = None):
         t0 = time.perf_counter()
-        prefix = self.generate.shared_prefix([image]) if self.reuse_prefix and (plan is None or chunk is None) else None
+        share = self.reuse_prefix and (plan is None or chunk is None)
         if plan is None:
-            plan = self.predict_plan(image, subtask, seed, prefix)
+            plan = yield from self._plan_steps(image, subtask, next_seed, share)
         t1 = time.perf_counter()
         if chunk is None:
-            actions, retries, fallback, error, _ = self.predict_chunk(image, subtask, plan, seed, gripper, prefix)
+            actions, retries, fallback, error, _ = yield from self._chunk_steps(ACTION_GENERATION_PROMPT.format(subtask=subtask, reasoning=plan), image,
+                                                                                next_seed, gripper, share)
         else:
             actions, retries, fallback, error = [list(map(float, r)) for r in chunk], 0, False, None
         t2 = time.perf_counter()
         return Cycle(subtask, plan, actions, t2 - t0, t1 - t0, t2 - t1, retries, fallback, error=error)
 
-    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False, in_distribution: bool | None = None) -> EpisodeLog:
-        self._calls = 0
+    def cycle(self, image, subtask: str, seed: int, gripper: float = 1.0, plan: str | None = None, chunk: list | None = None) -> Cycle:
+        """One inference cycle: the motion plan (``plan`` given: that one, not the model's), then the
+        action chunk conditioned on it (``chunk`` given: that one)."""
+        return self.drive(self._cycle_steps(image, subtask, functools.partial(self._seed, seed), gripper, plan, chunk))
+
+    def episode(self, env, obs, info, seed: int = 0, record: bool = False, in_distribution: bool | None = None):
+        """The episode as a generator of ``GenRequest``s (see ``Policy``); returns its ``EpisodeLog``.
+        In lockstep the cycle times (``Cycle.cycle_s``) include the other episodes' share of each batch."""
+        next_seed = _seed_stream(seed)
         if in_distribution is None:
             in_distribution = env.task.in_distribution
         if self.subtask_oracle is not None:
             subtasks = list(self.subtask_oracle(env))
             sub_retries, raw = 0, repr(subtasks)
         else:
-            subtasks, sub_retries, raw = self.predict_subtasks(obs["image"], info["instruction"], seed, in_distribution)
+            subtasks, sub_retries, raw = yield from self._subtask_steps(obs["image"], info["instruction"], next_seed, in_distribution)
         log = EpisodeLog(plan_text=raw, subtasks=subtasks, subtask_retries=sub_retries)
         roll = Rollout(env, obs, info, record)
         i, attempts, gripper = 0, 0, 1.0
@@ -557,7 +713,7 @@ class HierarchicalPolicy(_ModelPolicy):
             before = roll.obs
             plan = self.plan_oracle(subtasks[i], before, roll.info, subtasks, gripper) if self.plan_oracle is not None else None
             chunk = self.chunk_oracle(subtasks[i], before, roll.info, gripper) if self.chunk_oracle is not None else None
-            cyc = self.cycle(before["image"], subtasks[i], seed, gripper, plan=plan, chunk=chunk)
+            cyc = yield from self._cycle_steps(before["image"], subtasks[i], next_seed, gripper, plan=plan, chunk=chunk)
             for a in expand_chunk(cyc.actions):
                 cyc.steps += 1
                 gripper = float(a[3] >= 0.5)
@@ -583,24 +739,27 @@ class HierarchicalPolicy(_ModelPolicy):
         log.frames, log.overlays = roll.frames, roll.overlays
         return log
 
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False, in_distribution: bool | None = None) -> EpisodeLog:
+        return self.drive(self.episode(env, obs, info, seed, record, in_distribution))
+
 
 class ReactivePolicy(_ModelPolicy):
     """No planning: the instruction and the image straight to an action chunk (``REACTIVE_PROMPT``),
     repeated until the episode ends; the OpenVLA-style baseline when the model was fully fine-tuned
-    on ``sft.build_examples(kinds=('reactive',))``."""
+    on ``sft.build_examples(kinds=('reactive',))`` with actions as tokens (``train.POLICY_RECIPES``)."""
 
     name = "reactive"
     planning = False
 
-    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
-        self._calls = 0
+    def episode(self, env, obs, info, seed: int = 0, record: bool = False):
+        next_seed = _seed_stream(seed)
         log = EpisodeLog(plan_text=None)
         roll = Rollout(env, obs, info, record)
         gripper = 1.0
         prompt = REACTIVE_PROMPT.format(instruction=info["instruction"])
         while not roll.done:
             t0 = time.perf_counter()
-            actions, retries, fallback, error, _ = self._chunk(prompt, roll.obs["image"], seed, None, gripper)
+            actions, retries, fallback, error, _ = yield from self._chunk_steps(prompt, roll.obs["image"], next_seed, gripper)
             dt = time.perf_counter() - t0
             cyc = Cycle(info["instruction"], "", actions, dt, 0.0, dt, retries, fallback, error=error)
             for a in expand_chunk(actions):
@@ -611,6 +770,9 @@ class ReactivePolicy(_ModelPolicy):
             log.cycles.append(cyc)
         log.frames, log.overlays = roll.frames, roll.overlays
         return log
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
+        return self.drive(self.episode(env, obs, info, seed, record))
 
 
 class ExpertPolicy(Policy):

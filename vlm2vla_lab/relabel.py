@@ -71,6 +71,23 @@ def _title(phrase: str) -> str:
     return " ".join(w if (w.lower() in _SMALL and i) else w[:1].upper() + w[1:] for i, w in enumerate(words))
 
 
+def step_names(objects: Iterable[str] | None = None, containers: Iterable[str] | None = None) -> tuple[str, ...]:
+    """Every step name the rule annotator writes (``RuleAnnotator``'s vocabulary: 'Move Above the
+    Carrot', 'Lower the Carrot onto the Yellow Plate', 'Retract', ...) for the kitchen's objects and
+    containers (default: all of ``sim.scene``'s). What the constrained subtask decoder may write
+    (``constrained.SubtaskListGrammar``): a well-formed step, whatever object it names."""
+    from .sim.scene import CONTAINERS, OBJECTS
+
+    objects = sorted(OBJECTS if objects is None else objects)
+    containers = sorted(CONTAINERS if containers is None else containers)
+    names = {"Retract"}
+    for o in map(_title, objects):
+        names.update(f"{verb} the {o}" for verb in ("Move Above", "Move Down to", "Move to", "Grasp", "Lift", "Lower", "Move", "Release"))
+        for t in map(_title, containers):
+            names.update((f"Lower the {o} onto the {t}", f"Lower the {o} into the {t}", f"Move the {o} to the {t}"))
+    return tuple(sorted(names))
+
+
 def parse_instruction(instruction: str) -> tuple[str, str | None]:
     """(object, target) named by an instruction; target is None for pick-up style tasks."""
     obj, tgt, _ = instruction_parts(instruction)[0]

@@ -654,17 +654,18 @@ def compare_variants(base, dlan, preset: str = "teach", seed: int = 0, root: str
 
 
 def train_reactive(base, dlan, preset: str | TrainConfig = "teach", seed: int = 0, lr: float | None = None, root: str | os.PathLike = "runs",
-                   progress: bool = True) -> Path:
-    """The reactive baseline (OpenVLA-style, ``policy.ReactivePolicy``): full fine-tuning on the
-    ``reactive`` rows of the same D_lan (o_i and the instruction -> the step's action chunk, no
-    subtasks or plans), one epoch as the preset says, at ``lr`` or, if None, the rate the same small
-    sweep picks on these rows (``sweep_lr``). Returns the run folder (reused when finished)."""
+                   progress: bool = True, representation: str = "language") -> Path:
+    """The reactive baseline (``policy.ReactivePolicy``): full fine-tuning on the ``reactive`` rows of
+    the same D_lan (o_i and the instruction -> the step's action chunk, no subtasks or plans), one
+    epoch as the preset says, at ``lr`` or, if None, the rate the same small sweep picks on these
+    rows (``sweep_lr``). ``representation='tokens'`` writes the actions as least-likely tokens: the
+    OpenVLA-style baseline. Returns the run folder (reused when finished)."""
     cfg = train_config(preset)
     cfg = replace(cfg, kinds=("reactive",), name=f"{cfg.name}-reactive")
     if lr is None:
-        lr, _ = sweep_lr(base, dlan, "full", "language", cfg, seed, out_root=Path(root) / "sweep")
-    return finetune(base, dlan, "full", "language", cfg, seed, lr=lr, progress=progress,
-                    out_dir=run_dir(base, "full", "language", cfg, seed, root=Path(root) / "finetune"))
+        lr, _ = sweep_lr(base, dlan, "full", representation, cfg, seed, out_root=Path(root) / "sweep")
+    return finetune(base, dlan, "full", representation, cfg, seed, lr=lr, progress=progress,
+                    out_dir=run_dir(base, "full", representation, cfg, seed, root=Path(root) / "finetune"))
 
 
 def checkpoints(run: str | os.PathLike) -> list[tuple[int, Path]]:
@@ -727,6 +728,11 @@ POLICY_RECIPES = {
     # the reactive baseline (policy.ReactivePolicy): full fine-tuning on the same demonstrations'
     # reactive rows (o_i, instruction -> chunk); it trains every embedding row anyway
     "reactive": PolicyRecipe("full", "language", lr=3e-4, kinds=("reactive",), new_token_rows=False),
+    # the paper's baselines (Sec. 4.2), on the same demonstrations: OpenVLA (full fine-tuning, actions
+    # as least-likely tokens, reactive) and ECoT (full fine-tuning, the reasoning in language, then
+    # token actions); both decode greedily (``evaluate.POLICY_SAMPLING``)
+    "openvla-style": PolicyRecipe("full", "tokens", lr=3e-4, kinds=("reactive",), new_token_rows=False),
+    "ecot-style": PolicyRecipe("full", "tokens", lr=3e-4, new_token_rows=False),
 }
 #: The command that retrains every shipped policy from nothing.
 POLICIES_COMMAND = "make policies"

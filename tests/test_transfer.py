@@ -1,0 +1,95 @@
+"""The transfer ladder of the out-of-distribution tasks, and the retention-against-success points."""
+import matplotlib
+import numpy as np
+import pandas as pd
+import pytest
+
+from vlm2vla_lab import plotting, transfer
+from vlm2vla_lab.evaluate import retention_success_points, shipped_policies
+from vlm2vla_lab.sim.tasks import MULTILINGUAL_INSTRUCTIONS
+
+matplotlib.use("Agg")
+
+
+def test_knowledge_items_ask_what_each_trial_needs_as_the_mini_internet_asks_it():
+    from vlm2vla_lab.world import TRANSLATIONS, render_scenes, scene_questions, text_questions
+
+    ml = transfer.knowledge_items("pick_up_carrot_multilingual", trials=2, seed=0, image_size=16)
+    assert [it["language"] for it in ml] == ["es", "zh", "hi"] * 2
+    assert all(it["question"] == f"Translate to English: {MULTILINGUAL_INSTRUCTIONS[it['language']]}" for it in ml)
+    assert {it["answer"] for it in ml} == {"pick up the carrot"} and [it["seed"] for it in ml] == list(range(6))
+    pic = transfer.knowledge_items("item_above_picture", trials=4, seed=10, image_size=16)
+    assert [it["target"] for it in pic] == ["carrot", "carrot", "eggplant", "eggplant"] and all(it["answer"] == it["target"] for it in pic)
+    assert {it["question"] for it in pic} == {"Which object is above Ash Ketchum?"} and pic[0]["image"].shape == (16, 16, 3)
+    # the same question families are what the mini-internet asks (so the base can know the answer)
+    rng = np.random.default_rng(0)
+    asked = {q["question"]: q["answer"] for q in text_questions(rng, 4000)}
+    for lang, (src, tgt) in TRANSLATIONS.items():
+        assert asked.get(f"Translate to English: {MULTILINGUAL_INSTRUCTIONS[lang]}") == "pick up the carrot", lang
+    scenes = render_scenes(range(300), 16)
+    above = [q for s in scenes for q in scene_questions(s, np.random.default_rng(1)) if q["family"] == "above"]
+    assert any(q["question"] == "Which object is above Ash Ketchum?" for q in above)
+    with pytest.raises(ValueError, match="out-of-distribution"):
+        transfer.knowledge_items("pick_up_carrot", trials=1)
+
+
+def _table(rates: dict, n: int = 30) -> pd.DataFrame:
+    rows = []
+    for (task, pol, stage), k in rates.items():
+        rows.append(transfer._rate_row(task, pol, stage, [True] * k + [False] * (n - k)))
+    return pd.DataFrame(rows)
+
+
+def test_ladder_verdict_names_the_first_link_that_falls():
+    t = "item_above_picture"
+    table = _table({(t, "base", "base knows"): 24, (t, "A", "policy keeps"): 20, (t, "A", "decomposes"): 4,
+                    (t, "A", "acts given the decomposition"): 0, (t, "A", "acts"): 0,
+                    (t, "B", "policy keeps"): 22, (t, "B", "decomposes"): 20, (t, "B", "acts given the decomposition"): 15, (t, "B", "acts"): 12})
+    assert transfer.ladder_verdict(table) == {(t, "A"): "decomposes", (t, "B"): None}
+    table = _table({(t, "base", "base knows"): 24, (t, "A", "policy keeps"): 3, (t, "A", "decomposes"): 3,
+                    (t, "A", "acts given the decomposition"): 3, (t, "A", "acts"): 3})
+    assert transfer.ladder_verdict(table) == {(t, "A"): "policy keeps"}
+
+
+def test_the_ladder_figure_shows_its_table():
+    t = "pick_up_carrot_multilingual"
+    table = _table({(t, "base", "base knows"): 27, (t, "VLM2VLA (constrained)", "policy keeps"): 21, (t, "VLM2VLA (constrained)", "decomposes"): 9,
+                    (t, "VLM2VLA (constrained)", "acts given the decomposition"): 3, (t, "VLM2VLA (constrained)", "acts"): 1}, n=90)
+    fig = plotting.plot_transfer_ladder(table)
+    heights = [round(p.get_height(), 6) for p in fig.axes[0].patches]
+    assert heights == [round(v, 6) for v in (27 / 90, 21 / 90, 9 / 90, 3 / 90, 1 / 90)]
+    assert "n = 90" in fig.axes[0].get_title()
+
+
+def test_retention_success_points_pool_the_splits_and_the_figure_shows_them():
+    long = pd.DataFrame([{"model": "base", "category": "overall", "accuracy": 0.8, "n": 10}, {"model": "a", "category": "overall", "accuracy": 0.6, "n": 10},
+                         {"model": "b", "category": "overall", "accuracy": 0.2, "n": 10}])
+    eps = pd.DataFrame([{"policy": "A", "task": "pick_up_carrot", "success": True}, {"policy": "A", "task": "carrot_on_plate", "success": False},
+                        {"policy": "A", "task": "item_above_picture", "success": False}, {"policy": "A", "task": "pick_up_carrot_multilingual", "success": True},
+                        {"policy": "A", "task": "pick_up_carrot_multilingual", "success": True},
+                        {"policy": "B", "task": "pick_up_carrot", "success": False}, {"policy": "B", "task": "item_above_picture", "success": False}])
+    pts = retention_success_points(long, eps, {"a": "A", "b": "B", "missing": "C"})
+    a = pts[pts.policy == "A"].set_index("split")
+    assert a.loc["in distribution", "success"] == 0.5 and a.loc["out of distribution", "success"] == pytest.approx(2 / 3)
+    assert a.loc["in distribution", "retention"] == pytest.approx(0.75) and set(pts.policy) == {"A", "B"}
+    fig = plotting.plot_retention_success(pts)
+    xy = [tuple(np.round(line.get_xydata()[0], 6)) for line in fig.axes[1].lines if len(line.get_xydata()) == 1]
+    assert (75.0, round(100 * 2 / 3, 6)) in xy and (25.0, 0.0) in xy
+    with pytest.raises(ValueError, match="base"):
+        retention_success_points(long[long.model != "base"], eps, {"a": "A"})
+
+
+@pytest.mark.skipif("vlm2vla" not in shipped_policies(), reason="needs the shipped policy")
+def test_the_ladder_of_the_shipped_policy_measures_every_link():
+    run = shipped_policies()["vlm2vla"]
+    table = transfer.transfer_ladder({"VLM2VLA": run}, trials=1, seed=0, max_steps=4, batch_size=4, progress=False)
+    assert set(table.stage) == set(transfer.STAGES)
+    for task in transfer.OOD_TASKS:
+        mine = table[table.task == task]
+        assert list(mine.stage) == list(transfer.STAGES) and set(mine.n) == {3 if "multilingual" in task else 1}
+        assert mine.rate.between(0, 1).all() and (mine.ci_low <= mine.rate).all() and (mine.rate <= mine.ci_high).all()
+        dec = mine[mine.stage == "decomposes"].iloc[0]
+        assert dec.well_formed == 1.0  # constrained decoding writes step names only
+    sweep = transfer.decomposition_sweep(run, ["item_above_picture"], trials=2, seed=0, temperatures={"greedy": 0.0})
+    again = transfer.decomposition_sweep(run, ["item_above_picture"], trials=2, seed=0, temperatures={"greedy": 0.0})
+    assert sweep.equals(again) and sweep.iloc[0].n == 2 and sweep.iloc[0].well_formed == 1.0
