@@ -351,3 +351,19 @@ def test_lockstep_runs_policies_that_do_not_generate_and_refuses_workers(tiny):
     with pytest.raises(ValueError, match="one kind"):
         gen.batch([GenRequest("a", (img,), 0.0, 1.0, 1, 4), GenRequest("b", (img,), 0.5, 1.0, 1, 4)])
     assert gen.batch([]) == []
+
+
+def test_batched_generation_of_a_smolvlm_is_its_one_at_a_time_generation(tiny_smolvlm_dir):
+    """The real checkpoints' path: a tiny random SmolVLM (Idefics3), whose tokenizer pads on the right
+    by default, generates greedily in one left-padded batch what it generates one prompt at a time."""
+    from vlm2vla_lab.models import load, tokenizer_of
+    from vlm2vla_lab.policy import Generator, GenRequest
+
+    model, processor = load(str(tiny_smolvlm_dir))
+    tokenizer_of(processor).padding_side = "right"
+    gen = Generator(model, processor)
+    rng = np.random.default_rng(0)
+    reqs = [GenRequest(text, (rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),), 0.0, 1.0, k, 6)
+            for k, text in enumerate(["what colour is the carrot", "hello", "what is the world hello colour carrot"])]
+    assert gen.batch(reqs) == [gen.request(r) for r in reqs]
+    assert tokenizer_of(processor).padding_side == "right"  # restored

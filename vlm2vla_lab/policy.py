@@ -269,7 +269,11 @@ class Generator:
         multimodal = is_multimodal(self.processor)
         imgs = [[Image.fromarray(np.asarray(im)) if not hasattr(im, "convert") else im for im in r.images] if multimodal else [] for r in requests]
         prompts = [chat_prompt(self.processor, r.text, len(i)) for r, i in zip(requests, imgs)]
-        inputs = encode(self.processor, prompts, imgs if any(imgs) else None).to(self.model.device)
+        side, tok.padding_side = tok.padding_side, "left"  # generation continues every row from its last token
+        try:
+            inputs = encode(self.processor, prompts, imgs if any(imgs) else None).to(self.model.device)
+        finally:
+            tok.padding_side = side
         gen = dict(max_new_tokens=first.max_new_tokens, pad_token_id=tok.pad_token_id, eos_token_id=_stop_ids(tok))
         if first.grammar is not None:
             self._processor_for(first.grammar, first.codec, first.max_new_tokens, gen)
