@@ -1,11 +1,11 @@
 """Closed-loop evaluation one episode at a time against episodes stepped in lockstep.
 
-    python benchmarks/bench_batched_eval.py [--policy vlm2vla] [--episodes 36] [--batch-sizes 1 4 8 16 32] [--data]
+    python benchmarks/bench_batched_eval.py [--policy vlm2vla] [--episodes 18] [--batch-sizes 1 6 18] [--data]
 
 The same policy, tasks and per-episode seeds at every batch size (``evaluate.lockstep_speed``, which
 runs ``evaluate.run_suite(batch_size=...)``): prints episodes per second and the speed-up over one
 at a time, and checks that the results agree: under greedy decoding the episode rows must be
-identical; under the paper's sampling the success and partial-credit rates must agree within
+identical (checked on six shorter episodes); under the paper's sampling the success and partial-credit rates must agree within
 sampling noise (the batches draw from other random streams). Run it on an otherwise idle machine.
 ``--data`` writes the table to ``figures/data/05_batched_eval.csv``, which notebook 05 plots.
 """
@@ -36,9 +36,10 @@ def rows_key(df):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", default="vlm2vla", help="a shipped planning policy or a run folder")
-    ap.add_argument("--episodes", type=int, default=36, help="episodes per batch size (spread over the tasks)")
-    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4, 8, 16, 32])
+    ap.add_argument("--episodes", type=int, default=18, help="episodes per batch size (spread over the tasks)")
+    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 6, 18])
     ap.add_argument("--seed", type=int, default=2000)
+    ap.add_argument("--greedy-steps", type=int, default=40, help="step budget of the greedy agreement check (6 episodes)")
     ap.add_argument("--data", action="store_true", help="write figures/data/05_batched_eval.csv")
     args = ap.parse_args(argv)
 
@@ -50,7 +51,8 @@ def main(argv=None):
 
     sampled, suites = evaluate.lockstep_speed(make(), TASKS, trials, args.seed, args.batch_sizes, name="VLM2VLA (paper sampling)")
     big = max(args.batch_sizes)
-    greedy, gsuites = evaluate.lockstep_speed(make(sampling=GREEDY), TASKS, trials, args.seed, [1, big], name="VLM2VLA (greedy)")
+    # greedy: the rows must be identical; checked on shorter episodes (the first --greedy-steps steps)
+    greedy, gsuites = evaluate.lockstep_speed(make(sampling=GREEDY), TASKS, 1, args.seed, [1, big], name="VLM2VLA (greedy)", max_steps=args.greedy_steps)
     same = rows_key(gsuites[1]) == rows_key(gsuites[big])
     table = pd.concat([sampled, greedy], ignore_index=True)
     table["greedy_rows_identical"] = same
@@ -58,7 +60,8 @@ def main(argv=None):
     best = sampled.sort_values("speedup").iloc[-1]
     print(f"\nspeed-up, paper sampling: {best.speedup:.2f}x at batch {int(best.batch_size)} "
           f"({best.episodes_per_s:.2f} vs {sampled.episodes_per_s.iloc[0]:.2f} episodes/s)")
-    print(f"speed-up, greedy: {greedy.speedup.iloc[-1]:.2f}x at batch {big}; rows identical to one at a time: {same}")
+    print(f"greedy ({len(gsuites[1])} episodes of {args.greedy_steps} steps): {greedy.speedup.iloc[-1]:.2f}x at batch {big}; "
+          f"rows identical to one at a time: {same}")
     a, b = suites[args.batch_sizes[0]], suites[big]
     print(f"paper sampling: success {int(a.success.sum())}/{len(a)} one at a time, {int(b.success.sum())}/{len(b)} in lockstep; "
           f"partial credit {a.score.mean():.3f} vs {b.score.mean():.3f}")

@@ -367,3 +367,31 @@ def test_batched_generation_of_a_smolvlm_is_its_one_at_a_time_generation(tiny_sm
             for k, text in enumerate(["what colour is the carrot", "hello", "what is the world hello colour carrot"])]
     assert gen.batch(reqs) == [gen.request(r) for r in reqs]
     assert tokenizer_of(processor).padding_side == "right"  # restored
+
+
+def test_lockstep_keeps_at_most_its_width_of_episodes_open_and_refills(tiny, monkeypatch):
+    from vlm2vla_lab import evaluate
+
+    model, processor = tiny
+    pol = HierarchicalPolicy(model, processor, sampling=GREEDY, verifier=OracleVerifier(), constrained=True, max_new_tokens={"motion": 8})
+    opened, open_now, most = [], [0], [0]
+    real = evaluate._open_episode
+
+    def counting(*a, **k):
+        env, obs, info = real(*a, **k)
+        open_now[0] += 1
+        most[0] = max(most[0], open_now[0])
+        close = env.close
+
+        def closing():
+            open_now[0] -= 1
+            close()
+        env.close = closing
+        opened.append(a[2])
+        return env, obs, info
+
+    monkeypatch.setattr(evaluate, "_open_episode", counting)
+    jobs = [("pick_up_carrot", i, 40 + i) for i in range(5)]
+    rows = list(evaluate.run_lockstep(pol, jobs, max_steps=3 + 0, width=2))
+    assert sorted(r["seed"] for r in rows) == [40, 41, 42, 43, 44] and most[0] == 2 and open_now[0] == 0
+    assert opened == [40, 41, 42, 43, 44]

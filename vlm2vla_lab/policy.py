@@ -316,29 +316,50 @@ class Generator:
         return n, self.prefix_cache(inputs, n), inputs["input_ids"][0, :n].tolist()
 
 
-def lockstep(generate: Generator, steps: dict):
+_START = object()
+
+
+def lockstep(generate: Generator, steps, width: int | None = None):
     """Drive several generators of ``GenRequest``s together (episodes, or one stage of many): each
     round, every pending request is gathered, those of one ``GenRequest.batch_key`` are generated in
     one ``generate.batch`` call, and each generator is sent its text. Yields ``(key, result)`` as
-    each generator returns."""
-    sending = {k: None for k in steps}  # None: start it
-    started = set()
-    while sending:
-        pending = {}
-        for k, text in sending.items():
+    each generator returns.
+
+    ``steps``: a dict ``key -> generator`` or an iterable of ``(key, generator)`` pairs, taken
+    lazily; with ``width``, at most that many run at once and a finished one's place goes to the next
+    (so a long episode holds up no batch: continuous batching)."""
+    source = iter(steps.items() if isinstance(steps, dict) else steps)
+    live: dict = {}
+
+    def take():
+        new = []
+        while width is None or len(live) < width:
             try:
-                req = steps[k].send(text) if k in started else next(steps[k])
+                k, gen = next(source)
+            except StopIteration:
+                break
+            live[k] = gen
+            new.append((k, _START))
+        return new
+
+    queue = take()
+    while queue:
+        pending = {}
+        while queue:
+            k, text = queue.pop(0)
+            try:
+                req = next(live[k]) if text is _START else live[k].send(text)
             except StopIteration as stop:
+                del live[k]
                 yield k, stop.value
+                queue += take()
                 continue
-            started.add(k)
             pending[k] = req
         groups: dict = {}
         for k, req in pending.items():
             groups.setdefault(req.batch_key(), []).append(k)
-        sending = {}
         for keys in groups.values():
-            sending.update(zip(keys, generate.batch([pending[k] for k in keys])))
+            queue += list(zip(keys, generate.batch([pending[k] for k in keys])))
 
 
 # --- records -------------------------------------------------------------------------------------

@@ -175,7 +175,7 @@ def transfer_ladder(runs: dict, tasks: Sequence[str] = OOD_TASKS, trials: int = 
     bar.update(1)
     for name, run in runs.items():
         mine_sampling = (samplings or {}).get(name, sampling)
-        model, processor, _ = load_run(run)
+        model, processor, _ = load_run(run, merge=True)
         for t in tasks:
             answers = answer_items(model, processor, items[t])
             rows.append(_rate_row(t, name, "policy keeps", [exact_match(a, it["answer"]) for a, it in zip(answers, items[t])]))
