@@ -93,3 +93,23 @@ def test_the_ladder_of_the_shipped_policy_measures_every_link():
     sweep = transfer.decomposition_sweep(run, ["item_above_picture"], trials=2, seed=0, temperatures={"greedy": 0.0})
     again = transfer.decomposition_sweep(run, ["item_above_picture"], trials=2, seed=0, temperatures={"greedy": 0.0})
     assert sweep.equals(again) and sweep.iloc[0].n == 2 and sweep.iloc[0].well_formed == 1.0
+
+
+def test_the_figures_draw_rates_of_zero_and_one_whose_intervals_end_there():
+    t = "item_above_picture"
+    table = _table({(t, "base", "base knows"): 30, (t, "A", "policy keeps"): 30, (t, "A", "decomposes"): 0, (t, "A", "acts given the decomposition"): 0,
+                    (t, "A", "acts"): 0})
+    table.loc[0, "ci_high"] = 1 - 1e-16  # float noise, as wilson_interval gives it
+    plotting.plot_transfer_ladder(table)
+    pts = pd.DataFrame([{"policy": "A", "retention": 0.5, "split": "in distribution", "n": 30, "successes": 30, "success": 1.0, "ci_low": 0.88,
+                         "ci_high": 1 - 1e-16}])
+    plotting.plot_retention_success(pts)
+
+
+def test_the_lockstep_speed_figure_shows_its_table():
+    table = pd.DataFrame({"policy": ["VLM2VLA (paper sampling)"] * 3, "batch_size": [1, 6, 18], "episodes_per_s": [0.075, 0.181, 0.371]})
+    table["speedup"] = table.episodes_per_s / 0.075
+    fig = plotting.plot_batch_speed(table)
+    line = fig.axes[0].lines[0]
+    assert list(line.get_xdata()) == [1, 6, 18] and list(np.round(line.get_ydata(), 3)) == [0.075, 0.181, 0.371]
+    assert [t.get_text() for t in fig.axes[0].texts] == ["1.0x", "2.4x", "4.9x"]

@@ -369,7 +369,7 @@ def plot_retention_success(points, x_target: float | None = 0.85,
     for ax, split in zip(axes[0], splits):
         sub = points[points.split == split]
         for r in sub.itertuples():
-            ax.errorbar(100 * r.retention, 100 * r.success, yerr=[[100 * (r.success - r.ci_low)], [100 * (r.ci_high - r.success)]], fmt="o",
+            ax.errorbar(100 * r.retention, 100 * r.success, yerr=[[max(0.0, 100 * (r.success - r.ci_low))], [max(0.0, 100 * (r.ci_high - r.success))]], fmt="o",
                         color=colour[r.policy], capsize=3, label=r.policy)
         if x_target is not None:
             ax.axvline(100 * x_target, color="k", ls="--", lw=0.8)
@@ -403,7 +403,8 @@ def plot_transfer_ladder(table, title: str = "The transfer ladder: from what the
         base = sub[sub.policy == "base"]
         if len(base):
             r = base.iloc[0]
-            ax.bar(0, r.rate, 0.8, yerr=[[r.rate - r.ci_low], [r.ci_high - r.rate]], color="0.6", capsize=2, label="base", error_kw={"lw": 0.8})
+            ax.bar(0, r.rate, 0.8, yerr=[[max(0.0, r.rate - r.ci_low)], [max(0.0, r.ci_high - r.rate)]], color="0.6", capsize=2, label="base",
+                   error_kw={"lw": 0.8})  # clipped: float noise at 0 and 1
         for j, pol in enumerate(policies):
             mine = sub[sub.policy == pol].set_index("stage").reindex(STAGES[1:])
             pos = np.arange(1, len(STAGES)) - 0.4 + width * (j + 0.5)
@@ -412,7 +413,8 @@ def plot_transfer_ladder(table, title: str = "The transfer ladder: from what the
             ax.bar(pos, v, width, yerr=err, color=colour[pol], capsize=2, label=pol, error_kw={"lw": 0.8})
         ax.set_xticks(np.arange(len(STAGES)), [s.replace(" given", "\ngiven") for s in STAGES], rotation=30, ha="right", fontsize=7)
         ax.set_ylim(0, 1.05)
-        ax.set_title(f"{task.replace('_', ' ')} (n = {int(sub.n.max())})", fontsize=9)
+        lo, hi = int(sub.n.min()), int(sub.n.max())
+        ax.set_title(f"{task.replace('_', ' ')} (n = {hi})" if lo == hi else f"{task.replace('_', ' ')} (n = {lo} to {hi} per link)", fontsize=9)
     axes[0][0].set_ylabel("rate")
     handles, labels = axes[0][0].get_legend_handles_labels()
     axes[0][-1].legend(handles, labels, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
@@ -434,6 +436,9 @@ def plot_batch_speed(table, title: str = "Closed-loop evaluation: episodes in lo
         for r in g.itertuples():
             ax.annotate(f"{r.speedup:.1f}x", (r.batch_size, r.episodes_per_s), textcoords="offset points", xytext=(4, -10), fontsize=7)
     ax.set_xscale("log", base=2)
+    sizes = sorted(set(int(b) for b in table["batch_size"]))
+    ax.set_xticks(sizes, [str(b) for b in sizes])
+    ax.minorticks_off()
     ax.set_xlabel("episodes in lockstep (batch size)")
     ax.set_ylabel("episodes / s")
     ax.set_ylim(bottom=0)

@@ -1,0 +1,61 @@
+"""Every shipped policy in closed loop on a few trials per task, and its MiniBench retention beside it
+(notebook 05, section 8, before its 30-trial suite has been rerun).
+
+    python benchmarks/retention_vs_success.py [--trials 3] [--batch-size 16] [--figures]
+
+Runs the shipped learned policies as notebook 05 deploys them (constrained; the baselines greedy) on
+the paper's five tasks, episode i seeded i (the notebook's seeds), ``--trials`` per task (x3
+multilingual), in lockstep; the rows are cached in ``runs/retention_vs_success/episodes.jsonl``
+(resumable). The retention comes from notebook 04's ``figures/data/04_deployed_retention.csv``.
+Prints the success table and, with ``--figures``, writes ``figures/05_retention_vs_success.png`` and
+its data (the figure notebook 05 draws from its own suite).
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+from pathlib import Path
+
+import pandas as pd
+
+from vlm2vla_lab import evaluate, plotting
+from vlm2vla_lab.policy import GREEDY, OracleVerifier
+
+ROOT = Path(__file__).resolve().parent.parent
+#: shipped name -> notebook 05's table name, and how the notebook deploys it
+DEPLOYED = {
+    "vlm2vla": ("VLM2VLA (constrained)", "hierarchical", {}),
+    "vlm2vla-at": ("VLM2VLA-AT (constrained)", "hierarchical", {}),
+    "openvla-style": ("OpenVLA-style", "reactive", {"sampling": GREEDY}),
+    "ecot-style": ("ECoT-style", "hierarchical", {"sampling": GREEDY}),
+    "reactive": ("reactive (full FT, constrained)", "reactive", {}),
+}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--figures", action="store_true")
+    args = ap.parse_args(argv)
+    shipped = evaluate.shipped_policies()
+    policies = {}
+    for key, (name, kind, extra) in DEPLOYED.items():
+        verifier = {"verifier": OracleVerifier()} if kind == "hierarchical" else {}
+        policies[name] = functools.partial(evaluate.make_policy, kind, run=str(shipped[key]), constrained=True, **verifier, **extra)
+    out = ROOT / "runs" / "retention_vs_success" / "episodes.jsonl"
+    episodes = evaluate.run_suite(policies, evaluate.TASK_NAMES, trials=args.trials, seed=0, out=out, batch_size=args.batch_size)
+    table = evaluate.success_table(episodes)
+    with pd.option_context("display.width", 200, "display.precision", 2):
+        print(table.pivot_table(index="policy", columns="task", values="successes", sort=False).to_string())
+        print(evaluate.decomposition_table(episodes).pivot_table(index="policy", columns="task", values="decomposed", sort=False).to_string())
+    retention = pd.read_csv(ROOT / "figures" / "data" / "04_deployed_retention.csv")
+    points = evaluate.retention_success_points(retention, episodes, {k: v[0] for k, v in DEPLOYED.items()})
+    print(points.to_string(index=False))
+    if args.figures:
+        plotting.save_figure(plotting.plot_retention_success(points), "05_retention_vs_success", points, ROOT / "figures")
+        print(f"written: {ROOT / 'figures' / '05_retention_vs_success.png'} and its data")
+
+
+if __name__ == "__main__":
+    main()
