@@ -81,7 +81,7 @@ def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
         raise ValueError(f"a {kind} policy needs a fine-tuning run folder (train.finetune's result)")
     from .train import load_run
 
-    model, processor, codec = load_run(run, merge=True)  # a LoRA adapter folded into its base: the same policy, generated about 1.7x faster
+    model, processor, codec = load_run(run, merge=True)  # a LoRA adapter folded into its base: the same policy, generated faster
     representation = "tokens" if codec is not None else "language"
     cls = P.HierarchicalPolicy if kind == "hierarchical" else P.ReactivePolicy
     return cls(model, processor, representation=representation, codec=codec, **kw)
