@@ -20,6 +20,11 @@ Robustness, measured rather than assumed:
   chat header and the image tokens) once per cycle and generates both answers from a copy of its
   key/value cache.
 
+An episode is also a generator (``Policy.episode``) that yields each generation it needs as a
+``GenRequest`` and is sent the text back: ``drive`` runs one alone, ``lockstep`` runs many together
+and generates the requests of one kind in one batched call (``Generator.batch``);
+``evaluate.run_suite(batch_size=...)`` evaluates that way.
+
 Baselines in the same harness: ``ReactivePolicy`` (instruction and image straight to an action chunk,
 trained with full fine-tuning like OpenVLA), ``HierarchicalPolicy(representation='tokens')``
 (VLM2VLA-AT), ``ExpertPolicy`` (the scripted expert, an upper bound) and ``RandomPolicy`` (a lower
