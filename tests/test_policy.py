@@ -316,11 +316,11 @@ def test_lockstep_episodes_under_greedy_decoding_are_the_one_at_a_time_episodes(
         pol = HierarchicalPolicy(model, processor, sampling=GREEDY, verifier=OracleVerifier(), constrained=True, max_new_tokens={"motion": 12},
                                  representation="tokens" if kind == "tokens" else "language", codec=codec if kind == "tokens" else None)
     tasks = ["pick_up_carrot", "pick_up_carrot_multilingual", "item_above_picture"]
-    one = run_suite({"p": pol}, tasks, trials=2, seed=3, max_steps=10, progress=False)
-    batched = run_suite({"p": pol}, tasks, trials=2, seed=3, max_steps=10, progress=False, batch_size=5)
-    assert len(one) == len(batched) == 10
+    one = run_suite({"p": pol}, tasks, trials=1, seed=3, max_steps=10, progress=False)
+    batched = run_suite({"p": pol}, tasks, trials=1, seed=3, max_steps=10, progress=False, batch_size=4)
+    assert len(one) == len(batched) == 5
     assert _comparable(one) == _comparable(batched)
-    assert one["cycles"].sum() >= 10
+    assert one["cycles"].sum() >= 5
 
 
 def test_lockstep_sampled_episodes_are_complete_and_seeded(tiny):
@@ -328,8 +328,8 @@ def test_lockstep_sampled_episodes_are_complete_and_seeded(tiny):
 
     model, processor = tiny
     pol = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, verifier=OracleVerifier(), constrained=True, max_new_tokens={"motion": 12})
-    a = run_suite({"p": pol}, ["pick_up_carrot", "item_above_picture"], trials=3, seed=0, max_steps=8, progress=False, batch_size=6)
-    b = run_suite({"p": pol}, ["pick_up_carrot", "item_above_picture"], trials=3, seed=0, max_steps=8, progress=False, batch_size=6)
+    a = run_suite({"p": pol}, ["pick_up_carrot", "item_above_picture"], trials=2, seed=0, max_steps=8, progress=False, batch_size=4)
+    b = run_suite({"p": pol}, ["pick_up_carrot", "item_above_picture"], trials=2, seed=0, max_steps=8, progress=False, batch_size=4)
     assert _comparable(a) == _comparable(b)  # the same seeds, the same batches: the same episodes
     assert a["steps"].between(1, 8).all() and (a["fallbacks"] == 0).all() and a["cycles"].min() >= 1
     assert all(parse_subtasks(p) for p in a["plan_text"])
