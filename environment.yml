@@ -33,6 +33,7 @@ dependencies:
       - gguf==0.19.0
       # eval
       - filelock==3.32.7
+      - scipy==1.17.1
       - evaluate==0.4.6
       - loguru==0.8.0
       - sacrebleu==2.6.0

@@ -7,8 +7,8 @@ import pytest
 
 from vlm2vla_lab.errors import SettingsMismatch
 from vlm2vla_lab.evaluate import (
-    decomposition_success, decomposition_table, latency_rows, latency_stats, run_episode, run_suite, save_rollout_gif, success_table,
-    trials_for, verifier_agreement, wilson_interval,
+    decomposition_success, decomposition_table, fisher_comparisons, language_table, latency_rows, latency_stats, run_episode, run_suite,
+    save_rollout_gif, success_table, trials_for, verifier_agreement, wilson_interval,
 )
 from vlm2vla_lab.policy import ExpertPolicy, RandomPolicy
 
@@ -92,6 +92,42 @@ def test_tables_from_rows():
     lat = latency_stats(latency_rows(fake)).set_index("constrained")
     assert lat.loc[False, "N"] == 2 and lat.loc[False, "median_s"] == 1.5 and lat.loc[False, "retry_share"] == 0.5
     assert verifier_agreement(fake)["p"]["agreement"] == pytest.approx(1 / 3)
+
+
+def _rows(policy, task, successes, n, language="es", planned=None):
+    planned = successes if planned is None else planned
+    return [{"task": task, "policy": policy, "seed": i, "target": "carrot", "variant": f"{language}/below", "planning": True,
+             "plan_text": "['Grasp the Carrot']" if i < planned else "['Grasp the Banana']", "success": i < successes} for i in range(n)]
+
+
+def test_fisher_comparisons_are_one_sided_and_match_the_hypergeometric_tail():
+    from math import comb
+
+    ml, pic = "pick_up_carrot_multilingual", "item_above_picture"
+    df = pd.DataFrame(_rows("a", ml, 15, 30) + _rows("b", ml, 5, 30, planned=25) + _rows("a", pic, 3, 30) + _rows("b", pic, 3, 30)
+                      + _rows("c", pic, 20, 30))
+    t = fisher_comparisons(df, "a", ["b", "c", "nobody"]).set_index(["task", "other"])
+    assert len(t) == 3   # 'c' has no multilingual rows, 'nobody' none at all
+    # P(X >= 15) for X ~ hypergeometric(60 balls, 20 successes, 30 drawn): the one-sided p by hand
+    tail = sum(comb(20, x) * comb(40, 30 - x) for x in range(15, 21)) / comb(60, 30)
+    assert t.loc[(ml, "b"), "p_one_sided"] == pytest.approx(tail) and t.loc[(ml, "b"), "beats"]
+    assert t.loc[(pic, "b"), "p_one_sided"] > 0.5 and not t.loc[(pic, "b"), "beats"]   # equal counts
+    assert t.loc[(pic, "c"), "p_one_sided"] > 0.99   # worse than the other: one-sided, so no 'beats'
+    # on the subtask lists instead: 'b' names the carrot more often, so 'a' does not beat it
+    d = fisher_comparisons(df, "a", ["b"], tasks=[ml], measure="decomposed").iloc[0]
+    assert (d.successes, d.other_successes) == (15, 25) and not d.beats
+    with pytest.raises(ValueError, match="reference"):
+        fisher_comparisons(df, "nobody", ["a"])
+    with pytest.raises(ValueError, match="measure"):
+        fisher_comparisons(df, "a", ["b"], measure="score")
+
+
+def test_language_table_splits_the_multilingual_pool():
+    ml = "pick_up_carrot_multilingual"
+    df = pd.DataFrame(_rows("a", ml, 2, 10, "es") + _rows("a", ml, 0, 10, "zh") + _rows("a", ml, 5, 10, "hi") + _rows("a", "pick_up_carrot", 9, 10))
+    t = language_table(df).set_index("language")
+    assert t["successes"].to_dict() == {"es": 2, "zh": 0, "hi": 5} and set(t.n) == {10}
+    assert t.loc["zh", "ci_low"] == 0.0 and t.loc["zh", "ci_high"] == pytest.approx(wilson_interval(0, 10)[1])
 
 
 def test_rollout_gif(tmp_path):

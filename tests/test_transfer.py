@@ -95,6 +95,23 @@ def test_the_ladder_of_the_shipped_policy_measures_every_link():
     assert sweep.equals(again) and sweep.iloc[0].n == 2 and sweep.iloc[0].well_formed == 1.0
 
 
+def test_own_answer_decompositions_plan_from_the_policys_own_translation():
+    assert transfer.own_answer_instruction("pick_up_carrot_multilingual", "Pick up the carrot.") == "pick up the carrot"
+    assert transfer.own_answer_instruction("item_above_picture", "the Eggplant") == "pick up the eggplant"
+    run = shipped_policies()["vlm2vla"]
+    table = transfer.own_answer_decompositions(run, trials=1, seed=0)
+    trials = table.attrs["trials"]
+    assert list(table.task) == list(transfer.OOD_TASKS) and list(table.n) == [3, 1]
+    ml = trials[trials.task == "pick_up_carrot_multilingual"]
+    assert list(ml.language) == ["es", "zh", "hi"] and list(ml.instruction) == [MULTILINGUAL_INSTRUCTIONS[k] for k in ("es", "zh", "hi")]
+    # the shipped policy keeps the translations (docs/transfer.md: 90/90), so it plans for 'pick up the carrot'
+    assert set(ml.rewritten) == {"pick up the carrot"} and table.iloc[0].kept == 1.0
+    assert all(r.rewritten == transfer.own_answer_instruction(r.task, r.answer) for r in trials.itertuples())
+    from vlm2vla_lab.evaluate import decomposition_success
+    assert list(trials.decomposed) == [decomposition_success(r.task, r.plan_text, "carrot") for r in trials.itertuples()]
+    assert table.successes.tolist() == [int(ml.decomposed.sum()), int(trials[trials.task == "item_above_picture"].decomposed.sum())]
+
+
 def test_the_figures_draw_rates_of_zero_and_one_whose_intervals_end_there():
     t = "item_above_picture"
     table = _table({(t, "base", "base knows"): 30, (t, "A", "policy keeps"): 30, (t, "A", "decomposes"): 0, (t, "A", "acts given the decomposition"): 0,

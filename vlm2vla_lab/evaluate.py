@@ -9,7 +9,9 @@ picklable factory, e.g. ``functools.partial(make_policy, 'hierarchical', run=...
 Tables and figures from the rows: ``success_table`` (Fig. 6: success rates with 95% Wilson
 intervals and partial-credit means; the multilingual task pools its three languages),
 ``decomposition_table`` (Fig. 7: App. C.3's keyword rules), ``latency_rows`` / ``latency_stats``
-(App. C.6's table per inference cycle, and the share of cycles that needed a retry).
+(App. C.6's table per inference cycle, and the share of cycles that needed a retry),
+``language_table`` (the multilingual task per language) and ``fisher_comparisons`` (does one policy
+beat the others on a task: one-sided Fisher exact tests).
 """
 from __future__ import annotations
 
@@ -425,6 +427,58 @@ def decomposition_table(df):
         lo, hi = wilson_interval(k, n)
         out.append({"task": task, "policy": pol, "n": n, "decomposed": k, "rate": k / n, "ci_low": lo, "ci_high": hi})
     return pd.DataFrame(out)
+
+
+def language_table(df):
+    """The multilingual task's full success per policy and instruction language (es, zh, hi), with
+    95% Wilson intervals: the paper's claim needs every language above zero, not only the pool."""
+    import pandas as pd
+
+    ml = df[df.task == "pick_up_carrot_multilingual"]
+    out = []
+    for (pol, lang), g in ml.groupby([ml.policy, ml.variant.str.split("/").str[0]], sort=False):
+        k, n = int(g["success"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        out.append({"policy": pol, "language": lang, "n": n, "successes": k, "success_rate": k / n, "ci_low": lo, "ci_high": hi})
+    return pd.DataFrame(out, columns=["policy", "language", "n", "successes", "success_rate", "ci_low", "ci_high"])
+
+
+def fisher_comparisons(df, reference: str, others: Iterable[str], tasks: Iterable[str] | None = None, measure: str = "success",
+                       alpha: float = 0.05):
+    """Does ``reference`` beat each of ``others`` on each task? A one-sided Fisher exact test per
+    (task, other) on the 2x2 table of successes and failures (H1: the reference's rate is higher).
+
+    Args:
+        df: the suite's rows (``run_suite``).
+        tasks: default: the out-of-distribution tasks (Sec. 4.2's claim).
+        measure: 'success' (full success, Fig. 6) or 'decomposed' (App. C.3's rule on the subtask
+            list, Fig. 7; planning policies only).
+    Returns:
+        one row per (task, other): the counts of both, the one-sided p and ``beats`` (p < alpha).
+        A policy with no rows for a task is left out.
+    """
+    import pandas as pd
+    from scipy.stats import fisher_exact
+
+    if measure not in ("success", "decomposed"):
+        raise ValueError(f"measure must be 'success' or 'decomposed', got {measure!r}")
+    rows = decomposition_rows(df) if measure == "decomposed" else df
+    if reference not in set(rows.policy):
+        raise ValueError(f"no {measure} rows for the reference {reference!r}; have {sorted(set(rows.policy))}")
+    out = []
+    for task in (OOD_TASKS if tasks is None else tasks):
+        mine = rows[(rows.task == task) & (rows.policy == reference)][measure]
+        for other in others:
+            theirs = rows[(rows.task == task) & (rows.policy == other)][measure]
+            if not len(mine) or not len(theirs):
+                continue
+            k, n, j, m = int(mine.sum()), len(mine), int(theirs.sum()), len(theirs)
+            _, p = fisher_exact([[k, n - k], [j, m - j]], alternative="greater")
+            out.append({"task": task, "measure": measure, "reference": reference, "other": other, "successes": k, "n": n,
+                        "other_successes": j, "other_n": m, "rate": k / n, "other_rate": j / m, "p_one_sided": float(p),
+                        "beats": bool(p < alpha)})
+    return pd.DataFrame(out, columns=["task", "measure", "reference", "other", "successes", "n", "other_successes", "other_n", "rate",
+                                      "other_rate", "p_one_sided", "beats"])
 
 
 def latency_rows(df):

@@ -17,7 +17,10 @@ the same trials (episode i of a task seeded ``seed + i``, as ``evaluate.run_suit
 5. ``acts``: closed-loop success as deployed.
 
 A link far below the one before it is where the chain breaks. ``decomposition_sweep`` runs link 3 at
-the paper's temperature and at the ablations (0.5, greedy).
+the paper's temperature and at the ablations (0.5, greedy). ``own_answer_decompositions`` is a
+diagnostic beside link 3, not the paper's policy: the same subtask prompt, but the instruction is
+rewritten with the policy's own answer to the knowledge question ('pick up the carrot' for
+'recoger la zanahoria'). It separates *not knowing* from *not using* what it knows when it plans.
 """
 from __future__ import annotations
 
@@ -95,6 +98,53 @@ def decompositions(policy, items: Sequence[dict], batch_size: int = 32) -> list[
         for k, (subtasks, _, raw) in lockstep(policy.generate, steps):
             out[k] = (subtasks, raw)
     return [out[k] for k in range(len(items))]
+
+
+def own_answer_instruction(task: str, answer: str) -> str:
+    """The instruction a trial of ``task`` becomes when the knowledge it needs is written out with a
+    model's answer: the multilingual task's translation as it is ('pick up the carrot'); for the item
+    above the picture, 'pick up the <answer>'."""
+    from .world import normalize_answer
+
+    answer = normalize_answer(answer).rstrip(".")
+    return answer if task == "pick_up_carrot_multilingual" else f"pick up the {answer}"
+
+
+def own_answer_decompositions(run: str | os.PathLike, tasks: Sequence[str] = OOD_TASKS, trials: int = 30, seed: int = 0,
+                              name: str = "VLM2VLA", sampling: Sampling = PAPER_SAMPLING, constrained: bool = True, image_size: int = 64):
+    """Link 3 with the knowledge made explicit by the policy itself: its model answers each trial's
+    knowledge question (greedy, as 'policy keeps' asks it), the trial's instruction is rewritten with
+    that answer (``own_answer_instruction``), and the subtask list is decoded from o_0 as the episode
+    would (the paper's prompt, the out-of-distribution temperature, the per-episode seed).
+
+    Returns a ``pandas.DataFrame`` with one row per task (stage 'decomposes from its own answer':
+    n, successes, rate, Wilson interval, ``kept``: the share of answers that were right) and the
+    per-trial rows as ``.attrs['trials']`` (instruction, answer, rewritten instruction, plan text,
+    decomposed)."""
+    import pandas as pd
+
+    from .evaluate import make_policy
+    from .train import load_run
+    from .vqa import exact_match
+
+    model, processor, _ = load_run(run, merge=True)
+    policy = make_policy("hierarchical", run=run, constrained=constrained, name=name, sampling=sampling)
+    rows, per_trial = [], []
+    for task in tasks:
+        items = knowledge_items(task, trials, seed, image_size)
+        answers = answer_items(model, processor, items)
+        rewritten = [{**it, "instruction": own_answer_instruction(task, a)} for it, a in zip(items, answers)]
+        dec = decompositions(policy, rewritten)
+        hits = [decomposition_success(task, raw, it["target"]) for (_, raw), it in zip(dec, items)]
+        row = _rate_row(task, name, "decomposes from its own answer", hits)
+        row["kept"] = sum(exact_match(a, it["answer"]) for a, it in zip(answers, items)) / len(items)
+        rows.append(row)
+        per_trial += [{"task": task, "policy": name, "seed": it["seed"], "language": it["language"], "instruction": it["instruction"], "answer": a,
+                       "rewritten": r["instruction"], "plan_text": raw, "decomposed": h}
+                      for it, a, r, (_, raw), h in zip(items, answers, rewritten, dec, hits)]
+    out = pd.DataFrame(rows)
+    out.attrs["trials"] = pd.DataFrame(per_trial)
+    return out
 
 
 def _rate_row(task, policy, stage, hits: Sequence[bool], **extra) -> dict:
