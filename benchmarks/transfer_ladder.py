@@ -7,7 +7,7 @@ ECoT-style, then ``transfer.decomposition_sweep`` and ``transfer.own_answer_deco
 first two). The deployed link ('acts') is read from the suite's rows in
 ``figures/data/05_episodes.jsonl`` when they hold these policies on both tasks, else run here. Prints
 the tables and, with ``--figures``, writes ``figures/data/05_transfer_ladder.csv``,
-``05_decomposition_temperature.csv``, ``05_own_answer_decomposition.csv`` and the figure, which the
+``05_decomposition_temperature.csv`` and the figure (the ladder's table holds the own-answer rows), which the
 notebook then reads instead of recomputing (about 15 minutes here).
 """
 from __future__ import annotations
@@ -48,13 +48,13 @@ def main(argv=None):
                       ignore_index=True)
     own = pd.concat([transfer.own_answer_decompositions(run, trials=args.trials, seed=args.seed, name=name) for name, run in list(policies.items())[:2]],
                     ignore_index=True)
+    ladder = pd.concat([ladder, own], ignore_index=True)   # the figure draws the diagnostic as hatched outlines
     runs_out = ROOT / "runs" / "transfer"
     runs_out.mkdir(parents=True, exist_ok=True)
     ladder.to_csv(runs_out / "transfer_ladder.csv", index=False)  # kept before any figure is drawn
     sweep.to_csv(runs_out / "decomposition_sweep.csv", index=False)
-    own.to_csv(runs_out / "own_answer_decomposition.csv", index=False)
     with pd.option_context("display.width", 200, "display.precision", 3):
-        print(ladder.pivot_table(index=["task", "policy"], columns="stage", values="rate", sort=False).to_string())
+        print(ladder.pivot_table(index=["task", "policy"], columns="stage", values="rate", sort=False)[list(transfer.STAGES) + [transfer.OWN_ANSWER]].to_string())
         print(ladder[["task", "policy", "stage", "n", "successes", "rate", "well_formed"]].to_string(index=False))
         print(sweep[["task", "policy", "setting", "n", "decomposed", "rate", "well_formed"]].to_string(index=False))
         print(own[["task", "policy", "stage", "n", "successes", "rate", "kept"]].to_string(index=False))
@@ -63,7 +63,6 @@ def main(argv=None):
     if args.figures:
         out = ROOT / "figures"
         plotting.save_data(sweep, "05_decomposition_temperature", out)
-        plotting.save_data(own, "05_own_answer_decomposition", out)
         plotting.save_figure(plotting.plot_transfer_ladder(ladder), "05_transfer_ladder", ladder, out)
         print(f"written: {out / '05_transfer_ladder.png'} and its data")
 

@@ -7,7 +7,7 @@ import pytest
 
 from vlm2vla_lab.errors import SettingsMismatch
 from vlm2vla_lab.evaluate import (
-    decomposition_success, decomposition_table, fisher_comparisons, language_table, latency_rows, latency_stats, run_episode, run_suite,
+    counts_pivot, decomposition_success, decomposition_table, fisher_comparisons, language_table, latency_rows, latency_stats, run_episode, run_suite,
     save_rollout_gif, success_table, trials_for, verifier_agreement, wilson_interval,
 )
 from vlm2vla_lab.policy import ExpertPolicy, RandomPolicy
@@ -97,7 +97,8 @@ def test_tables_from_rows():
 def _rows(policy, task, successes, n, language="es", planned=None):
     planned = successes if planned is None else planned
     return [{"task": task, "policy": policy, "seed": i, "target": "carrot", "variant": f"{language}/below", "planning": True,
-             "plan_text": "['Grasp the Carrot']" if i < planned else "['Grasp the Banana']", "success": i < successes} for i in range(n)]
+             "plan_text": "['Grasp the Carrot']" if i < planned else "['Grasp the Banana']", "success": i < successes,
+             "score": float(i < successes)} for i in range(n)]
 
 
 def test_fisher_comparisons_are_one_sided_and_match_the_hypergeometric_tail():
@@ -128,6 +129,11 @@ def test_language_table_splits_the_multilingual_pool():
     t = language_table(df).set_index("language")
     assert t["successes"].to_dict() == {"es": 2, "zh": 0, "hi": 5} and set(t.n) == {10}
     assert t.loc["zh", "ci_low"] == 0.0 and t.loc["zh", "ci_high"] == pytest.approx(wilson_interval(0, 10)[1])
+    assert counts_pivot(language_table(df), columns="language").loc["a"].to_dict() == {"es": "2/10", "zh": "0/10", "hi": "5/10"}
+    both = pd.concat([df, pd.DataFrame(_rows("b", "pick_up_carrot", 1, 4))])
+    pivot = counts_pivot(success_table(both))
+    assert list(pivot.index) == ["a", "b"] and pivot.loc["a", "pick_up_carrot"] == "9/10" and pivot.loc["b", "pick_up_carrot"] == "1/4"
+    assert pivot.loc["b", ml] == ""   # no rows, no number
 
 
 def test_rollout_gif(tmp_path):

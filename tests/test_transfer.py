@@ -58,6 +58,15 @@ def test_the_ladder_figure_shows_its_table():
     fig = plotting.plot_transfer_ladder(table)
     heights = [round(p.get_height(), 6) for p in fig.axes[0].patches]
     assert heights == [round(v, 6) for v in (27 / 90, 21 / 90, 9 / 90, 3 / 90, 1 / 90)]
+    # the own-answer diagnostic: a hatched outline at the 'decomposes' bar, with its own height
+    own = _table({(t, "VLM2VLA (constrained)", transfer.OWN_ANSWER): 88}, n=90)
+    fig = plotting.plot_transfer_ladder(pd.concat([table, own], ignore_index=True))
+    bars = [p for p in fig.axes[0].patches if p.get_height() > 0]
+    hatched = [p for p in bars if p.get_hatch()]
+    filled = [p for p in bars if not p.get_hatch()]
+    assert len(hatched) == 1 and hatched[0].get_height() == pytest.approx(88 / 90)
+    assert hatched[0].get_x() == pytest.approx(filled[2].get_x())   # behind the 'decomposes' bar
+    assert transfer.ladder_verdict(pd.concat([table, own])) == transfer.ladder_verdict(table)   # not a link of the chain
     assert "n = 90" in fig.axes[0].get_title()
 
 

@@ -429,6 +429,14 @@ def decomposition_table(df):
     return pd.DataFrame(out)
 
 
+def counts_pivot(table, count: str = "successes", index: str = "policy", columns: str = "task"):
+    """A rate table (``success_table``, ``decomposition_table``, ``language_table``) as 'k/n' per
+    ``index`` and ``columns``, in the table's order: what a summary prints, so that no number in it is
+    typed by hand."""
+    cells = table.assign(_cell=table[count].astype(int).astype(str) + "/" + table["n"].astype(int).astype(str))
+    return cells.pivot_table(index=index, columns=columns, values="_cell", aggfunc="first", sort=False).fillna("")
+
+
 def language_table(df):
     """The multilingual task's full success per policy and instruction language (es, zh, hi), with
     95% Wilson intervals: the paper's claim needs every language above zero, not only the pool."""

@@ -386,10 +386,13 @@ def plot_retention_success(points, x_target: float | None = 0.85,
 
 def plot_transfer_ladder(table, title: str = "The transfer ladder: from what the base knows to what the policy does"):
     """One panel per out-of-distribution task: the rate of each link of the chain
-    (``transfer.STAGES``) per policy, with Wilson intervals; the base's own knowledge is the first bar."""
+    (``transfer.STAGES``) per policy, with Wilson intervals; the base's own knowledge is the first bar.
+    Rows of the diagnostic ``transfer.OWN_ANSWER`` (``own_answer_decompositions``), when the table holds
+    them, are drawn as hatched outlines behind the policy's 'decomposes' bar."""
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
-    from .transfer import STAGES
+    from .transfer import OWN_ANSWER, STAGES
 
     _style()
     tasks = list(dict.fromkeys(table["task"]))
@@ -411,12 +414,19 @@ def plot_transfer_ladder(table, title: str = "The transfer ladder: from what the
             v = mine["rate"].to_numpy(float)
             err = np.clip(np.vstack([v - mine["ci_low"].to_numpy(float), mine["ci_high"].to_numpy(float) - v]), 0, None)
             ax.bar(pos, v, width, yerr=err, color=colour[pol], capsize=2, label=pol, error_kw={"lw": 0.8})
+            own = sub[(sub.policy == pol) & (sub.stage == OWN_ANSWER)]
+            if len(own):
+                ax.bar(pos[STAGES.index("decomposes") - 1], float(own.rate.iloc[0]), width, fill=False, edgecolor=colour[pol], hatch="///",
+                       lw=0.8, zorder=0.5)
         ax.set_xticks(np.arange(len(STAGES)), [s.replace(" given", "\ngiven") for s in STAGES], rotation=30, ha="right", fontsize=7)
         ax.set_ylim(0, 1.05)
         lo, hi = int(sub.n.min()), int(sub.n.max())
         ax.set_title(f"{task.replace('_', ' ')} (n = {hi})" if lo == hi else f"{task.replace('_', ' ')} (n = {lo} to {hi} per link)", fontsize=9)
     axes[0][0].set_ylabel("rate")
     handles, labels = axes[0][0].get_legend_handles_labels()
+    if (table.stage == OWN_ANSWER).any():
+        handles.append(Patch(fill=False, edgecolor="0.3", hatch="///", lw=0.8))
+        labels.append("hatched: decomposes from\nits own answer (diagnostic)")
     axes[0][-1].legend(handles, labels, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()

@@ -34,6 +34,8 @@ from .policy import PAPER_SAMPLING, Sampling
 #: The paper's out-of-distribution tasks (App. C.1).
 OOD_TASKS = ("pick_up_carrot_multilingual", "item_above_picture")
 STAGES = ("base knows", "policy keeps", "decomposes", "acts given the decomposition", "acts")
+#: The diagnostic beside link 3 (``own_answer_decompositions``): not a link of the chain.
+OWN_ANSWER = "decomposes from its own answer"
 #: The decomposition temperatures compared (App. C.4: 1.0 for an out-of-distribution task).
 DECOMPOSITION_TEMPERATURES = {"T = 1.0 (paper)": 1.0, "T = 0.5": 0.5, "greedy": 0.0}
 
@@ -117,7 +119,7 @@ def own_answer_decompositions(run: str | os.PathLike, tasks: Sequence[str] = OOD
     that answer (``own_answer_instruction``), and the subtask list is decoded from o_0 as the episode
     would (the paper's prompt, the out-of-distribution temperature, the per-episode seed).
 
-    Returns a ``pandas.DataFrame`` with one row per task (stage 'decomposes from its own answer':
+    Returns a ``pandas.DataFrame`` with one row per task (stage ``OWN_ANSWER``:
     n, successes, rate, Wilson interval, ``kept``: the share of answers that were right) and the
     per-trial rows as ``.attrs['trials']`` (instruction, answer, rewritten instruction, plan text,
     decomposed)."""
@@ -136,7 +138,7 @@ def own_answer_decompositions(run: str | os.PathLike, tasks: Sequence[str] = OOD
         rewritten = [{**it, "instruction": own_answer_instruction(task, a)} for it, a in zip(items, answers)]
         dec = decompositions(policy, rewritten)
         hits = [decomposition_success(task, raw, it["target"]) for (_, raw), it in zip(dec, items)]
-        row = _rate_row(task, name, "decomposes from its own answer", hits)
+        row = _rate_row(task, name, OWN_ANSWER, hits)
         row["kept"] = sum(exact_match(a, it["answer"]) for a, it in zip(answers, items)) / len(items)
         rows.append(row)
         per_trial += [{"task": task, "policy": name, "seed": it["seed"], "language": it["language"], "instruction": it["instruction"], "answer": a,
