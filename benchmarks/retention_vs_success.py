@@ -1,14 +1,14 @@
-"""Every shipped policy in closed loop on a few trials per task, and its MiniBench retention beside it
-(notebook 05, section 8, before its 30-trial suite has been rerun).
+"""Every shipped policy in closed loop on a few trials per task, and its MiniBench retention beside it:
+a quick look at notebook 05's section 8 without its 30-trial suite.
 
-    python benchmarks/retention_vs_success.py [--trials 3] [--batch-size 16] [--figures]
+    python benchmarks/retention_vs_success.py [--trials 3] [--batch-size 16] [--figure]
 
 Runs the shipped learned policies as notebook 05 deploys them (constrained; the baselines greedy) on
 the paper's five tasks, episode i seeded i (the notebook's seeds), ``--trials`` per task (x3
 multilingual), in lockstep; the rows are cached in ``runs/retention_vs_success/episodes.jsonl``
 (resumable). The retention comes from notebook 04's ``figures/data/04_deployed_retention.csv``.
-Prints the success table and, with ``--figures``, writes ``figures/05_retention_vs_success.png`` and
-its data (the figure notebook 05 draws from its own suite).
+Prints the success table and, with ``--figure``, writes ``runs/retention_vs_success/05_retention_vs_success.png``
+and its data. The committed ``figures/05_retention_vs_success.png`` is notebook 05's, from its own suite.
 """
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--batch-size", type=int, default=16)
-    ap.add_argument("--figures", action="store_true")
+    ap.add_argument("--figure", action="store_true", help="write the figure and its data under runs/retention_vs_success/")
     args = ap.parse_args(argv)
     shipped = evaluate.shipped_policies()
     policies = {}
@@ -52,9 +52,9 @@ def main(argv=None):
     retention = pd.read_csv(ROOT / "figures" / "data" / "04_deployed_retention.csv")
     points = evaluate.retention_success_points(retention, episodes, {k: v[0] for k, v in DEPLOYED.items()})
     print(points.to_string(index=False))
-    if args.figures:
-        plotting.save_figure(plotting.plot_retention_success(points), "05_retention_vs_success", points, ROOT / "figures")
-        print(f"written: {ROOT / 'figures' / '05_retention_vs_success.png'} and its data")
+    if args.figure:
+        plotting.save_figure(plotting.plot_retention_success(points), "05_retention_vs_success", points, out.parent)
+        print(f"written: {out.parent / '05_retention_vs_success.png'} and its data")
 
 
 if __name__ == "__main__":

@@ -108,8 +108,8 @@ def test_own_answer_decompositions_plan_from_the_policys_own_translation():
     assert transfer.own_answer_instruction("pick_up_carrot_multilingual", "Pick up the carrot.") == "pick up the carrot"
     assert transfer.own_answer_instruction("item_above_picture", "the Eggplant") == "pick up the eggplant"
     run = shipped_policies()["vlm2vla"]
-    table = transfer.own_answer_decompositions(run, trials=1, seed=0)
-    trials = table.attrs["trials"]
+    table, trials = transfer.own_answer_decompositions(run, trials=1, seed=0, per_trial=True)
+    assert table.equals(transfer.own_answer_decompositions(run, trials=1, seed=0))   # the same seeds, the same lists
     assert list(table.task) == list(transfer.OOD_TASKS) and list(table.n) == [3, 1]
     ml = trials[trials.task == "pick_up_carrot_multilingual"]
     assert list(ml.language) == ["es", "zh", "hi"] and list(ml.instruction) == [MULTILINGUAL_INSTRUCTIONS[k] for k in ("es", "zh", "hi")]
@@ -119,6 +119,7 @@ def test_own_answer_decompositions_plan_from_the_policys_own_translation():
     from vlm2vla_lab.evaluate import decomposition_success
     assert list(trials.decomposed) == [decomposition_success(r.task, r.plan_text, "carrot") for r in trials.itertuples()]
     assert table.successes.tolist() == [int(ml.decomposed.sum()), int(trials[trials.task == "item_above_picture"].decomposed.sum())]
+    assert pd.concat([table, table]).shape == (4, table.shape[1])   # a plain table: the ladder concatenates it
 
 
 def test_the_figures_draw_rates_of_zero_and_one_whose_intervals_end_there():

@@ -113,16 +113,17 @@ def own_answer_instruction(task: str, answer: str) -> str:
 
 
 def own_answer_decompositions(run: str | os.PathLike, tasks: Sequence[str] = OOD_TASKS, trials: int = 30, seed: int = 0,
-                              name: str = "VLM2VLA", sampling: Sampling = PAPER_SAMPLING, constrained: bool = True, image_size: int = 64):
+                              name: str = "VLM2VLA", sampling: Sampling = PAPER_SAMPLING, constrained: bool = True, image_size: int = 64,
+                              per_trial: bool = False):
     """Link 3 with the knowledge made explicit by the policy itself: its model answers each trial's
     knowledge question (greedy, as 'policy keeps' asks it), the trial's instruction is rewritten with
     that answer (``own_answer_instruction``), and the subtask list is decoded from o_0 as the episode
     would (the paper's prompt, the out-of-distribution temperature, the per-episode seed).
 
     Returns a ``pandas.DataFrame`` with one row per task (stage ``OWN_ANSWER``:
-    n, successes, rate, Wilson interval, ``kept``: the share of answers that were right) and the
-    per-trial rows as ``.attrs['trials']`` (instruction, answer, rewritten instruction, plan text,
-    decomposed)."""
+    n, successes, rate, Wilson interval, ``kept``: the share of answers that were right); with
+    ``per_trial``, ``(table, trials)``, the second a row per trial (instruction, answer, rewritten
+    instruction, plan text, decomposed)."""
     import pandas as pd
 
     from .evaluate import make_policy
@@ -131,7 +132,7 @@ def own_answer_decompositions(run: str | os.PathLike, tasks: Sequence[str] = OOD
 
     model, processor, _ = load_run(run, merge=True)
     policy = make_policy("hierarchical", run=run, constrained=constrained, name=name, sampling=sampling)
-    rows, per_trial = [], []
+    rows, trial_rows = [], []
     for task in tasks:
         items = knowledge_items(task, trials, seed, image_size)
         answers = answer_items(model, processor, items)
@@ -141,12 +142,11 @@ def own_answer_decompositions(run: str | os.PathLike, tasks: Sequence[str] = OOD
         row = _rate_row(task, name, OWN_ANSWER, hits)
         row["kept"] = sum(exact_match(a, it["answer"]) for a, it in zip(answers, items)) / len(items)
         rows.append(row)
-        per_trial += [{"task": task, "policy": name, "seed": it["seed"], "language": it["language"], "instruction": it["instruction"], "answer": a,
+        trial_rows += [{"task": task, "policy": name, "seed": it["seed"], "language": it["language"], "instruction": it["instruction"], "answer": a,
                        "rewritten": r["instruction"], "plan_text": raw, "decomposed": h}
                       for it, a, r, (_, raw), h in zip(items, answers, rewritten, dec, hits)]
     out = pd.DataFrame(rows)
-    out.attrs["trials"] = pd.DataFrame(per_trial)
-    return out
+    return (out, pd.DataFrame(trial_rows)) if per_trial else out
 
 
 def _rate_row(task, policy, stage, hits: Sequence[bool], **extra) -> dict:
