@@ -137,9 +137,8 @@ def own_answer_decompositions(run: str | os.PathLike, tasks: Sequence[str] = OOD
         items = knowledge_items(task, trials, seed, image_size)
         answers = answer_items(model, processor, items)
         rewritten = [{**it, "instruction": own_answer_instruction(task, a)} for it, a in zip(items, answers)]
-        dec = decompositions(policy, rewritten)
+        row, dec = decomposition_row(policy, task, rewritten, name, OWN_ANSWER)
         hits = [decomposition_success(task, raw, it["target"]) for (_, raw), it in zip(dec, items)]
-        row = _rate_row(task, name, OWN_ANSWER, hits)
         row["kept"] = sum(exact_match(a, it["answer"]) for a, it in zip(answers, items)) / len(items)
         rows.append(row)
         trial_rows += [{"task": task, "policy": name, "seed": it["seed"], "language": it["language"], "instruction": it["instruction"], "answer": a,
@@ -156,6 +155,20 @@ def _rate_row(task, policy, stage, hits: Sequence[bool], **extra) -> dict:
             "ci_high": hi, **extra}
 
 
+def decomposition_row(policy, task: str, items: Sequence[dict], name: str, stage: str = "decomposes", **extra) -> tuple[dict, list]:
+    """Link 3 on ``items`` (``knowledge_items``, or items with a rewritten instruction): the policy's
+    subtask lists (``decompositions``) scored by App. C.3's rule against each trial's target, as a
+    rate row with ``well_formed`` (the share whose every step is a rule-annotator step name).
+    Returns ``(row, decompositions)``."""
+    from .constrained import SubtaskListGrammar
+
+    grammar = SubtaskListGrammar()
+    dec = decompositions(policy, items)
+    row = _rate_row(task, name, stage, [decomposition_success(task, raw, it["target"]) for (_, raw), it in zip(dec, items)], **extra)
+    row["well_formed"] = sum(grammar.well_formed(steps) for steps, _ in dec) / len(dec)
+    return row, dec
+
+
 def decomposition_sweep(run: str | os.PathLike, tasks: Sequence[str] = OOD_TASKS, trials: int = 30, seed: int = 0, name: str = "VLM2VLA",
                         temperatures: dict | None = None, constrained: bool = True, image_size: int = 64):
     """App. C.3's decomposition success and the share of well-formed lists per task and subtask
@@ -164,10 +177,8 @@ def decomposition_sweep(run: str | os.PathLike, tasks: Sequence[str] = OOD_TASKS
     well_formed)."""
     import pandas as pd
 
-    from .constrained import SubtaskListGrammar
     from .evaluate import make_policy
 
-    grammar = SubtaskListGrammar()
     temperatures = DECOMPOSITION_TEMPERATURES if temperatures is None else temperatures
     policy = make_policy("hierarchical", run=run, constrained=constrained, name=name)
     rows = []
@@ -175,11 +186,7 @@ def decomposition_sweep(run: str | os.PathLike, tasks: Sequence[str] = OOD_TASKS
         items = knowledge_items(task, trials, seed, image_size)
         for setting, temp in temperatures.items():
             policy.sampling = dataclasses.replace(PAPER_SAMPLING, subtask_out=float(temp))
-            dec = decompositions(policy, items)
-            hits = [decomposition_success(task, raw, it["target"]) for (_, raw), it in zip(dec, items)]
-            row = _rate_row(task, name, "decomposes", hits, setting=setting, temperature=float(temp))
-            row["well_formed"] = sum(grammar.well_formed(s) for s, _ in dec) / len(dec)
-            rows.append(row)
+            rows.append(decomposition_row(policy, task, items, name, setting=setting, temperature=float(temp))[0])
     return pd.DataFrame(rows).rename(columns={"successes": "decomposed"})
 
 
@@ -208,7 +215,6 @@ def transfer_ladder(runs: dict, tasks: Sequence[str] = OOD_TASKS, trials: int = 
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from .constrained import SubtaskListGrammar
     from .diagnose import OracleSubtasks
     from .evaluate import make_policy, run_suite
     from .models import load
@@ -217,7 +223,6 @@ def transfer_ladder(runs: dict, tasks: Sequence[str] = OOD_TASKS, trials: int = 
     from .vqa import exact_match
 
     closed_loop_trials = trials if closed_loop_trials is None else closed_loop_trials
-    grammar = SubtaskListGrammar()
     items = {t: knowledge_items(t, trials, seed, image_size) for t in tasks}
     rows = []
     bar = tqdm(total=len(runs) * 4 + 1, desc="transfer ladder", disable=not progress)
@@ -234,10 +239,7 @@ def transfer_ladder(runs: dict, tasks: Sequence[str] = OOD_TASKS, trials: int = 
         bar.update(1)
         policy = make_policy("hierarchical", run=run, constrained=True, name=name, sampling=mine_sampling)
         for t in tasks:
-            dec = decompositions(policy, items[t])
-            row = _rate_row(t, name, "decomposes", [decomposition_success(t, raw, it["target"]) for (_, raw), it in zip(dec, items[t])])
-            row["well_formed"] = sum(grammar.well_formed(s) for s, _ in dec) / len(dec)
-            rows.append(row)
+            rows.append(decomposition_row(policy, t, items[t], name)[0])
         bar.update(1)
         oracle = functools.partial(make_policy, "hierarchical", run=str(run), constrained=True, verifier=OracleVerifier(), sampling=mine_sampling,
                                    subtask_oracle=OracleSubtasks())
