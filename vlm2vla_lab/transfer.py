@@ -108,7 +108,7 @@ def own_answer_instruction(task: str, answer: str) -> str:
     above the picture, 'pick up the <answer>'."""
     from .world import normalize_answer
 
-    answer = normalize_answer(answer).rstrip(".")
+    answer = normalize_answer(answer)
     return answer if task == "pick_up_carrot_multilingual" else f"pick up the {answer}"
 
 
