@@ -12,6 +12,7 @@
 
 Run: ``python benchmarks/bench_policy.py [--run runs/finetune/...] [--cycles 12] [--episodes 12]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,10 +53,11 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    from vlm2vla_lab.evaluate import make_policy, run_suite
-    from vlm2vla_lab.models import MicroConfig, build_micro, load
-    from vlm2vla_lab.policy import GREEDY, PAPER_SAMPLING, HierarchicalPolicy, OracleVerifier
-    from vlm2vla_lab.train import load_run
+    from vlm2vla_lab.evaluation.closed_loop import make_policy, run_suite
+    from vlm2vla_lab.models.loader import load
+    from vlm2vla_lab.models.micro import MicroConfig, build_micro
+    from vlm2vla_lab.policy.policies import GREEDY, PAPER_SAMPLING, HierarchicalPolicy, OracleVerifier
+    from vlm2vla_lab.training.finetune import load_run
 
     if (Path(a.run) / "DONE").exists():
         model, processor, codec = load_run(a.run)
@@ -66,32 +68,52 @@ def main():
     frames = _frames(a.cycles)
     print(f"model: {label}; {a.cycles} cycles per setting; {a.threads} threads")
     _, base_proc = load("micro-untrained")
-    big, big_proc = build_micro(base_proc.tokenizer, MicroConfig(image_size=64, patch_size=4, mm_tokens_per_image=256), seed=0)
+    big, big_proc = build_micro(
+        base_proc.tokenizer, MicroConfig(image_size=64, patch_size=4, mm_tokens_per_image=256), seed=0
+    )
     big.eval()
     cap = {"motion": 48, "actions": 64}
     short = {"motion": 8, "actions": 8}  # the prefix dominates: long prompt, short answers
-    settings = {"16 image tokens, 48 + 64 new tokens": (model, processor, cap), "256 image tokens, 48 + 64 new tokens": (big, big_proc, cap),
-                "256 image tokens, 8 + 8 new tokens": (big, big_proc, short)}
+    settings = {
+        "16 image tokens, 48 + 64 new tokens": (model, processor, cap),
+        "256 image tokens, 48 + 64 new tokens": (big, big_proc, cap),
+        "256 image tokens, 8 + 8 new tokens": (big, big_proc, short),
+    }
     for tag, (m, p, c) in settings.items():
         res = {}
         for reuse in (False, True):
             pol = HierarchicalPolicy(m, p, sampling=GREEDY, reuse_prefix=reuse, max_new_tokens=c)
             pol.cycle(frames[0], "Move to the Carrot", seed=0)  # warm-up
             res[reuse] = _latency(pol, frames)[0]
-        print(f"cycle latency, {tag}: no reuse {res[False]:.3f} s, prefix reuse {res[True]:.3f} s ({res[False] / res[True]:.2f}x)")
+        print(
+            f"cycle latency, {tag}: no reuse {res[False]:.3f} s, prefix reuse {res[True]:.3f} s ({res[False] / res[True]:.2f}x)"
+        )
     for constrained in (False, True):
         pol = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, constrained=constrained, max_retries=2)
         med, mean_retries, share = _latency(pol, frames)
-        print(f"{'constrained' if constrained else 'unconstrained'}: median cycle {med:.3f} s, {mean_retries:.2f} format retries per cycle, "
-              f"{share:.0%} of cycles retried")
+        print(
+            f"{'constrained' if constrained else 'unconstrained'}: median cycle {med:.3f} s, {mean_retries:.2f} format retries per cycle, "
+            f"{share:.0%} of cycles retried"
+        )
     if (Path(a.run) / "DONE").exists():
-        spec = functools.partial(make_policy, "hierarchical", run=a.run, constrained=True, verifier=OracleVerifier(), max_new_tokens=cap)
+        spec = functools.partial(
+            make_policy, "hierarchical", run=a.run, constrained=True, verifier=OracleVerifier(), max_new_tokens=cap
+        )
         for workers in (1, 2):
             t0 = time.perf_counter()
-            run_suite({"VLM2VLA": spec}, ["pick_up_carrot"], trials=a.episodes, seed=500 + 10 * workers, workers=workers, progress=False)
+            run_suite(
+                {"VLM2VLA": spec},
+                ["pick_up_carrot"],
+                trials=a.episodes,
+                seed=500 + 10 * workers,
+                workers=workers,
+                progress=False,
+            )
             dt = time.perf_counter() - t0
-            print(f"run_suite, {workers} worker(s): {a.episodes} episodes in {dt:.1f} s = {a.episodes / dt:.3f} episodes/s "
-                  "(with the workers' start-up: loading torch and the model)")
+            print(
+                f"run_suite, {workers} worker(s): {a.episodes} episodes in {dt:.1f} s = {a.episodes / dt:.3f} episodes/s "
+                "(with the workers' start-up: loading torch and the model)"
+            )
 
 
 if __name__ == "__main__":

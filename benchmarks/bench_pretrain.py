@@ -9,6 +9,7 @@ fp32 matmul GFLOP/s and the model FLOPs utilisation (6 x parameters x tokens per
 Usage: python benchmarks/bench_pretrain.py [--steps 60] [--batch-size 32] [--threads 2]
 Run it on an otherwise idle machine.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,9 +25,9 @@ import torch
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from vlm2vla_lab.models import load  # noqa: E402
-from vlm2vla_lab.pretrain import PRESETS, QADataset, pretrain  # noqa: E402
-from vlm2vla_lab.world import corpus_items  # noqa: E402
+from vlm2vla_lab.models.loader import load  # noqa: E402
+from vlm2vla_lab.models.pretrain import PRESETS, QADataset, pretrain  # noqa: E402
+from vlm2vla_lab.models.world import corpus_items  # noqa: E402
 
 
 def matmul_gflops(n=1024, reps=20):
@@ -46,9 +47,21 @@ def main():
     ap.add_argument("--scenes", type=int, default=300)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = dataclasses.replace(PRESETS["teach"], name="bench", n_scenes=args.scenes, steps=args.steps, batch_size=args.batch_size,
-                              eval_every=10**9, checkpoint_every=10**9, log_every=args.steps, warmup_steps=5, threads=args.threads,
-                              vision_steps=0, phases=(), family_weights={})  # the language stage's loop (stage 1 is timed below)
+    cfg = dataclasses.replace(
+        PRESETS["teach"],
+        name="bench",
+        n_scenes=args.scenes,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        eval_every=10**9,
+        checkpoint_every=10**9,
+        log_every=args.steps,
+        warmup_steps=5,
+        threads=args.threads,
+        vision_steps=0,
+        phases=(),
+        family_weights={},
+    )  # the language stage's loop (stage 1 is timed below)
 
     model, processor = load("micro-untrained")
     items = corpus_items(cfg.n_scenes, seed=0, image_size=model.config.vision_config.image_size)
@@ -73,7 +86,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         model, processor = load("micro-untrained")
         # pretrain() evaluates once at step 0 and saves at the end; time only its training steps
-        import vlm2vla_lab.pretrain as pt
+        import vlm2vla_lab.models.pretrain as pt
 
         real_eval = pt.eval_subset
         pt.eval_subset = lambda n: real_eval(7)
@@ -84,8 +97,8 @@ def main():
         train, _ = pt.read_metrics(run)
         loop = float(train.tokens_per_s.iloc[-1])
     # stage 1 (vision tower + projector on dense targets): images per second
-    from vlm2vla_lab.pretrain import VisionTargets, pretrain_vision
-    from vlm2vla_lab.world import render_scenes
+    from vlm2vla_lab.models.pretrain import VisionTargets, pretrain_vision
+    from vlm2vla_lab.models.world import render_scenes
 
     model, _ = load("micro-untrained")
     vt = VisionTargets(render_scenes(range(200), model.config.vision_config.image_size, labels=True), 4)
@@ -94,15 +107,21 @@ def main():
     pretrain_vision(model, vt, args.steps, batch_size=64, progress=False)
     vision_ips = args.steps * 64 / (time.perf_counter() - t0)
     gflops = matmul_gflops()
-    print(f"micro: {params / 1e6:.2f} M parameters; {args.steps} steps of {cfg.batch_size} examples, {tokens / args.steps:.0f} tokens per step; "
-          f"{args.threads} thread(s)")
+    print(
+        f"micro: {params / 1e6:.2f} M parameters; {args.steps} steps of {cfg.batch_size} examples, {tokens / args.steps:.0f} tokens per step; "
+        f"{args.threads} thread(s)"
+    )
     print(f"bare forward/backward/step loop : {bare:8.0f} tokens/s")
-    print(f"pretrain() training loop        : {loop:8.0f} tokens/s   overhead {100 * (1 - loop / bare):5.1f}%   goal <= 15%")
+    print(
+        f"pretrain() training loop        : {loop:8.0f} tokens/s   overhead {100 * (1 - loop / bare):5.1f}%   goal <= 15%"
+    )
     print(f"(pretrain() call end to end, with data building, one 7-item evaluation and saving: {wall:.1f} s)")
     print(f"stage 1 (vision, batch 64)      : {vision_ips:8.0f} images/s")
     print(f"peak resident memory            : {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
     achieved = 6 * params * bare / 1e9
-    print(f"fp32 matmul (1024^3)            : {gflops:8.1f} GFLOP/s;  model FLOPs 6*N*tokens/s = {achieved:.2f} GFLOP/s -> MFU {100 * achieved / gflops:.1f}%")
+    print(
+        f"fp32 matmul (1024^3)            : {gflops:8.1f} GFLOP/s;  model FLOPs 6*N*tokens/s = {achieved:.2f} GFLOP/s -> MFU {100 * achieved / gflops:.1f}%"
+    )
 
 
 if __name__ == "__main__":

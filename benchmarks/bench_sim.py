@@ -9,6 +9,7 @@ Prints, on one core (the process is pinned to CPU 0 where the OS allows it):
 
 Usage: python benchmarks/bench_sim.py [--seeds 50] [--annotate 200] [--image-size 128]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,7 +20,7 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from vlm2vla_lab.relabel import RuleAnnotator, boundary_f1, name_accuracy  # noqa: E402
+from vlm2vla_lab.data.relabel import RuleAnnotator, boundary_f1, name_accuracy  # noqa: E402
 from vlm2vla_lab.sim import TASKS, KitchenEnv, run_expert  # noqa: E402
 from vlm2vla_lab.sim.env import CONTROL_SUBSTEPS  # noqa: E402
 
@@ -65,8 +66,10 @@ def main():
     print(f"render only: {fps:,.0f} frames/s at {args.image_size} px")
     print(f"env steps/s: {bare:,.0f} without rendering, {rendered:,.0f} rendered at {args.image_size} px   goal >= 50")
     budget = sum(TASKS[t].max_steps for t in TASKS) * 30
-    print(f"a 30-trial x 5-task evaluation at the full step budget ({budget:,} steps) costs {budget / rendered:.0f} s of simulation "
-          f"(policy inference not included)")
+    print(
+        f"a 30-trial x 5-task evaluation at the full step budget ({budget:,} steps) costs {budget / rendered:.0f} s of simulation "
+        f"(policy inference not included)"
+    )
 
     print(f"\nexpert full success over {args.seeds} seeds per task (goal >= 95%):")
     for task in [*TASKS, "training"]:
@@ -75,8 +78,10 @@ def main():
         results = [run_expert(e, seed=s) for s in range(args.seeds)]
         ok = sum(r.metadata["success"] for r in results)
         steps = np.mean([r.num_steps for r in results])
-        print(f"  {task:30s} {ok:3d}/{args.seeds} = {100 * ok / args.seeds:5.1f}%   {steps:5.1f} steps/episode   "
-              f"{(time.perf_counter() - t0) / args.seeds * 1e3:5.0f} ms/episode (no rendering)")
+        print(
+            f"  {task:30s} {ok:3d}/{args.seeds} = {100 * ok / args.seeds:5.1f}%   {steps:5.1f} steps/episode   "
+            f"{(time.perf_counter() - t0) / args.seeds * 1e3:5.0f} ms/episode (no rendering)"
+        )
 
     e = KitchenEnv("training", image_size=32, render=False)
     ann = RuleAnnotator()
@@ -86,8 +91,10 @@ def main():
         steps = ann.annotate(t)
         f1.append(boundary_f1([x.start for x in steps], [g[1] for g in t.metadata["segments"]]))
         acc.append(name_accuracy(steps, t.metadata["segments"]))
-    print(f"\nRuleAnnotator vs ground truth on {args.annotate} training-family expert trajectories: "
-          f"boundary F1 {np.mean(f1):.3f} (min {np.min(f1):.3f}), step-name accuracy {np.mean(acc):.3f} (min {np.min(acc):.3f})")
+    print(
+        f"\nRuleAnnotator vs ground truth on {args.annotate} training-family expert trajectories: "
+        f"boundary F1 {np.mean(f1):.3f} (min {np.min(f1):.3f}), step-name accuracy {np.mean(acc):.3f} (min {np.min(acc):.3f})"
+    )
 
 
 if __name__ == "__main__":

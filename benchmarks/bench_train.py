@@ -13,6 +13,7 @@ For LoRA and full fine-tuning of the shipped ``micro`` base on D_lan from simula
 
 Run: ``python benchmarks/bench_train.py [--steps 30] [--demos 16] [--threads 2] [--epoch-only]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,23 +40,33 @@ def _bare(model, batches, lr):
 
 def _epoch(dlan, cfg):
     """One epoch of LoRA + language, shuffled then length-grouped batches: padding share and wall time."""
-    from vlm2vla_lab import train
+    from vlm2vla_lab.training import finetune
 
     epoch = dataclasses.replace(cfg, max_steps=-1, epochs=1.0)
     print(f"\none epoch, LoRA + language, batches of {cfg.batch_size}:")
     times = {}
     for grouped in (False, True):
         with tempfile.TemporaryDirectory() as tmp:
-            job = train.build_trainer("micro", dlan, "lora", "language", dataclasses.replace(epoch, group_by_length=grouped), seed=0,
-                                      out_dir=tmp, progress=False)
+            job = finetune.build_trainer(
+                "micro",
+                dlan,
+                "lora",
+                "language",
+                dataclasses.replace(epoch, group_by_length=grouped),
+                seed=0,
+                out_dir=tmp,
+                progress=False,
+            )
             real = padded = 0
             for b in job["trainer"].get_train_dataloader():
                 real, padded = real + int(b["attention_mask"].sum()), padded + b["input_ids"].numel()
             out = job["trainer"].train()
             times[grouped] = out.metrics["train_runtime"]
             name = "length-grouped" if grouped else "shuffled"
-            print(f"  {name:<15} {job['total']} steps  padding {100 * (1 - real / padded):4.1f}% of the batch tokens  "
-                  f"{times[grouped]:6.1f} s  loss {out.metrics['train_loss']:.3f}")
+            print(
+                f"  {name:<15} {job['total']} steps  padding {100 * (1 - real / padded):4.1f}% of the batch tokens  "
+                f"{times[grouped]:6.1f} s  loss {out.metrics['train_loss']:.3f}"
+            )
     print(f"  speed-up of length-grouped batches: {times[False] / times[True]:.2f}x")
 
 
@@ -67,14 +78,21 @@ def main():
     ap.add_argument("--epoch-only", action="store_true", help="only the shuffled vs length-grouped epoch")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    from vlm2vla_lab import train
+    from vlm2vla_lab.training import finetune
 
-    dlan = train.simulated_dlan(a.demos, seed=0)
-    cfg = dataclasses.replace(train.PRESETS["teach"], max_steps=a.steps, save_steps=10**6, eval_actions=0, logging_steps=a.steps, name="bench")
+    dlan = finetune.simulated_dlan(a.demos, seed=0)
+    cfg = dataclasses.replace(
+        finetune.PRESETS["teach"],
+        max_steps=a.steps,
+        save_steps=10**6,
+        eval_actions=0,
+        logging_steps=a.steps,
+        name="bench",
+    )
     print(f"{len(dlan)} trajectories; {a.steps} steps of {cfg.batch_size}; {a.threads} threads")
     for method in () if a.epoch_only else ("lora", "full"):
         with tempfile.TemporaryDirectory() as tmp:
-            job = train.build_trainer("micro", dlan, method, "language", cfg, seed=0, out_dir=tmp, progress=False)
+            job = finetune.build_trainer("micro", dlan, method, "language", cfg, seed=0, out_dir=tmp, progress=False)
             trainer = job["trainer"]
             lr = trainer.args.learning_rate
             loader = trainer.get_train_dataloader()
@@ -105,13 +123,21 @@ def main():
             t0 = time.perf_counter()
             out = trainer.train()
             t_trainer = out.metrics.get("train_runtime", time.perf_counter() - t0)
-            trainable = train.trainable_parameters(trainer.model)
+            trainable = finetune.trainable_parameters(trainer.model)
         print(f"\n{method}: {trainable:,} trainable parameters, {tokens / samples:.0f} tokens per sample")
-        for name, t in (("trainer (finetune)", t_trainer), ("bare loop, live collation", t_live), ("bare loop, pre-collated", t_pre)):
+        for name, t in (
+            ("trainer (finetune)", t_trainer),
+            ("bare loop, live collation", t_live),
+            ("bare loop, pre-collated", t_pre),
+        ):
             print(f"  {name:<28} {samples / t:7.1f} samples/s  {tokens / t:8.0f} tokens/s")
         print(f"  trainer overhead vs bare loop with the same data pipeline: {100 * (t_trainer / t_live - 1):+.1f}%")
-        print(f"  data pipeline (collation + image processing) share of the bare loop: {100 * (1 - t_pre / t_live):.1f}%")
-        print(f"  vision tower forward: {100 * t_vis / t_pre:.1f}% of a pre-collated step (what caching its features could save at most)")
+        print(
+            f"  data pipeline (collation + image processing) share of the bare loop: {100 * (1 - t_pre / t_live):.1f}%"
+        )
+        print(
+            f"  vision tower forward: {100 * t_vis / t_pre:.1f}% of a pre-collated step (what caching its features could save at most)"
+        )
     _epoch(dlan, cfg)
     print(f"\npeak memory (process): {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 

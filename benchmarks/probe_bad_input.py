@@ -8,6 +8,7 @@
    ``parse_actions`` used before, timed on inputs 300 to 600 times shorter.
 3. Values that the action format, ``Trajectory`` and ``validate_annotation`` must refuse.
 """
+
 from __future__ import annotations
 
 import os
@@ -39,14 +40,18 @@ def probe_cli():
         for area, args, phrase in CASES:
             argv = shlex.split(args.format(d=d))
             t = time.perf_counter()
-            r = subprocess.run([sys.executable, "-m", "vlm2vla_lab.cli", *argv], capture_output=True, text=True, cwd=ROOT, env=env)
+            r = subprocess.run(
+                [sys.executable, "-m", "vlm2vla_lab.cli", *argv], capture_output=True, text=True, cwd=ROOT, env=env
+            )
             dt = time.perf_counter() - t
             lines = r.stderr.strip().splitlines()
             ok = r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr and phrase in r.stderr
             per_area[area].append(ok)
             shown = args.replace("{d}/", "")
             message = (lines[-1] if lines else "").replace(str(d) + "/", "").replace("|", "/")
-            print(f"| {area} | `{shown}` | {r.returncode} | {len(lines)} | {'yes' if 'Traceback' in r.stderr else 'no'} | {dt:.1f} | {message[:140]} |")
+            print(
+                f"| {area} | `{shown}` | {r.returncode} | {len(lines)} | {'yes' if 'Traceback' in r.stderr else 'no'} | {dt:.1f} | {message[:140]} |"
+            )
         print("\n| area | cases | one line, exit 2, no traceback |")
         print("|---|---|---|")
         for area, oks in per_area.items():
@@ -56,15 +61,19 @@ def probe_cli():
 
 
 def probe_parsers():
-    from vlm2vla_lab.actions import ActionParseError, parse_actions
-    from vlm2vla_lab.annotation import AnnotationError, parse_annotation
-    from vlm2vla_lab.policy import PolicyOutputError, parse_subtasks, parse_verifier_json
-
     from test_bad_input import ADVERSARIAL
 
+    from vlm2vla_lab.core.actions import ActionParseError, parse_actions
+    from vlm2vla_lab.data.annotation import AnnotationError, parse_annotation
+    from vlm2vla_lab.policy.policies import PolicyOutputError, parse_subtasks, parse_verifier_json
+
     print("## 2. Parsers on 1 MB adversarial strings (seconds)\n")
-    parsers = [("parse_actions", parse_actions, ActionParseError), ("parse_annotation", parse_annotation, AnnotationError),
-               ("parse_subtasks", parse_subtasks, PolicyOutputError), ("parse_verifier_json", parse_verifier_json, PolicyOutputError)]
+    parsers = [
+        ("parse_actions", parse_actions, ActionParseError),
+        ("parse_annotation", parse_annotation, AnnotationError),
+        ("parse_subtasks", parse_subtasks, PolicyOutputError),
+        ("parse_verifier_json", parse_verifier_json, PolicyOutputError),
+    ]
     print("| input | chars | " + " | ".join(p[0] for p in parsers) + " |")
     print("|---|---|" + "---|" * len(parsers))
     for name, text in ADVERSARIAL.items():
@@ -85,7 +94,10 @@ def probe_parsers():
     print("| input | chars | seconds |")
     print("|---|---|---|")
     for n in (400, 800, 1600):
-        for label, text in (("``` + spaces", "```" + " " * n), ("```python + newlines + x", "```python" + "\n" * n + "x")):
+        for label, text in (
+            ("``` + spaces", "```" + " " * n),
+            ("```python + newlines + x", "```python" + "\n" * n + "x"),
+        ):
             t = time.perf_counter()
             old_fence.match(text)
             print(f"| {label} | {len(text):,} | {time.perf_counter() - t:.2f} |")
@@ -95,21 +107,38 @@ def probe_parsers():
 def probe_rules():
     import numpy as np
 
-    from vlm2vla_lab.actions import parse_actions
-    from vlm2vla_lab.annotation import Step, validate_annotation
-    from vlm2vla_lab.data import Trajectory
-    from vlm2vla_lab.errors import UserInputError
+    from vlm2vla_lab.core.actions import parse_actions
+    from vlm2vla_lab.core.errors import UserInputError
+    from vlm2vla_lab.data.annotation import Step, validate_annotation
+    from vlm2vla_lab.data.trajectories import Trajectory
 
     print("## 3. Values that must be refused\n")
     print("| input | result |")
     print("|---|---|")
     frames = np.zeros((3, 8, 8, 3), np.uint8)
     good = [[0.01, 0.0, 0.0, 1.0], [0.0, 0.0, -0.01, 1.0]]
-    cases = [(f"parse_actions({t!r})", lambda t=t: parse_actions(t)) for t in
-             ("[[0, 0, 0, 2]]", "[[0, 0, 0, -1]]", "[[0, 0, 0, 0.5]]", "[[5, 0, 0, 1]]", "[[0x10, 0, 0, 1]]", "[[1_000, 0, 0, 1]]")]
+    cases = [
+        (f"parse_actions({t!r})", lambda t=t: parse_actions(t))
+        for t in (
+            "[[0, 0, 0, 2]]",
+            "[[0, 0, 0, -1]]",
+            "[[0, 0, 0, 0.5]]",
+            "[[5, 0, 0, 1]]",
+            "[[0x10, 0, 0, 1]]",
+            "[[1_000, 0, 0, 1]]",
+        )
+    ]
     cases += [
-        ("validate_annotation, a NaN action", lambda: validate_annotation([Step("s", "", "", [[np.nan, 0, 0, 1.0], good[1]])], Trajectory(frames, good, "x"))),
-        ("validate_annotation, an all-NaN step", lambda: validate_annotation([Step("s", "", "", [[np.nan] * 4, good[1]])], Trajectory(frames, good, "x"))),
+        (
+            "validate_annotation, a NaN action",
+            lambda: validate_annotation(
+                [Step("s", "", "", [[np.nan, 0, 0, 1.0], good[1]])], Trajectory(frames, good, "x")
+            ),
+        ),
+        (
+            "validate_annotation, an all-NaN step",
+            lambda: validate_annotation([Step("s", "", "", [[np.nan] * 4, good[1]])], Trajectory(frames, good, "x")),
+        ),
         ("Trajectory, complex actions", lambda: Trajectory(frames, np.array(good, complex), "x")),
         ("Trajectory, 0 x 0 frames", lambda: Trajectory(np.zeros((3, 0, 0, 3), np.uint8), good, "x")),
         ("Trajectory, gripper 0.5", lambda: Trajectory(frames, [[0, 0, 0, 0.5]] * 2, "x")),

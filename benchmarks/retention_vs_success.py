@@ -10,6 +10,7 @@ multilingual), in lockstep; the rows are cached in ``runs/retention_vs_success/e
 Prints the success table and, with ``--figure``, writes ``runs/retention_vs_success/05_retention_vs_success.png``
 and its data. The committed ``figures/05_retention_vs_success.png`` is notebook 05's, from its own suite.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,8 +19,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from vlm2vla_lab import evaluate, plotting
-from vlm2vla_lab.policy import GREEDY, OracleVerifier
+from vlm2vla_lab.evaluation import closed_loop
+from vlm2vla_lab.policy.policies import GREEDY, OracleVerifier
+from vlm2vla_lab.teaching import plotting
 
 ROOT = Path(__file__).resolve().parent.parent
 #: shipped name -> notebook 05's table name, and how the notebook deploys it
@@ -36,21 +38,31 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--batch-size", type=int, default=16)
-    ap.add_argument("--figure", action="store_true", help="write the figure and its data under runs/retention_vs_success/")
+    ap.add_argument(
+        "--figure", action="store_true", help="write the figure and its data under runs/retention_vs_success/"
+    )
     args = ap.parse_args(argv)
-    shipped = evaluate.shipped_policies()
+    shipped = closed_loop.shipped_policies()
     policies = {}
     for key, (name, kind, extra) in DEPLOYED.items():
         verifier = {"verifier": OracleVerifier()} if kind == "hierarchical" else {}
-        policies[name] = functools.partial(evaluate.make_policy, kind, run=str(shipped[key]), constrained=True, **verifier, **extra)
+        policies[name] = functools.partial(
+            closed_loop.make_policy, kind, run=str(shipped[key]), constrained=True, **verifier, **extra
+        )
     out = ROOT / "runs" / "retention_vs_success" / "episodes.jsonl"
-    episodes = evaluate.run_suite(policies, evaluate.TASK_NAMES, trials=args.trials, seed=0, out=out, batch_size=args.batch_size)
-    table = evaluate.success_table(episodes)
+    episodes = closed_loop.run_suite(
+        policies, closed_loop.TASK_NAMES, trials=args.trials, seed=0, out=out, batch_size=args.batch_size
+    )
+    table = closed_loop.success_table(episodes)
     with pd.option_context("display.width", 200, "display.precision", 2):
         print(table.pivot_table(index="policy", columns="task", values="successes", sort=False).to_string())
-        print(evaluate.decomposition_table(episodes).pivot_table(index="policy", columns="task", values="decomposed", sort=False).to_string())
+        print(
+            closed_loop.decomposition_table(episodes)
+            .pivot_table(index="policy", columns="task", values="decomposed", sort=False)
+            .to_string()
+        )
     retention = pd.read_csv(ROOT / "figures" / "data" / "04_deployed_retention.csv")
-    points = evaluate.retention_success_points(retention, episodes, {k: v[0] for k, v in DEPLOYED.items()})
+    points = closed_loop.retention_success_points(retention, episodes, {k: v[0] for k, v in DEPLOYED.items()})
     print(points.to_string(index=False))
     if args.figure:
         plotting.save_figure(plotting.plot_retention_success(points), "05_retention_vs_success", points, out.parent)

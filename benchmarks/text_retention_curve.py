@@ -9,6 +9,7 @@ Usage (a minute or two here):
   VLM2VLA_MICRO=runs/cov/cont_web_s0/final python benchmarks/text_retention_curve.py runs/cov/web/policy
   python benchmarks/text_retention_curve.py runs/cov/web/policy --steps 0 100 1000 2830
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,13 +22,19 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", help="a LoRA fine-tuning run folder (with trainer/checkpoint-*)")
-    ap.add_argument("--steps", type=int, nargs="+", default=(0, 50, 100, 200, 400, 700, 1000, 1500, 2000, 2500),
-                    help="checkpoint steps to score (0: the base; the run's last checkpoint is always added)")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        nargs="+",
+        default=(0, 50, 100, 200, 400, 700, 1000, 1500, 2000, 2500),
+        help="checkpoint steps to score (0: the base; the run's last checkpoint is always added)",
+    )
     args = ap.parse_args()
 
-    from vlm2vla_lab.models import load
-    from vlm2vla_lab.train import checkpoints, load_checkpoint
-    from vlm2vla_lab.vqa import evaluate_vqa, load_benchmark
+    from vlm2vla_lab.evaluation.vqa import evaluate_vqa
+    from vlm2vla_lab.models.loader import load
+    from vlm2vla_lab.models.minibench import load_benchmark
+    from vlm2vla_lab.training.finetune import checkpoints, load_checkpoint
 
     bench = load_benchmark()
     items = bench.select([i for i, c in enumerate(bench["category"]) if c == "text"])
@@ -46,7 +53,10 @@ def main():
         for pred, fam in zip(res["predictions"], items["family"]):
             right[fam] += pred["correct"]
             n[fam] += 1
-        print(f"{step:5d} {res['overall']['accuracy']:.3f} " + "  ".join(f"{right[f]}/{n[f]}" for f in sorted(n)), flush=True)
+        print(
+            f"{step:5d} {res['overall']['accuracy']:.3f} " + "  ".join(f"{right[f]}/{n[f]}" for f in sorted(n)),
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Conda users get the same versions that ``make setup`` installs: every direct dep
 
 Usage: python requirements/environment_yml.py [--check]
 """
+
 from __future__ import annotations
 
 import re

@@ -1,5 +1,6 @@
 """Bad command lines and what each must say (used by ``test_cli_errors.py`` and
 ``benchmarks/probe_bad_input.py``). ``{d}`` is a folder that ``make_fixtures`` fills."""
+
 from __future__ import annotations
 
 import json
@@ -18,9 +19,17 @@ CASES = [
     ("demos", "demos {d}/new --shard-size 0", "'--shard-size'"),
     ("demos", "demos {d}/demos --task pick_up_carrot --n 2 --image-size 32", "image_size: 16 there, 32 now"),
     ("demos", "demos {d}/demos --task pick_up_carrot --n 1 --image-size 16", "more than n=1"),
-    ("demos", "demos {d}/demos --task pick_up_carrot --n 2 --image-size 16 --shard-size 7", "shard_size: 100 there, 7 now"),
+    (
+        "demos",
+        "demos {d}/demos --task pick_up_carrot --n 2 --image-size 16 --shard-size 7",
+        "shard_size: 100 there, 7 now",
+    ),
     ("demos", "demos {d}/junk --n 2 --image-size 16", "which these settings would not write"),
-    ("demos", "demos {d}/old16 --task pick_up_carrot --n 2 --image-size 32", "holds demonstrations at 16 px (no demos.json), not 32"),
+    (
+        "demos",
+        "demos {d}/old16 --task pick_up_carrot --n 2 --image-size 32",
+        "holds demonstrations at 16 px (no demos.json), not 32",
+    ),
     ("relabel", "relabel {d}/missing {d}/o", "does not exist"),
     ("relabel", "relabel {d}/s.parquet {d}/o --shard-size 0", "'--shard-size'"),
     ("relabel", "relabel {d}/s.parquet {d}/o --shard-size -1", "'--shard-size'"),
@@ -68,18 +77,22 @@ def make_fixtures(d: Path) -> None:
     """The files the cases need: a trajectory table, a D_lan folder, a demos folder, a run, junk."""
     import numpy as np
 
-    from vlm2vla_lab.data import save_trajectories
-    from vlm2vla_lab.relabel import RuleAnnotator, relabel
+    from vlm2vla_lab.data.relabel import RuleAnnotator, relabel
+    from vlm2vla_lab.data.synthetic import SyntheticConfig, synthetic_trajectories
+    from vlm2vla_lab.data.trajectories import save_trajectories
     from vlm2vla_lab.sim import generate_demonstrations
-    from vlm2vla_lab.synthetic import SyntheticConfig, synthetic_trajectories
 
     d.mkdir(parents=True, exist_ok=True)
     trajs = synthetic_trajectories(3, seed=7, cfg=SyntheticConfig(image_size=16))
     save_trajectories(trajs, d / "s.parquet")
-    save_trajectories(synthetic_trajectories(3, seed=7, cfg=SyntheticConfig(image_size=24)), d / "s16.parquet")  # same ids, other frames
+    save_trajectories(
+        synthetic_trajectories(3, seed=7, cfg=SyntheticConfig(image_size=24)), d / "s16.parquet"
+    )  # same ids, other frames
     relabel(trajs, RuleAnnotator(), d / "dlan", progress=False)
     (d / "other_dlan").mkdir()
-    (d / "other_dlan" / "relabel.json").write_text(json.dumps({"format": 2, "annotator": {"name": "gemini:gemini-2.5-pro"}}))
+    (d / "other_dlan" / "relabel.json").write_text(
+        json.dumps({"format": 2, "annotator": {"name": "gemini:gemini-2.5-pro"}})
+    )
     generate_demonstrations(["pick_up_carrot"], n=2, seed=0, out_dir=d / "demos", image_size=16, progress=False)
     generate_demonstrations(["pick_up_carrot"], n=2, seed=0, out_dir=d / "old16", image_size=16, progress=False)
     (d / "old16" / "demos.json").unlink()  # as a folder written before demos.json existed

@@ -4,7 +4,7 @@ import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from vlm2vla_lab.synthetic import SyntheticConfig, synthetic_trajectories
+from vlm2vla_lab.data.synthetic import SyntheticConfig, synthetic_trajectories
 
 
 @pytest.fixture(scope="session")
@@ -17,21 +17,52 @@ def small_trajectories():
 def tiny_smolvlm_dir(tmp_path_factory):
     """A tiny randomly initialised SmolVLM (Idefics3 with a Llama text model) saved with its processor."""
     import torch
-    from transformers import Idefics3Config, Idefics3ForConditionalGeneration, Idefics3ImageProcessorPil, Idefics3Processor, LlamaConfig
+    from transformers import (
+        Idefics3Config,
+        Idefics3ForConditionalGeneration,
+        Idefics3ImageProcessorPil,
+        Idefics3Processor,
+        LlamaConfig,
+    )
 
-    from vlm2vla_lab.models import train_tokenizer
+    from vlm2vla_lab.models.micro import train_tokenizer
 
     tmp_path = tmp_path_factory.mktemp("tiny_smolvlm")
     tok = train_tokenizer(["hello world what colour is the carrot"] * 20, 400)
-    tok.add_special_tokens({"additional_special_tokens": ["<image>", "<fake_token_around_image>", "<global-img>", "<end_of_utterance>"]})
-    text = LlamaConfig(vocab_size=len(tok), hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2, pad_token_id=tok.pad_token_id)
-    vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4, image_size=32, patch_size=8)
-    cfg = Idefics3Config(text_config=text.to_dict(), vision_config=vision, image_token_id=tok.convert_tokens_to_ids("<image>"), scale_factor=2)
+    tok.add_special_tokens(
+        {"additional_special_tokens": ["<image>", "<fake_token_around_image>", "<global-img>", "<end_of_utterance>"]}
+    )
+    text = LlamaConfig(
+        vocab_size=len(tok),
+        hidden_size=64,
+        intermediate_size=128,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        pad_token_id=tok.pad_token_id,
+    )
+    vision = dict(
+        hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4, image_size=32, patch_size=8
+    )
+    cfg = Idefics3Config(
+        text_config=text.to_dict(),
+        vision_config=vision,
+        image_token_id=tok.convert_tokens_to_ids("<image>"),
+        scale_factor=2,
+    )
     torch.manual_seed(0)
-    template = ("{{ bos_token }}{% for m in messages %}{{ m['role'] | capitalize }}:{% for c in m['content'] %}{% if c['type'] == 'image' %}<image>"
-                "{% else %}{{ c['text'] }}{% endif %}{% endfor %}<end_of_utterance>\n{% endfor %}{% if add_generation_prompt %}Assistant:{% endif %}")
-    proc = Idefics3Processor(image_processor=Idefics3ImageProcessorPil(size={"longest_edge": 32}, max_image_size={"longest_edge": 32}, do_image_splitting=False),
-                             tokenizer=tok, chat_template=template, image_seq_len=4)
+    template = (
+        "{{ bos_token }}{% for m in messages %}{{ m['role'] | capitalize }}:{% for c in m['content'] %}{% if c['type'] == 'image' %}<image>"
+        "{% else %}{{ c['text'] }}{% endif %}{% endfor %}<end_of_utterance>\n{% endfor %}{% if add_generation_prompt %}Assistant:{% endif %}"
+    )
+    proc = Idefics3Processor(
+        image_processor=Idefics3ImageProcessorPil(
+            size={"longest_edge": 32}, max_image_size={"longest_edge": 32}, do_image_splitting=False
+        ),
+        tokenizer=tok,
+        chat_template=template,
+        image_seq_len=4,
+    )
     Idefics3ForConditionalGeneration(cfg).save_pretrained(tmp_path)
     proc.save_pretrained(tmp_path)
     return tmp_path

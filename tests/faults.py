@@ -14,6 +14,7 @@ The job is a function in ``tests/fault_jobs.py`` called with a folder and keywor
 The kill is real: ``os.kill(os.getpid(), SIGKILL)``, nothing is flushed or cleaned up; with
 ``signal='SIGINT'`` it is a Ctrl-C instead, which the job may handle on its way out.
 """
+
 from __future__ import annotations
 
 import json
@@ -25,7 +26,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
-_CHILD = r'''
+_CHILD = r"""
 import importlib, json, os, signal, sys
 sys.path.insert(0, sys.argv[1])
 kill = json.loads(os.environ["FAULT_KILL"])
@@ -76,7 +77,7 @@ import signal
 signal.signal(signal.SIGINT, signal.default_int_handler)
 import fault_jobs
 getattr(fault_jobs, sys.argv[2])(sys.argv[3], **json.loads(sys.argv[4]))
-'''
+"""
 
 
 @dataclass(frozen=True)
@@ -91,8 +92,13 @@ class Kill:
 def run_job(job: str, folder, kill: Kill | None = None, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:
     """Run ``fault_jobs.<job>(folder, **kwargs)`` in a child process, killed as ``kill`` says."""
     env = dict(os.environ, FAULT_KILL=json.dumps(asdict(kill) if kill else None), HF_HUB_OFFLINE="1", TQDM_DISABLE="1")
-    return subprocess.run([sys.executable, "-c", _CHILD, str(HERE), job, str(folder), json.dumps(kwargs)], env=env, capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-c", _CHILD, str(HERE), job, str(folder), json.dumps(kwargs)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def killed(result: subprocess.CompletedProcess, kill: Kill) -> bool:
@@ -108,7 +114,9 @@ def run_killed_chain(job: str, folder, kills: list[Kill], **kwargs) -> list[int]
     for kill in kills:
         r = run_job(job, folder, kill, **kwargs)
         codes.append(r.returncode)
-        assert killed(r, kill), f"{job}: {kill} was never reached (exit {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
+        assert killed(r, kill), (
+            f"{job}: {kill} was never reached (exit {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
+        )
     r = run_job(job, folder, None, **kwargs)
     codes.append(r.returncode)
     assert r.returncode == 0, f"{job} did not finish after the kills:\n{r.stderr[-4000:]}"

@@ -5,13 +5,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vlm2vla_lab.actions import (
-    ActionParseError, TokenActionCodec, describe_motion, direction_label, format_actions, merge_chunk, merge_spans, parse_actions,
+from vlm2vla_lab.core.actions import (
+    ActionParseError,
+    TokenActionCodec,
+    describe_motion,
+    direction_label,
+    format_actions,
+    merge_chunk,
+    merge_spans,
+    parse_actions,
 )
-from vlm2vla_lab.paper_examples import PEPPER_MERGED_TEXT, PEPPER_RAW, PEPPER_TOKEN_TEXT
-
+from vlm2vla_lab.core.paper_examples import PEPPER_MERGED_TEXT, PEPPER_RAW, PEPPER_TOKEN_TEXT
 
 # --- the paper's examples, digit for digit ---------------------------------------------------
+
 
 def test_pepper_example_merges_to_the_papers_four_actions():
     merged = merge_chunk(PEPPER_RAW)
@@ -34,6 +41,7 @@ def test_gemma3_table_matches_app_a3():
 
 # --- format ---------------------------------------------------------------------------------
 
+
 def test_format_rounds_to_three_decimals_and_never_writes_negative_zero():
     assert format_actions([[-0.0004, 0.00049, -0.0, 1]]) == "[[0.0, 0.0, 0.0, 1.0]]"
     assert format_actions([[0.0124, -0.0126, 0.1, 0]]) == "[[0.012, -0.013, 0.1, 0.0]]"
@@ -52,6 +60,7 @@ def test_format_rejects_malformed_chunks(bad):
 
 
 # --- parse ----------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize(
     "text, expected",
@@ -108,6 +117,7 @@ def test_parse_error_is_a_value_error():
 
 
 # --- merge ----------------------------------------------------------------------------------
+
 
 def test_merge_closes_on_gripper_change_sign_flip_and_cap():
     assert merge_chunk([[0.01, 0, 0, 1], [0.01, 0, 0, 0]]) == [[0.01, 0, 0, 1], [0.01, 0, 0, 0]]
@@ -206,6 +216,7 @@ def test_codec_refuses_text_that_already_holds_a_token():
 
 # --- direction words ------------------------------------------------------------------------
 
+
 def test_direction_label_uses_the_25mm_threshold():
     chunk = [[0.02, -0.03, 0.0, 1], [0.01, 0.0, -0.024, 1]]
     assert direction_label(chunk, "x") == "forward"  # 3 cm
@@ -220,17 +231,29 @@ def test_direction_label_uses_the_25mm_threshold():
 
 
 def test_describe_motion_phrases():
-    assert describe_motion([[0.0, -0.01, -0.03, 1.0]]) == "Primarily downward (-dz) and slightly right (-dy). Gripper remains open (1)."
-    assert describe_motion([[-0.03, -0.03, -0.03, 1.0]]) == "Primarily backward (-dx), right (-dy), and downward (-dz). Gripper remains open (1)."
-    assert describe_motion([[0.002, -0.007, -0.010, 0.0]], previous_gripper=1.0) == "Slightly right (-dy) and down (-dz). Close gripper (0). Gripper changes to 0."
-    assert describe_motion([[0.0, 0.0, 0.001, 1.0]], previous_gripper=0.0) == "No significant translation. Open gripper (1). Gripper changes to 1."
+    assert (
+        describe_motion([[0.0, -0.01, -0.03, 1.0]])
+        == "Primarily downward (-dz) and slightly right (-dy). Gripper remains open (1)."
+    )
+    assert (
+        describe_motion([[-0.03, -0.03, -0.03, 1.0]])
+        == "Primarily backward (-dx), right (-dy), and downward (-dz). Gripper remains open (1)."
+    )
+    assert (
+        describe_motion([[0.002, -0.007, -0.010, 0.0]], previous_gripper=1.0)
+        == "Slightly right (-dy) and down (-dz). Close gripper (0). Gripper changes to 0."
+    )
+    assert (
+        describe_motion([[0.0, 0.0, 0.001, 1.0]], previous_gripper=0.0)
+        == "No significant translation. Open gripper (1). Gripper changes to 1."
+    )
     assert describe_motion([[0.0, 0.0, 0.05, 0.0]]) == "Primarily upward (+dz). Gripper remains closed (0)."
 
 
 def test_docstring_examples():
     import doctest
 
-    import vlm2vla_lab.actions as module
+    import vlm2vla_lab.core.actions as module
 
     result = doctest.testmod(module)
     assert result.attempted >= 2 and result.failed == 0

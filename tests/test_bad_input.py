@@ -1,5 +1,6 @@
 """Bad input gets the project's own error, fast: parsers under random and adversarial text, the
 rules of what a trajectory, an annotation and an action may hold, raw files that are damaged."""
+
 import math
 import pickle
 import time
@@ -9,17 +10,27 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from vlm2vla_lab.actions import GRIPPER_VALUES, MAX_DISPLACEMENT, ActionParseError, format_actions, parse_actions
-from vlm2vla_lab.annotation import AnnotationError, AnnotationMismatch, Step, parse_annotation, validate_annotation
-from vlm2vla_lab.data import Trajectory, TrajectoryError, binarise_gripper, read_bridge_trajectory, write_bridge_trajectory
-from vlm2vla_lab.errors import UserInputError
-from vlm2vla_lab.policy import PolicyOutputError, parse_subtasks, parse_verifier_json
+from vlm2vla_lab.core.actions import GRIPPER_VALUES, MAX_DISPLACEMENT, ActionParseError, format_actions, parse_actions
+from vlm2vla_lab.core.errors import UserInputError
+from vlm2vla_lab.data.annotation import AnnotationError, AnnotationMismatch, Step, parse_annotation, validate_annotation
+from vlm2vla_lab.data.trajectories import (
+    Trajectory,
+    TrajectoryError,
+    binarise_gripper,
+    read_bridge_trajectory,
+    write_bridge_trajectory,
+)
+from vlm2vla_lab.policy.policies import PolicyOutputError, parse_subtasks, parse_verifier_json
 
 # --- parsers never hang, and raise only their own error ---------------------------------------------
 
 CHUNK_ALPHABET = "[]0123456789.,-+eE \n`abcjsonpythx_:'\"{}()"
-PARSERS = [(parse_actions, ActionParseError), (parse_annotation, AnnotationError), (parse_subtasks, PolicyOutputError),
-           (parse_verifier_json, PolicyOutputError)]
+PARSERS = [
+    (parse_actions, ActionParseError),
+    (parse_annotation, AnnotationError),
+    (parse_subtasks, PolicyOutputError),
+    (parse_verifier_json, PolicyOutputError),
+]
 
 
 def _valid_chunk(rows):
@@ -39,11 +50,16 @@ def test_random_text_parses_to_a_valid_chunk_or_raises_the_projects_error(text):
             _valid_chunk(out)
 
 
-row = st.tuples(*[st.floats(-0.1, 0.1, allow_nan=False).map(lambda v: round(v, 3))] * 3, st.sampled_from([0.0, 1.0])).map(list)
+row = st.tuples(
+    *[st.floats(-0.1, 0.1, allow_nan=False).map(lambda v: round(v, 3))] * 3, st.sampled_from([0.0, 1.0])
+).map(list)
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(row, min_size=1, max_size=12), st.sampled_from(["{}", "```\n{}\n```", "```python\n{}\n```", "Actions: {}", " {} \n"]))
+@given(
+    st.lists(row, min_size=1, max_size=12),
+    st.sampled_from(["{}", "```\n{}\n```", "```python\n{}\n```", "Actions: {}", " {} \n"]),
+)
 def test_well_formed_chunks_in_any_accepted_wrapping_parse_exactly(rows, wrap):
     text = format_actions(rows)
     assert format_actions(parse_actions(wrap.format(text))) == text
@@ -81,7 +97,10 @@ def test_adversarial_megabyte_inputs_are_rejected_in_linear_time(name):
         start = time.perf_counter()
         with pytest.raises(error):
             parse(text)
-        assert time.perf_counter() - start < 10, (name, parse.__name__)  # generous: linear parsing takes well under a second
+        assert time.perf_counter() - start < 10, (
+            name,
+            parse.__name__,
+        )  # generous: linear parsing takes well under a second
 
 
 def test_a_megabyte_of_valid_rows_parses():
@@ -91,18 +110,22 @@ def test_a_megabyte_of_valid_rows_parses():
 
 # --- the rules of the action format (App. A.2) ---------------------------------------------------------
 
-@pytest.mark.parametrize("text, message", [
-    ("[[0.0, 0.0, 0.0, 2]]", "gripper is 2.0; it must be 0 (closed) or 1 (open)"),
-    ("[[0.0, 0.0, 0.0, -1]]", "gripper is -1.0"),
-    ("[[0.0, 0.0, 0.0, 0.5]]", "gripper is 0.5"),
-    ("[[5.0, 0.0, 0.0, 1]]", "row 0 value 0 is 5.0 m; a displacement is at most 0.1 m"),
-    ("[[0.0, -0.11, 0.0, 1]]", "value 1 is -0.11 m"),
-    ("[[0x10, 0.0, 0.0, 1]]", "value 0 is 0x10, not a number"),
-    ("[[1_000, 0.0, 0.0, 1]]", "value 0 is 1_000, not a number"),
-    ("[[inf, 0.0, 0.0, 1]]", "value 0 is inf, not a number"),
-    ("[[1e400, 0.0, 0.0, 1]]", "must be finite"),
-    ("[['0.1', 0.0, 0.0, 1]]", "value 0 is '0.1', not a number"),
-])
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[[0.0, 0.0, 0.0, 2]]", "gripper is 2.0; it must be 0 (closed) or 1 (open)"),
+        ("[[0.0, 0.0, 0.0, -1]]", "gripper is -1.0"),
+        ("[[0.0, 0.0, 0.0, 0.5]]", "gripper is 0.5"),
+        ("[[5.0, 0.0, 0.0, 1]]", "row 0 value 0 is 5.0 m; a displacement is at most 0.1 m"),
+        ("[[0.0, -0.11, 0.0, 1]]", "value 1 is -0.11 m"),
+        ("[[0x10, 0.0, 0.0, 1]]", "value 0 is 0x10, not a number"),
+        ("[[1_000, 0.0, 0.0, 1]]", "value 0 is 1_000, not a number"),
+        ("[[inf, 0.0, 0.0, 1]]", "value 0 is inf, not a number"),
+        ("[[1e400, 0.0, 0.0, 1]]", "must be finite"),
+        ("[['0.1', 0.0, 0.0, 1]]", "value 0 is '0.1', not a number"),
+    ],
+)
 def test_the_format_rules(text, message):
     with pytest.raises(ActionParseError, match=message.replace("(", r"\(").replace(")", r"\)")):
         parse_actions(text)
@@ -115,18 +138,25 @@ def test_the_displacement_bound_is_a_parameter():
 
 # --- trajectories ------------------------------------------------------------------------------------
 
+
 def frames(n, size=8):
     return np.zeros((n, size, size, 3), np.uint8)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(images=frames(3), actions=np.zeros((2, 4), complex) + [0, 0, 0, 1]), "they hold complex"),
-    (dict(images=frames(3), actions=np.array([["0", "0", "0", "1"]] * 2)), "they hold text"),
-    (dict(images=frames(3), actions=np.ones((2, 4), bool)), "they hold boolean"),
-    (dict(images=np.zeros((3, 0, 0, 3), np.uint8), actions=[[0, 0, 0, 1]] * 2), "0 x 0 pixels"),
-    (dict(images=frames(3), actions=[[0, 0, 0, 0.5]] * 2), "gripper of action 0 is 0.5; it must be 0 (closed) or 1 (open)"),
-    (dict(images=frames(3), actions=[[0, 0, 0, 1], [5.0, 0, 0, 1]]), "action 1 moves 5.0 m along x"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(images=frames(3), actions=np.zeros((2, 4), complex) + [0, 0, 0, 1]), "they hold complex"),
+        (dict(images=frames(3), actions=np.array([["0", "0", "0", "1"]] * 2)), "they hold text"),
+        (dict(images=frames(3), actions=np.ones((2, 4), bool)), "they hold boolean"),
+        (dict(images=np.zeros((3, 0, 0, 3), np.uint8), actions=[[0, 0, 0, 1]] * 2), "0 x 0 pixels"),
+        (
+            dict(images=frames(3), actions=[[0, 0, 0, 0.5]] * 2),
+            "gripper of action 0 is 0.5; it must be 0 (closed) or 1 (open)",
+        ),
+        (dict(images=frames(3), actions=[[0, 0, 0, 1], [5.0, 0, 0, 1]]), "action 1 moves 5.0 m along x"),
+    ],
+)
 def test_trajectory_rules(kwargs, message):
     with pytest.raises(TrajectoryError, match=message.replace("(", r"\(").replace(")", r"\)")):
         Trajectory(instruction="pick up the carrot", **kwargs)
@@ -147,16 +177,20 @@ def test_trajectory_errors_are_user_input_errors():
 
 # --- annotations -------------------------------------------------------------------------------------
 
+
 def _traj():
     return Trajectory(frames(3), [[0.01, 0.0, 0.0, 1.0], [0.0, 0.0, -0.01, 1.0]], "pick up the carrot")
 
 
-@pytest.mark.parametrize("actions, message", [
-    ([[np.nan, 0.0, 0.0, 1.0], [0.0, 0.0, -0.01, 1.0]], "action 0 value 0 is nan; actions must be finite"),
-    ([[np.nan] * 4, [0.0, 0.0, -0.01, 1.0]], "action 0 value 0 is nan"),
-    ([[0.01, 0.0, 0.0], [0.0, 0.0, -0.01, 1.0]], "not rows of 4 numbers"),
-    ([[0.01, 0.0, 0.0, 1.0, 0.0], [0.0, 0.0, -0.01, 1.0, 0.0]], "got shape (2, 5)"),
-])
+@pytest.mark.parametrize(
+    "actions, message",
+    [
+        ([[np.nan, 0.0, 0.0, 1.0], [0.0, 0.0, -0.01, 1.0]], "action 0 value 0 is nan; actions must be finite"),
+        ([[np.nan] * 4, [0.0, 0.0, -0.01, 1.0]], "action 0 value 0 is nan"),
+        ([[0.01, 0.0, 0.0], [0.0, 0.0, -0.01, 1.0]], "not rows of 4 numbers"),
+        ([[0.01, 0.0, 0.0, 1.0, 0.0], [0.0, 0.0, -0.01, 1.0, 0.0]], "got shape (2, 5)"),
+    ],
+)
 def test_validate_annotation_rejects_what_cannot_be_logged_actions(actions, message):
     with pytest.raises(AnnotationMismatch, match=message.replace("(", r"\(").replace(")", r"\)")):
         validate_annotation([Step("Move", "", "", actions)], _traj())
@@ -166,14 +200,17 @@ def test_deeply_nested_annotation_json_is_an_annotation_error():
     with pytest.raises(AnnotationError, match="nested too deeply"):
         parse_annotation("[" * 100_000 + "]" * 100_000)
     with pytest.raises(AnnotationError, match="not a finite number"):
-        parse_annotation('[{"step_description": "Lift", "actions": [[0, 0, ' + "9" * 400 + ', 1]]}]')
+        parse_annotation('[{"step_description": "Lift", "actions": [[0, 0, ' + "9" * 400 + ", 1]]}]")
 
 
 # --- Bridge V2 raw folders ------------------------------------------------------------------------------
 
+
 @pytest.fixture
 def bridge(tmp_path):
-    t = Trajectory(np.full((4, 16, 16, 3), 90, np.uint8), [[0.01, 0.0, 0.0, 1.0]] * 3, "put the carrot on the plate", "t0")
+    t = Trajectory(
+        np.full((4, 16, 16, 3), 90, np.uint8), [[0.01, 0.0, 0.0, 1.0]] * 3, "put the carrot on the plate", "t0"
+    )
     return write_bridge_trajectory(t, tmp_path / "t0")
 
 
@@ -193,7 +230,7 @@ def test_lang_txt_must_be_utf8_and_loses_its_bom(bridge):
 
 
 def test_a_continuous_bridge_gripper_is_binarised_and_kept_raw(bridge):
-    from vlm2vla_lab.actions import merge_chunk
+    from vlm2vla_lab.core.actions import merge_chunk
 
     raw = [0.98, 0.97, 0.99, 0.95, 0.40, 0.05, 0.03, 0.02, 0.51]  # a real log: never exactly 0 or 1
     steps = [{"actions": np.array([0.004, 0.0, -0.004, 0.0, 0.0, 0.0, g])} for g in raw]
@@ -213,8 +250,9 @@ def test_a_continuous_bridge_gripper_is_binarised_and_kept_raw(bridge):
 
 # --- models and the simulator ------------------------------------------------------------------------------
 
+
 def test_a_garbage_adapter_is_a_clear_error(tmp_path):
-    from vlm2vla_lab.models import AdapterError, load
+    from vlm2vla_lab.models.loader import AdapterError, load
 
     (tmp_path / "adapter_config.json").write_text('{"r": 16}')
     with pytest.raises(AdapterError, match="has no 'peft_type'"):
@@ -222,7 +260,9 @@ def test_a_garbage_adapter_is_a_clear_error(tmp_path):
     (tmp_path / "adapter_config.json").write_text("{not json")
     with pytest.raises(AdapterError, match="is not valid JSON"):
         load("micro", adapter=tmp_path)
-    (tmp_path / "adapter_config.json").write_text('{"peft_type": "LORA", "r": 4, "target_modules": ["q_proj"], "lora_alpha": 8}')
+    (tmp_path / "adapter_config.json").write_text(
+        '{"peft_type": "LORA", "r": 4, "target_modules": ["q_proj"], "lora_alpha": 8}'
+    )
     (tmp_path / "adapter_model.safetensors").write_bytes(b"garbage")
     with pytest.raises(AdapterError, match="cannot be applied"):
         load("micro", adapter=tmp_path)

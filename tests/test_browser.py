@@ -8,6 +8,7 @@ rendered and answered (caption and image changed), that no cell errored, that th
 JavaScript error, that a notebook opens unmodified under the project's kernel, and that the frame
 explorers fit a laptop screen. Screenshots go to ``build/browser/``.
 """
+
 from __future__ import annotations
 
 import json
@@ -51,12 +52,28 @@ def lab(tmp_path_factory):
     shutil.copytree(ROOT / "notebooks", root / "notebooks")
     (root / "data_samples").symlink_to(ROOT / "data_samples")  # the notebooks read ../data_samples
     port, token = _free_port(), "vlm2vla-browser-test"
-    env = dict(os.environ, VLM2VLA_FIGURES_DIR=str(root / "figures"), VLM2VLA_RUNS_DIR=str(root / "runs"), HF_HUB_OFFLINE="1",
-               JUPYTER_CONFIG_DIR=str(root / "jupyter-config"), JUPYTERLAB_WORKSPACES_DIR=str(root / "workspaces"))
+    env = dict(
+        os.environ,
+        VLM2VLA_FIGURES_DIR=str(root / "figures"),
+        VLM2VLA_RUNS_DIR=str(root / "runs"),
+        HF_HUB_OFFLINE="1",
+        JUPYTER_CONFIG_DIR=str(root / "jupyter-config"),
+        JUPYTERLAB_WORKSPACES_DIR=str(root / "workspaces"),
+    )
     args = f"--no-browser --port={port} --ServerApp.token={token} --ServerApp.ip=127.0.0.1 --LabApp.news_url=None --LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate"
     # -o: the .venv is set up (this test runs in it); make must not redo the setup
-    cmd = ["make", "--no-print-directory", "-C", str(ROOT), "-o", ".venv/.vlm2vla-setup", "lab", "PRESET=quick",
-           f"NOTEBOOK_DIR={root / 'notebooks'}", f"JUPYTER_ARGS={args}"]
+    cmd = [
+        "make",
+        "--no-print-directory",
+        "-C",
+        str(ROOT),
+        "-o",
+        ".venv/.vlm2vla-setup",
+        "lab",
+        "PRESET=quick",
+        f"NOTEBOOK_DIR={root / 'notebooks'}",
+        f"JUPYTER_ARGS={args}",
+    ]
     log = open(root / "lab.log", "w")
     server = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
@@ -134,10 +151,17 @@ class Session:
     def saved_errors(self) -> list[str]:
         """Save from the page, then read the notebook file: the error outputs of its cells."""
         self.page.keyboard.press("Control+s")
-        self.page.wait_for_function("() => !document.querySelector('.lm-TabBar-tab.jp-mod-current.jp-mod-dirty')", timeout=30_000)
+        self.page.wait_for_function(
+            "() => !document.querySelector('.lm-TabBar-tab.jp-mod-current.jp-mod-dirty')", timeout=30_000
+        )
         nb = json.loads((self.lab["root"] / "notebooks" / self.name).read_text())
-        return [f"cell {i}: {o.get('ename')}: {o.get('evalue')}" for i, c in enumerate(nb["cells"]) if c["cell_type"] == "code"
-                for o in c.get("outputs", []) if o.get("output_type") == "error"]
+        return [
+            f"cell {i}: {o.get('ename')}: {o.get('evalue')}"
+            for i, c in enumerate(nb["cells"])
+            if c["cell_type"] == "code"
+            for o in c.get("outputs", [])
+            if o.get("output_type") == "error"
+        ]
 
     def js_errors(self) -> list[str]:
         """The page's JavaScript errors, each with the step of the test it came after."""
@@ -154,7 +178,11 @@ class Session:
         assert self.saved_errors() == []
         self.step("save")
         errors = self.js_errors()
-        real = [e for e in errors if not e.startswith("-- after") and not e.startswith("console: Error: widget model not found")]
+        real = [
+            e
+            for e in errors
+            if not e.startswith("-- after") and not e.startswith("console: Error: widget model not found")
+        ]
         assert real == [], errors
         if errors:  # only the race: every widget output on the page must still have rendered
             cells = self.page.locator(".jp-Notebook .jp-Cell")
@@ -178,7 +206,11 @@ class Session:
 
 def _slider(page, label: str):
     """The ipywidgets slider whose description is ``label``, and its widget box."""
-    slider = page.locator(".widget-slider").filter(has=page.locator(".widget-label", has_text=re.compile(rf"^{re.escape(label)}$"))).last
+    slider = (
+        page.locator(".widget-slider")
+        .filter(has=page.locator(".widget-label", has_text=re.compile(rf"^{re.escape(label)}$")))
+        .last
+    )
     slider.wait_for(state="attached", timeout=60_000)
     slider.scroll_into_view_if_needed()
     return slider
@@ -203,7 +235,7 @@ def _changed(get, before, timeout: float = 20):
     now = before
     while time.time() < deadline:
         now = get()
-        if (all(a != b for a, b in zip(now, before)) if isinstance(before, tuple) else now != before):
+        if all(a != b for a, b in zip(now, before)) if isinstance(before, tuple) else now != before:
             return now
         time.sleep(0.3)
     return now
@@ -262,13 +294,19 @@ def test_notebook_02_runs_in_the_browser_and_its_explorers_answer(lab, browser):
         EXERCISED.append("02: chunk explorer cap slider")
         dropdown = box.locator("select").first
         options = dropdown.locator("option").all_inner_texts()
-        assert all("Spoon" in o or o.endswith("Retract") for o in options), f"the chunk explorer lists another demonstration's steps: {options}"
+        assert all("Spoon" in o or o.endswith("Retract") for o in options), (
+            f"the chunk explorer lists another demonstration's steps: {options}"
+        )
         dropdown.select_option(index=1)
-        assert _changed(lambda: summary.inner_text().strip(), after[0]) != after[0], "the chunk explorer did not follow its subtask dropdown"
+        assert _changed(lambda: summary.inner_text().strip(), after[0]) != after[0], (
+            "the chunk explorer did not follow its subtask dropdown"
+        )
         EXERCISED.append("02: chunk explorer subtask dropdown")
         s.shot("chunk_explorer")
         caption = _frame_explorer_answers(s, "t", "frame slider")[1]
-        assert "Spoon" in caption or "Retract" in caption, f"the frame slider labels the spoon demonstration with {caption!r}"
+        assert "Spoon" in caption or "Retract" in caption, (
+            f"the frame slider labels the spoon demonstration with {caption!r}"
+        )
         s.shot("frame_slider")
         s.assert_clean()
     finally:
@@ -314,19 +352,28 @@ def test_notebook_01_logprob_explorer_follows_an_edit_in_the_browser(lab, browse
 def test_the_results_page_make_figures_writes_loads_every_image(browser, tmp_path):
     """``make figures`` writes build/site: the executed notebooks as HTML and an index of their figures
     and tables; in the browser every image on it loads and every notebook link opens its notebook."""
-    from vlm2vla_lab.notebooks import build_site, execute_notebook, figure_snapshot, written_since
+    from vlm2vla_lab.teaching.notebooks import build_site, execute_notebook, figure_snapshot, written_since
 
     figures = tmp_path / "figures"
     before = figure_snapshot(figures)
-    execute_notebook(ROOT / "notebooks" / "02_relabeling_walkthrough.ipynb", "quick", figures_dir=figures, out_dir=tmp_path / "executed")
+    execute_notebook(
+        ROOT / "notebooks" / "02_relabeling_walkthrough.ipynb",
+        "quick",
+        figures_dir=figures,
+        out_dir=tmp_path / "executed",
+    )
     written = written_since(before, figures)
-    index = build_site([(tmp_path / "executed" / "02_relabeling_walkthrough.ipynb", written)], figures, tmp_path / "site", "quick")
+    index = build_site(
+        [(tmp_path / "executed" / "02_relabeling_walkthrough.ipynb", written)], figures, tmp_path / "site", "quick"
+    )
     page = browser.new_page(viewport=LAPTOP)
     errors = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.goto(index.as_uri())
     page.wait_for_load_state("load")
-    images = page.eval_on_selector_all("img", "els => els.map(e => [e.getAttribute('src'), e.complete && e.naturalWidth > 0])")
+    images = page.eval_on_selector_all(
+        "img", "els => els.map(e => [e.getAttribute('src'), e.complete && e.naturalWidth > 0])"
+    )
     assert len(images) == sum(r.endswith(".png") for r in written) == 6
     assert all(ok for _, ok in images), [src for src, ok in images if not ok]
     assert page.locator("details table").count() == sum(r.endswith(".csv") for r in written)

@@ -1,11 +1,12 @@
 """Every user error on the command line: one line naming the argument and what is allowed, exit
 status 2, no traceback, nothing done; tracebacks only with --debug (or for a bug)."""
+
 import shlex
 from pathlib import Path
 
 import pytest
-
 from cli_cases import CASES, make_fixtures
+
 from vlm2vla_lab.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,7 +46,7 @@ def test_debug_shows_the_traceback(fixtures, capsys):
 
 
 def test_a_bug_keeps_its_traceback(monkeypatch):
-    import vlm2vla_lab.synthetic as synthetic
+    import vlm2vla_lab.data.synthetic as synthetic
 
     def broken(*a, **k):
         raise ZeroDivisionError("a bug")
@@ -63,5 +64,7 @@ def test_version_and_module_entry_point():
 
     out = subprocess.run([sys.executable, "-m", "vlm2vla_lab", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == f"vlm2vla-lab {__version__}"
-    bad = subprocess.run([sys.executable, "-m", "vlm2vla_lab", "demos", "x", "--n", "-5"], capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, "-m", "vlm2vla_lab", "demos", "x", "--n", "-5"], capture_output=True, text=True
+    )
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "'--n'" in bad.stderr

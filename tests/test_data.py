@@ -3,8 +3,14 @@ import pickle
 import numpy as np
 import pytest
 
-from vlm2vla_lab.data import (
-    Trajectory, TrajectoryError, load_trajectories, read_bridge_folders, read_bridge_trajectory, save_trajectories, write_bridge_trajectory,
+from vlm2vla_lab.data.trajectories import (
+    Trajectory,
+    TrajectoryError,
+    load_trajectories,
+    read_bridge_folders,
+    read_bridge_trajectory,
+    save_trajectories,
+    write_bridge_trajectory,
 )
 
 
@@ -33,14 +39,24 @@ BAD = [
     (dict(images=frames(4), actions=[[0, 0, np.nan, 1]] * 3, instruction="x"), "must be finite"),
     (dict(images=frames(4), actions=[[0, 0, np.inf, 1]] * 3, instruction="x"), "must be finite"),
     (dict(images=frames(4), actions=[[0, 0, 0, 2.0]] * 3, instruction="x"), "gripper of action 0 is 2.0"),
-    (dict(images=frames(4), actions=[[0, 0, 0, 1], [0, 0, 0, -1], [0, 0, 0, 1]], instruction="x"), "gripper of action 1 is -1.0"),
+    (
+        dict(images=frames(4), actions=[[0, 0, 0, 1], [0, 0, 0, -1], [0, 0, 0, 1]], instruction="x"),
+        "gripper of action 1 is -1.0",
+    ),
     (dict(images=frames(7), actions=[[0, 0, 0, 1]] * 3, instruction="x"), "7 images for 3 actions"),
     (dict(images=frames(2), actions=[[0, 0, 0, 1]] * 3, instruction="x"), "2 images for 3 actions"),
     (dict(images=np.zeros((4, 8, 8)), actions=[[0, 0, 0, 1]] * 3, instruction="x"), "(N, H, W, 3)"),
     (dict(images=np.zeros((4, 8, 8, 3)), actions=[[0, 0, 0, 1]] * 3, instruction="x"), "uint8"),
     (dict(images=frames(4), actions=[[0, 0, 0, 1]] * 3, instruction="  "), "instruction is empty"),
     (dict(images=frames(4), actions=[["a", 0, 0, 1]] * 3, instruction="x"), "not a numeric array"),
-    (dict(images=[np.zeros((8, 8, 3), np.uint8), np.zeros((9, 8, 3), np.uint8)], actions=[[0, 0, 0, 1]], instruction="x"), "differ in shape"),
+    (
+        dict(
+            images=[np.zeros((8, 8, 3), np.uint8), np.zeros((9, 8, 3), np.uint8)],
+            actions=[[0, 0, 0, 1]],
+            instruction="x",
+        ),
+        "differ in shape",
+    ),
 ]
 
 

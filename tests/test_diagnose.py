@@ -1,12 +1,13 @@
 """The policy diagnostic: its oracles are right (they succeed, and reproduce what D_lan holds), its
 metrics measure what they say, and it runs end to end on a model."""
+
 import numpy as np
 import pandas as pd
 import pytest
 
-from vlm2vla_lab import diagnose
-from vlm2vla_lab.policy import HierarchicalPolicy, OracleVerifier
-from vlm2vla_lab.relabel import RuleAnnotator, annotate_trajectory
+from vlm2vla_lab.data.relabel import RuleAnnotator, annotate_trajectory
+from vlm2vla_lab.evaluation import diagnose
+from vlm2vla_lab.policy.policies import HierarchicalPolicy, OracleVerifier
 from vlm2vla_lab.sim import KitchenEnv, run_expert
 from vlm2vla_lab.sim.tasks import TASKS
 
@@ -32,7 +33,11 @@ def test_rule_annotator_motion_plan_reproduces_every_step(style):
 def test_plan_directions_reads_the_primary_axes_only():
     text = "The robot must go. Primarily forward (+dx) and downward (-dz) and slightly left (+dy). Gripper remains open (1)."
     assert diagnose.plan_directions(text) == {"x": "forward", "y": "none", "z": "down"}
-    assert diagnose.plan_directions("Slightly right (-dy). Gripper remains open (1).") == {"x": "none", "y": "none", "z": "none"}
+    assert diagnose.plan_directions("Slightly right (-dy). Gripper remains open (1).") == {
+        "x": "none",
+        "y": "none",
+        "z": "none",
+    }
     assert diagnose.plan_directions("") == {"x": "none", "y": "none", "z": "none"}
 
 
@@ -46,7 +51,13 @@ def test_english_instruction_names_what_the_plan_does():
 
 
 def test_limiting_stage_is_the_largest_gain():
-    rate = {"policy": 0.1, "oracle subtasks": 0.2, "oracle subtasks + plans": 0.7, "all stages oracle": 0.9, "expert": 1.0}
+    rate = {
+        "policy": 0.1,
+        "oracle subtasks": 0.2,
+        "oracle subtasks + plans": 0.7,
+        "all stages oracle": 0.9,
+        "expert": 1.0,
+    }
     assert diagnose.limiting_stage(rate) == "motion plans"
     assert diagnose.limiting_stage({"policy": 0.0, "oracle subtasks": 0.0, "all stages oracle": 0.0}) == "none"
     assert diagnose.limiting_stage({**rate, "policy": 0.0, "oracle subtasks": 0.6}) == "subtasks"
@@ -57,13 +68,22 @@ def _oracle_only(**kw):
     return HierarchicalPolicy(None, None, verifier=OracleVerifier(), reuse_prefix=False, **kw)
 
 
-@pytest.mark.parametrize("task", ["pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish", "item_above_picture"])
+@pytest.mark.parametrize(
+    "task", ["pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish", "item_above_picture"]
+)
 def test_all_oracle_stages_solve_the_task_in_the_policy_harness(task):
     """The oracles are meaningful: with all three, the hierarchical loop succeeds where the expert does."""
-    from vlm2vla_lab.evaluate import run_episode
+    from vlm2vla_lab.evaluation.closed_loop import run_episode
 
-    pol = _oracle_only(subtask_oracle=diagnose.OracleSubtasks(), plan_oracle=diagnose.OraclePlanner(), chunk_oracle=diagnose.oracle_chunk)
-    rows = [run_episode(pol, task, i, 7000 + i, image_size=8) for i in range(4 if task != "eggplant_in_pan_then_fish" else 2)]
+    pol = _oracle_only(
+        subtask_oracle=diagnose.OracleSubtasks(),
+        plan_oracle=diagnose.OraclePlanner(),
+        chunk_oracle=diagnose.oracle_chunk,
+    )
+    rows = [
+        run_episode(pol, task, i, 7000 + i, image_size=8)
+        for i in range(4 if task != "eggplant_in_pan_then_fish" else 2)
+    ]
     assert all(r["success"] for r in rows), [(r["variant"], r["subtasks"], r["steps"]) for r in rows]
 
 
@@ -81,24 +101,43 @@ def test_oracle_plan_describes_the_way_to_the_goal():
     obs, info = env.reset(seed=1, options={"trial": 1})  # 'front': the carrot 14 cm ahead
     goal = diagnose.subtask_goal("Move Above the Carrot", obs, info)
     assert goal[0] == pytest.approx(0.14, abs=0.012) and abs(goal[1]) < 0.012 and goal[3] == 1.0
-    plan = diagnose.OraclePlanner()("Move Above the Carrot", obs, info, ["Move Above the Carrot", "Move Down to the Carrot"], 1.0)
-    assert plan.startswith("The robot must bring the open gripper directly above the carrot") and "forward (+dx)" in plan
+    plan = diagnose.OraclePlanner()(
+        "Move Above the Carrot", obs, info, ["Move Above the Carrot", "Move Down to the Carrot"], 1.0
+    )
+    assert (
+        plan.startswith("The robot must bring the open gripper directly above the carrot") and "forward (+dx)" in plan
+    )
     assert diagnose.plan_directions(plan)["x"] == "forward"
     assert diagnose.subtask_goal("Grasp the Carrot", obs, info)[3] == 0.0
 
 
 def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
-    from vlm2vla_lab import models
-    from vlm2vla_lab.policy import GREEDY
+    from vlm2vla_lab.models import loader
+    from vlm2vla_lab.policy.policies import GREEDY
 
-    model, processor = models.load("micro")[:2]
+    model, processor = loader.load("micro")[:2]
 
     def factory(**kw):
-        return HierarchicalPolicy(model, processor, sampling=GREEDY, verifier=OracleVerifier(), constrained=True,
-                                  max_new_tokens={"motion": 16}, **kw)
+        return HierarchicalPolicy(
+            model,
+            processor,
+            sampling=GREEDY,
+            verifier=OracleVerifier(),
+            constrained=True,
+            max_new_tokens={"motion": 16},
+            **kw,
+        )
 
-    d = diagnose.policy_diagnostic(policy_factory=factory, tasks=["pick_up_carrot"], episodes=1, image_size=32, max_steps=8,
-                                   rungs=("policy", "all stages oracle"), progress=False, work_dir=tmp_path / "work")
+    d = diagnose.policy_diagnostic(
+        policy_factory=factory,
+        tasks=["pick_up_carrot"],
+        episodes=1,
+        image_size=32,
+        max_steps=8,
+        rungs=("policy", "all stages oracle"),
+        progress=False,
+        work_dir=tmp_path / "work",
+    )
     stages = d.items.stage.value_counts().to_dict()
     assert stages["subtasks"] == 1 and stages["motion"] == stages["action"] >= 3
     for m in ("subtasks_exact", "subtasks_prefix", "plan_direction", "plan_axis", "chunk_parsed", "chunk_gripper"):
@@ -109,13 +148,25 @@ def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
     assert list(d.episodes.rung) == ["policy", "all stages oracle"]
     assert d.table["limiting"].iloc[0] in ("none", *diagnose.RUNG_STAGES.values())
     paths = d.save(tmp_path)
-    assert [p.name for p in paths] == ["05_policy_diagnostic.csv", "05_policy_diagnostic_items.csv", "05_policy_diagnostic_episodes.csv"]
+    assert [p.name for p in paths] == [
+        "05_policy_diagnostic.csv",
+        "05_policy_diagnostic_items.csv",
+        "05_policy_diagnostic_episodes.csv",
+    ]
     back = pd.read_csv(paths[0])
     assert back.loc[0, "task"] == "pick_up_carrot" and back.loc[0, "episodes"] == 1
     # the same seed gives the same numbers
-    again = diagnose.policy_diagnostic(policy_factory=factory, tasks=["pick_up_carrot"], episodes=1, image_size=32, max_steps=8,
-                                       rungs=("policy",), progress=False)
+    again = diagnose.policy_diagnostic(
+        policy_factory=factory,
+        tasks=["pick_up_carrot"],
+        episodes=1,
+        image_size=32,
+        max_steps=8,
+        rungs=("policy",),
+        progress=False,
+    )
     pd.testing.assert_frame_equal(again.items, d.items)
+
     # resumed from its work folder: nothing is generated or simulated again
     class Exploding(HierarchicalPolicy):
         def run_episode(self, *a, **k):
@@ -124,25 +175,50 @@ def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
         def predict_subtasks(self, *a, **k):
             raise AssertionError("a teacher-forced item ran again")
 
-    resumed = diagnose.policy_diagnostic(policy_factory=lambda **kw: Exploding(None, None, **kw), tasks=["pick_up_carrot"], episodes=1,
-                                         image_size=32, max_steps=8, rungs=("policy", "all stages oracle"), progress=False,
-                                         work_dir=tmp_path / "work")
+    resumed = diagnose.policy_diagnostic(
+        policy_factory=lambda **kw: Exploding(None, None, **kw),
+        tasks=["pick_up_carrot"],
+        episodes=1,
+        image_size=32,
+        max_steps=8,
+        rungs=("policy", "all stages oracle"),
+        progress=False,
+        work_dir=tmp_path / "work",
+    )
     pd.testing.assert_frame_equal(resumed.table, d.table)
     with pytest.raises(ValueError, match="other settings"):
-        diagnose.policy_diagnostic(policy_factory=factory, tasks=["pick_up_carrot"], episodes=1, image_size=16, max_steps=8,
-                                   rungs=("policy",), progress=False, work_dir=tmp_path / "work")
+        diagnose.policy_diagnostic(
+            policy_factory=factory,
+            tasks=["pick_up_carrot"],
+            episodes=1,
+            image_size=16,
+            max_steps=8,
+            rungs=("policy",),
+            progress=False,
+            work_dir=tmp_path / "work",
+        )
 
 
 def test_diagnostic_figure_shows_its_table():
     import matplotlib
 
     matplotlib.use("Agg")
-    from vlm2vla_lab.plotting import DIAGNOSTIC_BARS, plot_policy_diagnostic
+    from vlm2vla_lab.teaching.plotting import DIAGNOSTIC_BARS, plot_policy_diagnostic
 
     rng = np.random.default_rng(0)
-    table = pd.DataFrame([{"task": t, **{m: rng.random() for m in diagnose.METRICS}, "chunk_error_cm": 3.0 + k,
-                           **{f"success: {r}": rng.random() for r in diagnose.RUNGS}, "episodes": 8, "limiting": "subtasks"}
-                          for k, t in enumerate(["pick_up_carrot", "carrot_on_plate"])])
+    table = pd.DataFrame(
+        [
+            {
+                "task": t,
+                **{m: rng.random() for m in diagnose.METRICS},
+                "chunk_error_cm": 3.0 + k,
+                **{f"success: {r}": rng.random() for r in diagnose.RUNGS},
+                "episodes": 8,
+                "limiting": "subtasks",
+            }
+            for k, t in enumerate(["pick_up_carrot", "carrot_on_plate"])
+        ]
+    )
     fig = plot_policy_diagnostic(table)
     bars, lines = fig.axes
     heights = [p.get_height() for p in bars.patches]
@@ -157,18 +233,44 @@ def test_diagnostic_figure_shows_its_table():
 def test_chunk_breakdown_measures_direction_and_length_per_kind_of_step():
     import pandas as pd
 
-    from vlm2vla_lab.diagnose import chunk_breakdown
+    from vlm2vla_lab.evaluation.diagnose import chunk_breakdown
 
-    items = pd.DataFrame([
-        {"stage": "action", "subtask": "Move Down to the Carrot", "predicted": "[[0.0, 0.0, -0.02, 1.0], [0.0, 0.0, -0.02, 1.0]]", "expected": "[0.0, 0.0, -0.08]"},
-        {"stage": "action", "subtask": "Lower the Carrot onto the Plate", "predicted": "[[0.0, 0.0, 0.03, 0.0]]", "expected": "[0.0, 0.0, -0.03]"},
-        {"stage": "action", "subtask": "Lift the Carrot", "predicted": "not a chunk", "expected": "[0.0, 0.0, 0.05]"},
-        {"stage": "motion", "subtask": "Move Down to the Carrot", "predicted": "Primarily downward (-dz).", "expected": "Primarily downward (-dz)."},
-    ])
+    items = pd.DataFrame(
+        [
+            {
+                "stage": "action",
+                "subtask": "Move Down to the Carrot",
+                "predicted": "[[0.0, 0.0, -0.02, 1.0], [0.0, 0.0, -0.02, 1.0]]",
+                "expected": "[0.0, 0.0, -0.08]",
+            },
+            {
+                "stage": "action",
+                "subtask": "Lower the Carrot onto the Plate",
+                "predicted": "[[0.0, 0.0, 0.03, 0.0]]",
+                "expected": "[0.0, 0.0, -0.03]",
+            },
+            {
+                "stage": "action",
+                "subtask": "Lift the Carrot",
+                "predicted": "not a chunk",
+                "expected": "[0.0, 0.0, 0.05]",
+            },
+            {
+                "stage": "motion",
+                "subtask": "Move Down to the Carrot",
+                "predicted": "Primarily downward (-dz).",
+                "expected": "Primarily downward (-dz).",
+            },
+        ]
+    )
     got = chunk_breakdown(items).set_index("step")
     assert list(got.index) == ["Move Down", "Lower"]  # the unparsable chunk and the motion plan are left out
-    assert got.loc["Move Down", "predicted_cm"] == pytest.approx(4.0) and got.loc["Move Down", "expert_cm"] == pytest.approx(8.0)
-    assert got.loc["Move Down", "cosine"] == pytest.approx(1.0) and got.loc["Move Down", "error_cm"] == pytest.approx(4.0)
+    assert got.loc["Move Down", "predicted_cm"] == pytest.approx(4.0) and got.loc[
+        "Move Down", "expert_cm"
+    ] == pytest.approx(8.0)
+    assert got.loc["Move Down", "cosine"] == pytest.approx(1.0) and got.loc["Move Down", "error_cm"] == pytest.approx(
+        4.0
+    )
     assert got.loc["Lower", "cosine"] == pytest.approx(-1.0) and got.loc["Lower", "error_cm"] == pytest.approx(6.0)
     assert np.isnan(got.loc["Lower", "blind_error_cm"])  # one item: no other item of its kind to average
 
@@ -176,12 +278,28 @@ def test_chunk_breakdown_measures_direction_and_length_per_kind_of_step():
 def test_blind_baseline_is_the_leave_one_out_mean_of_the_kind():
     import pandas as pd
 
-    from vlm2vla_lab.diagnose import chunk_breakdown, step_kind
+    from vlm2vla_lab.evaluation.diagnose import chunk_breakdown, step_kind
 
-    assert [step_kind(s) for s in ("Move Above the Carrot", "Move Down to the Fish", "Move the Carrot to the Yellow Plate", "Retract", "Grasp the Fish")] == [
-        "Move Above", "Move Down", "Move to", "Retract", "Grasp"]
-    items = pd.DataFrame([{"stage": "action", "subtask": f"Move Above the {o}", "predicted": "[[0.0, 0.0, 0.0, 1.0]]", "expected": e}
-                          for o, e in (("Carrot", "[0.10, 0.0, 0.0]"), ("Fish", "[0.0, 0.10, 0.0]"), ("Eggplant", "[0.0, -0.10, 0.0]"))])
+    assert [
+        step_kind(s)
+        for s in (
+            "Move Above the Carrot",
+            "Move Down to the Fish",
+            "Move the Carrot to the Yellow Plate",
+            "Retract",
+            "Grasp the Fish",
+        )
+    ] == ["Move Above", "Move Down", "Move to", "Retract", "Grasp"]
+    items = pd.DataFrame(
+        [
+            {"stage": "action", "subtask": f"Move Above the {o}", "predicted": "[[0.0, 0.0, 0.0, 1.0]]", "expected": e}
+            for o, e in (
+                ("Carrot", "[0.10, 0.0, 0.0]"),
+                ("Fish", "[0.0, 0.10, 0.0]"),
+                ("Eggplant", "[0.0, -0.10, 0.0]"),
+            )
+        ]
+    )
     got = chunk_breakdown(items).set_index("step").loc["Move Above"]
     # leave one out: for the carrot the others average (0, 0, 0), 10 cm off; for the fish they average (0.05, -0.05, 0), 15.8 cm off
     want = np.mean([10.0, 100 * np.hypot(0.05, 0.15), 100 * np.hypot(0.05, 0.15)])
@@ -190,7 +308,12 @@ def test_blind_baseline_is_the_leave_one_out_mean_of_the_kind():
 
 def test_summary_of_closed_loop_rungs_alone_or_of_teacher_forcing_alone():
     """``teacher=False`` (no items) or ``rungs=()`` (no episodes) leave one part empty, without columns."""
-    eps = pd.DataFrame([{"task": "pick_up_carrot", "rung": "oracle subtasks + plans", "seed": 5000 + i, "success": i < 2} for i in range(8)])
+    eps = pd.DataFrame(
+        [
+            {"task": "pick_up_carrot", "rung": "oracle subtasks + plans", "seed": 5000 + i, "success": i < 2}
+            for i in range(8)
+        ]
+    )
     table = diagnose.summarise(pd.DataFrame(), eps)
     assert list(table.task) == ["pick_up_carrot"] and table.episodes[0] == 8
     assert table["success: oracle subtasks + plans"][0] == 0.25 and np.isnan(table.chunk_error_cm[0])

@@ -1,4 +1,5 @@
 """The README and the guides in docs/ say what the code does: their examples run and their commands parse."""
+
 import re
 import shlex
 from pathlib import Path
@@ -53,12 +54,16 @@ def test_every_documented_command_parses_against_the_cli(where, args):
     group = typer.main.get_command(app)
     words = shlex.split(args)
     command = group.commands.get(words[0])
-    assert command is not None, f"{where}: `vlm2vla-lab {words[0]}` is not a subcommand (there are {sorted(group.commands)})"
+    assert command is not None, (
+        f"{where}: `vlm2vla-lab {words[0]}` is not a subcommand (there are {sorted(group.commands)})"
+    )
     if len(words) == 1:  # the subcommand named in prose (`vlm2vla-lab ladder`): that it exists is the claim
         return
     try:
         command.make_context(words[0], words[1:])
-    except Exception as exc:  # click's UsageError (typer vendors click): an unknown option, a missing argument, a bad value
+    except (
+        Exception
+    ) as exc:  # click's UsageError (typer vendors click): an unknown option, a missing argument, a bad value
         message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
         pytest.fail(f"{where}: `vlm2vla-lab {args}` does not parse: {message}")
 
@@ -94,7 +99,7 @@ def test_the_readme_python_example_gives_what_its_comments_say():
 def test_the_retention_table_recipe_of_real_vqa_md_runs_on_the_paper_table():
     import pandas as pd
 
-    from vlm2vla_lab.vqa import retention_table
+    from vlm2vla_lab.evaluation.vqa import retention_table
 
     guide = (ROOT / "docs" / "real_vqa.md").read_text()
     assert 'retention_table(scores, base="Gemma-3-12B-IT")' in guide and 'index_col="model"' in guide
@@ -110,7 +115,7 @@ def test_the_retention_table_recipe_of_real_vqa_md_runs_on_the_paper_table():
 
 def test_the_bridge_readers_of_real_data_md_expand_the_home_folder(tmp_path, monkeypatch, small_trajectories):
     """docs/real_data.md writes ``bridge_folders("~/data/bridge_raw")``: '~' must mean the home folder."""
-    from vlm2vla_lab.data import bridge_folders, read_bridge_trajectory, write_bridge_trajectory
+    from vlm2vla_lab.data.trajectories import bridge_folders, read_bridge_trajectory, write_bridge_trajectory
 
     monkeypatch.setenv("HOME", str(tmp_path))
     write_bridge_trajectory(small_trajectories[0], tmp_path / "data" / "bridge_raw" / "t0")
@@ -126,19 +131,27 @@ def test_the_bridge_readers_of_real_data_md_expand_the_home_folder(tmp_path, mon
 def test_every_committed_data_file_belongs_to_a_figure_or_a_listed_table():
     readme = (ROOT / "README.md").read_text()
     images = set(re.findall(r'<img src="figures/([^".]+)\.\w+"', readme))
-    listed = set(re.findall(r"`([\w.]+\.(?:csv|json|jsonl))`", readme.split("## Figure gallery", 1)[1].split("\n## ", 1)[0]))
+    listed = set(
+        re.findall(r"`([\w.]+\.(?:csv|json|jsonl))`", readme.split("## Figure gallery", 1)[1].split("\n## ", 1)[0])
+    )
     for path in sorted((ROOT / "figures" / "data").iterdir()):
-        assert path.stem in images or path.name in listed, f"figures/data/{path.name}: neither beside a gallery image nor in the README's list of tables"
+        assert path.stem in images or path.name in listed, (
+            f"figures/data/{path.name}: neither beside a gallery image nor in the README's list of tables"
+        )
     for name in listed:
-        assert (ROOT / "figures" / "data" / name).exists(), f"the README lists {name}, which figures/data/ does not hold"
+        assert (ROOT / "figures" / "data" / name).exists(), (
+            f"the README lists {name}, which figures/data/ does not hold"
+        )
     for stem in images:
-        assert any((ROOT / "figures" / "data" / f"{stem}{ext}").exists() for ext in (".csv", ".json")), f"{stem}: no data file beside it"
+        assert any((ROOT / "figures" / "data" / f"{stem}{ext}").exists() for ext in (".csv", ".json")), (
+            f"{stem}: no data file beside it"
+        )
 
 
 def test_a_score_column_with_text_in_it_is_named_not_dropped():
     import pandas as pd
 
-    from vlm2vla_lab.vqa import retention_table
+    from vlm2vla_lab.evaluation.vqa import retention_table
 
     scores = pd.DataFrame({"MMMU": [50.0, "45,2"], "params": ["4b", "4b"]}, index=["base", "vla"])
     with pytest.raises(ValueError, match=r"'MMMU' mixes numbers and text: \{'vla': '45,2'\}"):

@@ -4,6 +4,7 @@ For every check: at least two correct answers written differently from the worke
 and at least three wrong ones (NaN among them where a number is asked for) fail, each with a message
 that names the mistake and does not give the answer away.
 """
+
 from __future__ import annotations
 
 import math
@@ -12,9 +13,8 @@ from collections import Counter
 
 import numpy as np
 import pandas as pd
-import pytest
 
-from vlm2vla_lab import exercises
+from vlm2vla_lab.teaching import exercises
 
 NAN = float("nan")
 
@@ -32,10 +32,16 @@ def fails(result, *words):
 
 # --- 00: the baselines (train: a list of dicts; bench: a datasets.Dataset) ---------------------------
 
+
 def majority_pandas(train, bench):
     top = pd.DataFrame(train).groupby("category")["answer"].agg(lambda s: s.value_counts().idxmax())
     df = bench.to_pandas()
-    return (df["answer"].str.strip().str.lower() == df["category"].map(top).str.strip().str.lower()).groupby(df["category"]).mean().to_dict()
+    return (
+        (df["answer"].str.strip().str.lower() == df["category"].map(top).str.strip().str.lower())
+        .groupby(df["category"])
+        .mean()
+        .to_dict()
+    )
 
 
 def majority_loops(train, bench):
@@ -52,7 +58,7 @@ def majority_loops(train, bench):
 
 
 def exercises_exact(a, b):
-    from vlm2vla_lab.vqa import exact_match
+    from vlm2vla_lab.models.world import exact_match
 
     return exact_match(a, b)
 
@@ -84,7 +90,9 @@ def test_majority_baseline_accepts_correct_answers_and_rejects_wrong_ones():
     passes(exercises.check_majority_baseline(majority_loops))
     fails(exercises.check_majority_baseline(lambda t, b: {c: NAN for c in set(b["category"])}), "NaN")
     fails(exercises.check_majority_baseline(blind_loops), "most common training answer")  # the blind one instead
-    overall = lambda t, b: {c: float(np.mean([exercises_exact(majority_of(t), a) for a in b["answer"]])) for c in set(b["category"])}
+    overall = lambda t, b: {
+        c: float(np.mean([exercises_exact(majority_of(t), a) for a in b["answer"]])) for c in set(b["category"])
+    }
     fails(exercises.check_majority_baseline(overall), "category")
     fails(exercises.check_majority_baseline(lambda t, b: [0.5, 0.5, 0.5]), "dict")
 
@@ -97,31 +105,65 @@ def test_blind_baseline_accepts_correct_answers_and_rejects_wrong_ones():
     passes(exercises.check_blind_baseline(blind_pandas))
     passes(exercises.check_blind_baseline(blind_loops))
     fails(exercises.check_blind_baseline(majority_loops), "exact question")
-    no_fallback = lambda t, b: {c: float(np.mean([exercises_exact(Counter(x["answer"] for x in t if x["question"] == q).most_common(1)[0][0]
-                                                                   if any(x["question"] == q for x in t) else "", a)
-                                                   for q, a, cc in zip(b["question"], b["answer"], b["category"]) if cc == c]))
-                                for c in set(b["category"])}
+    no_fallback = lambda t, b: {
+        c: float(
+            np.mean(
+                [
+                    exercises_exact(
+                        Counter(x["answer"] for x in t if x["question"] == q).most_common(1)[0][0]
+                        if any(x["question"] == q for x in t)
+                        else "",
+                        a,
+                    )
+                    for q, a, cc in zip(b["question"], b["answer"], b["category"])
+                    if cc == c
+                ]
+            )
+        )
+        for c in set(b["category"])
+    }
     fails(exercises.check_blind_baseline(no_fallback), "falls back")
     fails(exercises.check_blind_baseline(lambda t, b: {c: NAN for c in set(b["category"])}), "NaN")
 
 
 # --- 01 ---------------------------------------------------------------------------------------------
 
+
 def test_mean_logprob_accepts_correct_answers_and_rejects_wrong_ones():
     import torch
     import torch.nn.functional as F
 
     passes(exercises.check_mean_logprob(lambda logits, t: -F.cross_entropy(logits, t).item()))
-    passes(exercises.check_mean_logprob(lambda logits, t: float(np.mean([
-        float(logits[i, t[i]]) - float(np.log(np.exp(logits[i].double().numpy()).sum())) for i in range(len(t))]))))
+    passes(
+        exercises.check_mean_logprob(
+            lambda logits, t: float(
+                np.mean(
+                    [
+                        float(logits[i, t[i]]) - float(np.log(np.exp(logits[i].double().numpy()).sum()))
+                        for i in range(len(t))
+                    ]
+                )
+            )
+        )
+    )
     fails(exercises.check_mean_logprob(lambda logits, t: NAN), "expected")
-    fails(exercises.check_mean_logprob(lambda logits, t: float(torch.softmax(logits, -1)[torch.arange(len(t)), t].mean())), "probability")
-    fails(exercises.check_mean_logprob(lambda logits, t: float(torch.log_softmax(logits, 0)[torch.arange(len(t)), t].mean())), "log_softmax")
+    fails(
+        exercises.check_mean_logprob(
+            lambda logits, t: float(torch.softmax(logits, -1)[torch.arange(len(t)), t].mean())
+        ),
+        "probability",
+    )
+    fails(
+        exercises.check_mean_logprob(
+            lambda logits, t: float(torch.log_softmax(logits, 0)[torch.arange(len(t)), t].mean())
+        ),
+        "log_softmax",
+    )
 
 
 def codec_from_text(tokenizer, order):
     """Exercise 01.2 from its text: the skipping rules in order, written out as a student would."""
-    from vlm2vla_lab.logprobs import atomic_in_actions
+    from vlm2vla_lab.models.logprobs import atomic_in_actions
 
     special = set(tokenizer.all_special_ids)
     for i, added in tokenizer.added_tokens_decoder.items():
@@ -133,11 +175,19 @@ def codec_from_text(tokenizer, order):
             continue
         t = tokenizer.decode([i])
         body = t.removeprefix(" ")
-        if body == "" or body.isdigit() or any(ch in body for ch in "[]-., \t\n") or not t.isprintable() or "\ufffd" in t:
+        if (
+            body == ""
+            or body.isdigit()
+            or any(ch in body for ch in "[]-., \t\n")
+            or not t.isprintable()
+            or "\ufffd" in t
+        ):
             continue
         if any(t in k or k in t for k in kept):
             continue
-        if tokenizer.encode(t, add_special_tokens=False) != [i] or not atomic_in_actions(tokenizer, kept + [t], kept_ids + [i]):
+        if tokenizer.encode(t, add_special_tokens=False) != [i] or not atomic_in_actions(
+            tokenizer, kept + [t], kept_ids + [i]
+        ):
             continue
         kept.append(t)
         kept_ids.append(i)
@@ -147,10 +197,10 @@ def codec_from_text(tokenizer, order):
 
 
 def test_token_codec_accepts_correct_answers_and_rejects_wrong_ones():
-    from vlm2vla_lab.logprobs import _pick
+    from vlm2vla_lab.models.logprobs import pick_tokens
 
     passes(exercises.check_token_codec(codec_from_text))
-    passes(exercises.check_token_codec(lambda tok, order: _pick(tok, order, 10, len(tok))))
+    passes(exercises.check_token_codec(lambda tok, order: pick_tokens(tok, order, 10, len(tok))))
     first_ten = lambda tok, order: ([tok.decode([int(i)]) for i in order[:10]], [int(i) for i in order[:10]])
     fails(exercises.check_token_codec(first_ten))
     fails(exercises.check_token_codec(lambda tok, order: (["a"] * 10, [NAN] * 10)))
@@ -159,7 +209,13 @@ def test_token_codec_accepts_correct_answers_and_rejects_wrong_ones():
         kept, ids = [], []
         for i in map(int, order):
             t = tok.decode([i])
-            if i in tok.all_special_ids or not t.strip() or t.strip().isdigit() or set("[]-., \t\n") & set(t.strip()) or any(t in k or k in t for k in kept):
+            if (
+                i in tok.all_special_ids
+                or not t.strip()
+                or t.strip().isdigit()
+                or set("[]-., \t\n") & set(t.strip())
+                or any(t in k or k in t for k in kept)
+            ):
                 continue
             kept.append(t)
             ids.append(i)
@@ -172,12 +228,15 @@ def test_token_codec_accepts_correct_answers_and_rejects_wrong_ones():
 
 # --- 02 ---------------------------------------------------------------------------------------------
 
+
 def merge_by_hand(raw, cap):
     """App. A.2's rules from the exercise text, written with a running sum."""
     out, run, grip = [], None, None
     for a in raw:
         d, g = np.asarray(a[:3], float), a[3]
-        if run is not None and (g != grip or np.any(np.sign(d) * np.sign(run) < 0) or np.any(np.abs(run + d) > cap + 1e-12)):
+        if run is not None and (
+            g != grip or np.any(np.sign(d) * np.sign(run) < 0) or np.any(np.abs(run + d) > cap + 1e-12)
+        ):
             out.append([*np.round(run, 3).tolist(), grip])
             run = None
         run = d.copy() if run is None else run + d
@@ -188,11 +247,13 @@ def merge_by_hand(raw, cap):
 
 
 def test_merge_chunk_and_merge_counts_accept_correct_answers_and_reject_wrong_ones():
-    from vlm2vla_lab.actions import merge_chunk
-    from vlm2vla_lab.paper_examples import PEPPER_RAW
+    from vlm2vla_lab.core.actions import merge_chunk
+    from vlm2vla_lab.core.paper_examples import PEPPER_RAW
 
     passes(exercises.check_merge_chunk(merge_by_hand))
-    passes(exercises.check_merge_chunk(lambda raw, cap: [tuple(a) for a in merge_chunk(np.asarray(raw).tolist(), cap=cap)]))
+    passes(
+        exercises.check_merge_chunk(lambda raw, cap: [tuple(a) for a in merge_chunk(np.asarray(raw).tolist(), cap=cap)])
+    )
     no_sign = lambda raw, cap: merge_by_hand([[abs(x) for x in a[:3]] + [a[3]] for a in raw], cap)
     fails(exercises.check_merge_chunk(no_sign), "expected")
     fails(exercises.check_merge_chunk(lambda raw, cap: merge_by_hand(raw, 10.0)), "expected")
@@ -207,8 +268,9 @@ def test_merge_chunk_and_merge_counts_accept_correct_answers_and_reject_wrong_on
 
 # --- 03 ---------------------------------------------------------------------------------------------
 
+
 def test_grad_accumulation_and_lora_params_accept_correct_answers_and_reject_wrong_ones():
-    from vlm2vla_lab.models import load
+    from vlm2vla_lab.models.loader import load
 
     passes(exercises.check_grad_accumulation({n: 8 // n for n in (1, 2, 4, 8)}))
     passes(exercises.check_grad_accumulation({1: 8.0, 2: 4.0, 4: 2.0, 8: 1.0}))
@@ -216,7 +278,11 @@ def test_grad_accumulation_and_lora_params_accept_correct_answers_and_reject_wro
     fails(exercises.check_grad_accumulation({1: 1, 2: 2, 4: 4, 8: 8}), "not 8")
     fails(exercises.check_grad_accumulation({1: 8, 2: 4, 4: 2}), "keys")
     model, _ = load("micro")
-    shapes = [(m.in_features, m.out_features) for n, m in model.named_modules() if ".language_model." in f".{n}." and n.endswith(("q_proj", "v_proj"))]
+    shapes = [
+        (m.in_features, m.out_features)
+        for n, m in model.named_modules()
+        if ".language_model." in f".{n}." and n.endswith(("q_proj", "v_proj"))
+    ]
     passes(exercises.check_lora_params(sum(8 * (i + o) for i, o in shapes)))
     passes(exercises.check_lora_params(int(8.0 * sum(i for i, _ in shapes) + 8.0 * sum(o for _, o in shapes))))
     fails(exercises.check_lora_params(sum(8 * i * o for i, o in shapes)), "r x d_in")
@@ -226,12 +292,16 @@ def test_grad_accumulation_and_lora_params_accept_correct_answers_and_reject_wro
 
 # --- 04 ---------------------------------------------------------------------------------------------
 
+
 def test_retention_accepts_correct_answers_and_rejects_wrong_ones():
     passes(exercises.check_retention(lambda scores, base: scores / scores.loc[base]))
     passes(exercises.check_retention(lambda scores, base: scores.apply(lambda col: col / col[base])))
-    fails(exercises.check_retention(lambda scores, base: scores.div(scores.loc[base], axis=0)), "NaN", "axis")  # the classic mistake
+    fails(
+        exercises.check_retention(lambda scores, base: scores.div(scores.loc[base], axis=0)), "NaN", "axis"
+    )  # the classic mistake
     fails(exercises.check_retention(lambda scores, base: scores.loc[base] / scores), "divide every row by the base row")
     fails(exercises.check_retention(lambda scores, base: scores - scores.loc[base]), "expected")
+
     def one_row_lost(scores, base):
         out = scores / scores.loc[base]
         out.loc["VLM2VLA"] = NAN
@@ -250,6 +320,7 @@ def test_retention_accepts_correct_answers_and_rejects_wrong_ones():
 
 # --- 05 ---------------------------------------------------------------------------------------------
 
+
 def wilson_quadratic(k, n, z=1.96):
     """The interval's ends as the roots of (p - p_hat)^2 = z^2 p (1 - p) / n."""
     p_hat = k / n
@@ -261,10 +332,12 @@ def wilson_quadratic(k, n, z=1.96):
 
 
 def test_wilson_and_decomposition_rule_accept_correct_answers_and_reject_wrong_ones():
-    from vlm2vla_lab.evaluate import wilson_interval
+    from vlm2vla_lab.evaluation.closed_loop import wilson_interval
 
     passes(exercises.check_wilson(wilson_quadratic))
-    passes(exercises.check_wilson(lambda k, n: tuple(np.asarray(wilson_interval(k, n), dtype=np.float32).astype(float))))
+    passes(
+        exercises.check_wilson(lambda k, n: tuple(np.asarray(wilson_interval(k, n), dtype=np.float32).astype(float)))
+    )
     fails(exercises.check_wilson(lambda k, n: (NAN, NAN)), "expected")
     fails(exercises.check_wilson(lambda k, n: wilson_quadratic(k, n)[::-1]), "expected")
     fails(exercises.check_wilson(lambda k, n: wilson_quadratic(k, n, z=1.0)), "expected")
@@ -274,15 +347,23 @@ def test_wilson_and_decomposition_rule_accept_correct_answers_and_reject_wrong_o
         return {"banana", "pot"} <= found
 
     passes(exercises.check_decomposition_rule(words))
-    passes(exercises.check_decomposition_rule(lambda t: t is not None and all(re.search(rf"(?i)(?<![a-z]){w}(?![a-z])", t) for w in ("banana", "pot"))))
+    passes(
+        exercises.check_decomposition_rule(
+            lambda t: t is not None and all(re.search(rf"(?i)(?<![a-z]){w}(?![a-z])", t) for w in ("banana", "pot"))
+        )
+    )
     whole_words_no_none = lambda t: bool(re.search(r"(?i)\bbanana\b", t)) and bool(re.search(r"(?i)\bpot\b", t))
     fails(exercises.check_decomposition_rule(whole_words_no_none), "missing plan (None)")  # crashes on the missing plan
     fails(exercises.check_decomposition_rule(lambda t: bool(t) and "Banana" in t and "Pot" in t), "case")
-    fails(exercises.check_decomposition_rule(lambda t: bool(t) and "banana" in t.lower() and "pot" in t.lower()), "whole words")
+    fails(
+        exercises.check_decomposition_rule(lambda t: bool(t) and "banana" in t.lower() and "pot" in t.lower()),
+        "whole words",
+    )
     fails(exercises.check_decomposition_rule(lambda t: NAN), "should")
 
 
 # --- 05a --------------------------------------------------------------------------------------------
+
 
 def test_expert_failures_accepts_the_count_and_rejects_others():
     from vlm2vla_lab.sim import KitchenEnv, run_expert
@@ -291,7 +372,10 @@ def test_expert_failures_accepts_the_count_and_rejects_others():
     outcomes = [bool(run_expert(env, seed=s).metadata["success"]) for s in range(10)]
     passes(exercises.check_expert_failures(outcomes.count(True)))
     passes(exercises.check_expert_failures(np.int64(sum(outcomes))))
-    fails(exercises.check_expert_failures(outcomes.count(False) if outcomes.count(False) != outcomes.count(True) else 11), "run_expert")
+    fails(
+        exercises.check_expert_failures(outcomes.count(False) if outcomes.count(False) != outcomes.count(True) else 11),
+        "run_expert",
+    )
     fails(exercises.check_expert_failures(NAN), "run_expert")
     fails(exercises.check_expert_failures(-1), "run_expert")
 
@@ -304,7 +388,9 @@ def _banana_task(score=None, layout=None, plan=(("pick", "banana"), ("place", "b
         max_steps = 90
 
         def sample(self, rng, trial=0):
-            objects, containers = layout(rng) if layout else ({"banana": (0.30, 0.10 + rng.uniform(-0.02, 0.02))}, {"pot": (0.44, -0.10)})
+            objects, containers = (
+                layout(rng) if layout else ({"banana": (0.30, 0.10 + rng.uniform(-0.02, 0.02))}, {"pot": (0.44, -0.10)})
+            )
             return Trial(Layout(objects, containers), "put the banana in the pot", plan, "banana")
 
         def score(self, episode, plan_text=None):
@@ -317,9 +403,21 @@ def _banana_task(score=None, layout=None, plan=(("pick", "banana"), ("place", "b
 
 def test_new_task_accepts_correct_tasks_and_steps_the_simulator_to_reject_wrong_ones():
     passes(exercises.check_new_task(_banana_task()))
-    staged = lambda ep: 1.0 if ep.placed_in.get("banana") == "pot" else 0.25 * ("banana" in ep.contacted) + 0.25 * ("banana" in ep.lifted)
-    passes(exercises.check_new_task(_banana_task(score=staged, layout=lambda rng: ({"banana": (0.32, 0.14), "fish": (0.48, 0.0)}, {"pot": (0.40, -0.12)}))))
-    fails(exercises.check_new_task(_banana_task(score=lambda ep: 1.0 if "banana" in ep.lifted else 0.0)), "lifted")  # pays for the lift alone
+    staged = lambda ep: (
+        1.0
+        if ep.placed_in.get("banana") == "pot"
+        else 0.25 * ("banana" in ep.contacted) + 0.25 * ("banana" in ep.lifted)
+    )
+    passes(
+        exercises.check_new_task(
+            _banana_task(
+                score=staged, layout=lambda rng: ({"banana": (0.32, 0.14), "fish": (0.48, 0.0)}, {"pot": (0.40, -0.12)})
+            )
+        )
+    )
+    fails(
+        exercises.check_new_task(_banana_task(score=lambda ep: 1.0 if "banana" in ep.lifted else 0.0)), "lifted"
+    )  # pays for the lift alone
     in_pot = lambda rng: ({"banana": (0.44, -0.10)}, {"pot": (0.44, -0.10)})
     fails(exercises.check_new_task(_banana_task(layout=in_pot)), "waits")  # the banana starts in the pot
     fails(exercises.check_new_task(_banana_task(score=lambda ep: NAN)), "expert")

@@ -1,11 +1,11 @@
 """The notebooks' exercises: every check fails on its stub and passes on its worked solution."""
+
 import json
-import os
 from pathlib import Path
 
 import pytest
 
-from vlm2vla_lab import exercises
+from vlm2vla_lab.teaching import exercises
 
 ROOT = Path(__file__).parents[1]
 NOTEBOOKS = ROOT / "notebooks"
@@ -78,7 +78,9 @@ def test_checks_explain_specific_mistakes():
     assert not r and "Wald" in r.message and "0/30" in r.message
     r = exercises.check_mean_logprob(lambda logits, t: float(logits[torch.arange(len(t)), t].mean()))
     assert not r and "raw logit" in r.message
-    r = exercises.check_mean_logprob(lambda logits, t: float(torch.log_softmax(logits, -1)[torch.arange(len(t)), t].sum()))
+    r = exercises.check_mean_logprob(
+        lambda logits, t: float(torch.log_softmax(logits, -1)[torch.arange(len(t)), t].sum())
+    )
     assert not r and "sum" in r.message
     r = exercises.check_merge_counts({0.02: 6, 0.05: 4, 0.10: 4})
     assert not r and "cap 0.1" in r.message
@@ -86,7 +88,9 @@ def test_checks_explain_specific_mistakes():
     assert not r and "one benchmark is lower" in r.message
     r = exercises.check_lowest_retention("nonsense")
     assert not r and "not a column" in r.message
-    r = exercises.check_decomposition_rule(lambda text: bool(text) and "banana" in text.lower() and "pot" in text.lower())
+    r = exercises.check_decomposition_rule(
+        lambda text: bool(text) and "banana" in text.lower() and "pot" in text.lower()
+    )
     assert not r and "whole words" in r.message
     r = exercises.check_grad_accumulation({1: 8, 2: 4, 4: 4, 8: 1})
     assert not r and "4 GPU" in r.message
@@ -100,7 +104,12 @@ def test_a_failing_learner_function_never_raises():
     def broken(*args):
         raise KeyError("oops")
 
-    for check in (exercises.check_wilson, exercises.check_merge_chunk, exercises.check_majority_baseline, exercises.check_retention):
+    for check in (
+        exercises.check_wilson,
+        exercises.check_merge_chunk,
+        exercises.check_majority_baseline,
+        exercises.check_retention,
+    ):
         r = check(broken)
         assert not r and "KeyError" in r.message
     assert not exercises.check_wilson(42) and "function" in exercises.check_wilson(42).message
@@ -108,10 +117,13 @@ def test_a_failing_learner_function_never_raises():
 
 
 def test_lora_count_matches_the_shapes():
-    from vlm2vla_lab.models import load
+    from vlm2vla_lab.models.loader import load
 
     model, _ = load("micro")
-    by_hand = sum(8 * (m.in_features + m.out_features) for n, m in model.named_modules()
-                  if ".language_model." in f".{n}." and n.endswith(("q_proj", "v_proj")))
+    by_hand = sum(
+        8 * (m.in_features + m.out_features)
+        for n, m in model.named_modules()
+        if ".language_model." in f".{n}." and n.endswith(("q_proj", "v_proj"))
+    )
     assert exercises.lora_parameter_count(8, ("q_proj", "v_proj")) == by_hand > 0
     assert exercises.lora_parameter_count(16, ("q_proj", "v_proj")) == 2 * by_hand

@@ -1,4 +1,5 @@
 """The measured capture region of a grasp (``sim.grasp``): real contacts in the simulator."""
+
 import pytest
 
 from vlm2vla_lab.sim.grasp import capture_radius_cm, grasp_capture, grasp_once

@@ -1,18 +1,35 @@
 """Log-probabilities of completions, least likely tokens and the Fig. 3 study, on tiny models."""
+
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 
-from vlm2vla_lab.actions import TokenActionCodec
-from vlm2vla_lab.logprobs import (
-    action_examples, atomic_in_actions, completion_logprobs, frequent_tokens_codec, last_ids_codec, least_likely_tokens,
-    logprob_gap, score_representations, shared_prompt_logprobs, token_scores,
+from vlm2vla_lab.core.actions import TokenActionCodec
+from vlm2vla_lab.models.loader import chat_prompt, load
+from vlm2vla_lab.models.logprobs import (
+    action_examples,
+    atomic_in_actions,
+    completion_logprobs,
+    frequent_tokens_codec,
+    last_ids_codec,
+    least_likely_tokens,
+    logprob_gap,
+    score_representations,
+    shared_prompt_logprobs,
+    token_scores,
 )
-from vlm2vla_lab.models import MicroConfig, build_micro, chat_prompt, load
+from vlm2vla_lab.models.micro import MicroConfig, build_micro
 
-TINY = MicroConfig(hidden_size=64, intermediate_size=128, head_dim=16, num_hidden_layers=2, vision_hidden_size=32, vision_layers=1,
-                   vision_intermediate_size=64)
+TINY = MicroConfig(
+    hidden_size=64,
+    intermediate_size=128,
+    head_dim=16,
+    num_hidden_layers=2,
+    vision_hidden_size=32,
+    vision_layers=1,
+    vision_intermediate_size=64,
+)
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +48,16 @@ def tiny_lm():
 
     _, processor = load("micro-untrained")
     tok = processor.tokenizer
-    cfg = LlamaConfig(vocab_size=len(tok), hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
-                      num_key_value_heads=2, max_position_embeddings=512, pad_token_id=tok.pad_token_id)
+    cfg = LlamaConfig(
+        vocab_size=len(tok),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        max_position_embeddings=512,
+        pad_token_id=tok.pad_token_id,
+    )
     torch.manual_seed(0)
     return LlamaForCausalLM(cfg).eval(), tok
 
@@ -142,17 +167,35 @@ def test_least_likely_tokens_are_the_lowest_usable_and_make_a_codec(tiny_lm):
 def test_other_codecs_are_usable(tiny_lm):
     _, tok = tiny_lm
     freq = frequent_tokens_codec(tok, seed=0)
-    assert freq.token_ids != frequent_tokens_codec(tok, seed=1).token_ids and atomic_in_actions(tok, freq.tokens, freq.token_ids)
+    assert freq.token_ids != frequent_tokens_codec(tok, seed=1).token_ids and atomic_in_actions(
+        tok, freq.tokens, freq.token_ids
+    )
     last = last_ids_codec(tok)
-    assert max(last.token_ids) < len(tok) and min(last.token_ids) > 0.75 * len(tok) and list(last.token_ids) == sorted(last.token_ids)
+    assert (
+        max(last.token_ids) < len(tok)
+        and min(last.token_ids) > 0.75 * len(tok)
+        and list(last.token_ids) == sorted(last.token_ids)
+    )
     assert not atomic_in_actions(tok, ["carrot"] * 10, [-1] * 10)
 
 
 def test_logprob_gap_and_its_bootstrap():
     rng = np.random.default_rng(0)
     lang = rng.normal(-1, 0.3, 50)
-    df = pd.DataFrame([{"model": "m", "representation": r, "example_id": i, "logprob_per_token": v - (0 if r == "language" else 2.0), "logprob_sum": 0.0, "n_tokens": 3}
-                       for r in ("language", "least_likely") for i, v in enumerate(lang)])
+    df = pd.DataFrame(
+        [
+            {
+                "model": "m",
+                "representation": r,
+                "example_id": i,
+                "logprob_per_token": v - (0 if r == "language" else 2.0),
+                "logprob_sum": 0.0,
+                "n_tokens": 3,
+            }
+            for r in ("language", "least_likely")
+            for i, v in enumerate(lang)
+        ]
+    )
     g = logprob_gap(df)
     assert g["n"] == 50 and abs(g["gap"] - 2.0) < 1e-9 and np.allclose(g["ci_gap"], [2.0, 2.0])
     assert g["ci_a"][0] < g["mean_a"] < g["ci_a"][1] and abs(g["mean_a"] - lang.mean()) < 1e-12
@@ -163,7 +206,9 @@ def test_logprob_gap_and_its_bootstrap():
 def test_fig3_study_table(tiny_vlm, small_trajectories):
     model, processor = tiny_vlm
     examples = action_examples(small_trajectories[:2], limit=5)
-    assert len(examples) == 5 and examples[0]["completion"].startswith("[[") and "4-DoF robot arm" in examples[0]["prompt"]
+    assert (
+        len(examples) == 5 and examples[0]["completion"].startswith("[[") and "4-DoF robot arm" in examples[0]["prompt"]
+    )
     codec = least_likely_tokens(model, processor.tokenizer, corpus=["pick up the carrot"])[1]
     df = score_representations(model, processor, examples, {"least_likely": codec}, "tiny")
     assert list(df.columns) == ["model", "representation", "example_id", "logprob_sum", "logprob_per_token", "n_tokens"]

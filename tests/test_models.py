@@ -1,13 +1,13 @@
 """The loader, the micro tokenizer and model, and two other architectures on tiny random configs."""
+
 import json
 
 import numpy as np
 import pytest
 import torch
 
-from vlm2vla_lab.models import (
-    MicroConfig, ModelNotFound, build_micro, chat_prompt, encode, generate, load, micro_dir, train_tokenizer,
-)
+from vlm2vla_lab.models.loader import ModelNotFound, chat_prompt, encode, generate, load
+from vlm2vla_lab.models.micro import MicroConfig, build_micro, micro_dir, train_tokenizer
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,13 @@ def test_micro_is_a_tiny_gemma3_vlm(micro):
 def test_micro_generates_from_an_image_and_text(micro):
     model, processor = micro
     image = np.zeros((96, 96, 3), np.uint8)
-    out = generate(model, processor, ["What colour is the carrot?", "How many objects are on the counter?"], [[image], [image]], max_new_tokens=5)
+    out = generate(
+        model,
+        processor,
+        ["What colour is the carrot?", "How many objects are on the counter?"],
+        [[image], [image]],
+        max_new_tokens=5,
+    )
     assert len(out) == 2 and all(isinstance(o, str) for o in out)
     again = generate(model, processor, ["What colour is the carrot?"], [[image]], max_new_tokens=5)
     assert again[0] == out[0]  # greedy decoding is deterministic and batching does not change it
@@ -44,19 +50,34 @@ def test_micro_generates_from_an_image_and_text(micro):
 
 def test_micro_tokenizer(micro):
     tok = micro[1].tokenizer
-    for text in ["pick up the carrot", "recoger la zanahoria", "拿起胡萝卜", "गाजर उठाओ", "[[-0.002, -0.004, -0.023, 1.0]]"]:
+    for text in [
+        "pick up the carrot",
+        "recoger la zanahoria",
+        "拿起胡萝卜",
+        "गाजर उठाओ",
+        "[[-0.002, -0.004, -0.023, 1.0]]",
+    ]:
         ids = tok(text, add_special_tokens=False)["input_ids"]
         assert tok.unk_token_id not in ids and tok.decode(ids) == text
     digits = tok.convert_ids_to_tokens(tok("0.045", add_special_tokens=False)["input_ids"])
     assert digits == ["0", ".", "0", "4", "5"]  # digits split one by one
     unused = [t for t in tok.get_vocab() if t.startswith("<unused")]
     assert len(unused) >= 100
-    for t in ("<bos>", "<eos>", "<pad>", "<start_of_turn>", "<end_of_turn>", "<start_of_image>", "<end_of_image>", "<image_soft_token>"):
+    for t in (
+        "<bos>",
+        "<eos>",
+        "<pad>",
+        "<start_of_turn>",
+        "<end_of_turn>",
+        "<start_of_image>",
+        "<end_of_image>",
+        "<image_soft_token>",
+    ):
         assert t in tok.get_vocab()
 
 
 def test_unused_tokens_never_occur_in_the_tokenizer_corpus():
-    from vlm2vla_lab.models import tokenizer_corpus
+    from vlm2vla_lab.models.micro import tokenizer_corpus
 
     texts = tokenizer_corpus(n_scenes=50)
     assert texts and not any("<unused" in t for t in texts)
@@ -72,7 +93,15 @@ def test_micro_config_checks_the_image_token_grid():
 
 def test_build_micro_is_deterministic():
     tok = train_tokenizer(["what colour is the carrot", "拿起胡萝卜"] * 30, 400)
-    cfg = MicroConfig(hidden_size=32, intermediate_size=64, head_dim=16, num_hidden_layers=1, vision_hidden_size=32, vision_layers=1, vision_intermediate_size=64)
+    cfg = MicroConfig(
+        hidden_size=32,
+        intermediate_size=64,
+        head_dim=16,
+        num_hidden_layers=1,
+        vision_hidden_size=32,
+        vision_layers=1,
+        vision_intermediate_size=64,
+    )
     a, _ = build_micro(tok, cfg, seed=3)
     b, _ = build_micro(tok, cfg, seed=3)
     c, _ = build_micro(tok, cfg, seed=4)
@@ -82,6 +111,7 @@ def test_build_micro_is_deterministic():
 
 
 # --- errors -------------------------------------------------------------------------------------
+
 
 def test_unknown_name_lists_the_choices():
     with pytest.raises(ModelNotFound, match="micro, micro-untrained, smollm2-135m"):
@@ -109,12 +139,23 @@ def test_adapter_folder_is_checked(tmp_path):
 
 # --- other architectures on tiny random configs --------------------------------------------------
 
+
 def test_tiny_random_gemma3_folder_with_a_lora_adapter_round_trip(tmp_path):
     from peft import LoraConfig, get_peft_model
 
     tok = train_tokenizer(["what colour is the carrot", "how many objects"] * 30, 400)
-    cfg = MicroConfig(hidden_size=32, intermediate_size=64, head_dim=16, num_hidden_layers=2, vision_hidden_size=32, vision_layers=1,
-                      vision_intermediate_size=64, image_size=32, patch_size=8, mm_tokens_per_image=4)
+    cfg = MicroConfig(
+        hidden_size=32,
+        intermediate_size=64,
+        head_dim=16,
+        num_hidden_layers=2,
+        vision_hidden_size=32,
+        vision_layers=1,
+        vision_intermediate_size=64,
+        image_size=32,
+        patch_size=8,
+        mm_tokens_per_image=4,
+    )
     model, processor = build_micro(tok, cfg, seed=0)
     model.save_pretrained(tmp_path / "base")
     processor.save_pretrained(tmp_path / "base")
@@ -122,7 +163,11 @@ def test_tiny_random_gemma3_folder_with_a_lora_adapter_round_trip(tmp_path):
     image = np.full((32, 32, 3), 128, np.uint8)
     assert isinstance(generate(base, proc, "What colour?", [image], max_new_tokens=3), str)
     # the paper's LoRA targets (App. E): attention and MLP projections of the language model only
-    lcfg = LoraConfig(r=4, lora_alpha=8, target_modules=r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|up_proj|down_proj|gate_proj)")
+    lcfg = LoraConfig(
+        r=4,
+        lora_alpha=8,
+        target_modules=r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|up_proj|down_proj|gate_proj)",
+    )
     peft_model = get_peft_model(base, lcfg)
     names = [n for n, _ in peft_model.named_parameters() if "lora_" in n]
     assert names and all("language_model" in n for n in names) and not any("vision" in n for n in names)
@@ -163,7 +208,7 @@ def test_loading_a_small_checkpoint_shows_no_progress_bar_and_leaves_the_setting
     """A bar that is gone a moment later leaves a dead widget in a notebook; big checkpoints keep theirs."""
     from transformers.utils import logging as hf_logging
 
-    from vlm2vla_lab.models import load
+    from vlm2vla_lab.models.loader import load
 
     assert hf_logging.is_progress_bar_enabled()
     load("micro")

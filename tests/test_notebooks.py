@@ -1,10 +1,11 @@
 """Every numbered notebook executes top to bottom in the quick preset (as d2l's CI does)."""
+
 import re
 from pathlib import Path
 
 import pytest
 
-from vlm2vla_lab.notebooks import execute_notebook, notebook_paths
+from vlm2vla_lab.teaching.notebooks import execute_notebook, notebook_paths
 
 ROOT = Path(__file__).parents[1]
 NOTEBOOKS = notebook_paths(ROOT)
@@ -21,7 +22,9 @@ def gallery() -> set[str]:
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs_in_quick_preset(path, tmp_path):
     nb = execute_notebook(path, preset="quick", figures_dir=tmp_path, runs_dir=tmp_path / "runs")
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    errors = [
+        o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"
+    ]
     assert errors == []
     images = [p for pattern in IMAGES for p in tmp_path.glob(pattern)]
     assert images, "the notebook wrote no figure"
@@ -45,7 +48,11 @@ def walkthrough_trajectories(data_dir: Path) -> dict[str, set[str]]:
     for name in ("02_trajectory_frames.json", "02_rule_segmentation.json"):
         named[name] = {json.loads((data_dir / name).read_text()).get("trajectory_id")}
     for name in ("02_trajectory_actions.csv", "02_merge_counts.csv"):
-        named[name] = set(pd.read_csv(data_dir / name)["trajectory_id"]) if "trajectory_id" in pd.read_csv(data_dir / name) else {None}
+        named[name] = (
+            set(pd.read_csv(data_dir / name)["trajectory_id"])
+            if "trajectory_id" in pd.read_csv(data_dir / name)
+            else {None}
+        )
     return named
 
 
@@ -60,7 +67,9 @@ def assert_one_trajectory_per_walkthrough(data_dir: Path):
     assert len(ids) == 1 and None not in ids, named
     segmentation = json.loads((data_dir / "02_rule_segmentation.json").read_text())
     counts = pd.read_csv(data_dir / "02_merge_counts.csv")
-    assert counts["subtask"].tolist() == segmentation["steps"], "the merge counts are not the walkthrough trajectory's subtasks"
+    assert counts["subtask"].tolist() == segmentation["steps"], (
+        "the merge counts are not the walkthrough trajectory's subtasks"
+    )
     assert len(pd.read_csv(data_dir / "02_trajectory_actions.csv")) == counts["raw actions"].sum()
 
 
@@ -80,10 +89,14 @@ def test_the_walkthrough_check_catches_a_shadowed_trajectory(tmp_path):
     (data / "02_trajectory_frames.json").write_text(json.dumps({"trajectory_id": "a", "frames": [0]}))
     (data / "02_rule_segmentation.json").write_text(json.dumps({"trajectory_id": "a", "steps": ["Grasp the Spoon"]}))
     pd.DataFrame({"dx": [0.0], "trajectory_id": "a"}).to_csv(data / "02_trajectory_actions.csv", index=False)
-    pd.DataFrame({"trajectory_id": ["a"], "subtask": ["Grasp the Green Pepper"], "raw actions": [1]}).to_csv(data / "02_merge_counts.csv", index=False)
+    pd.DataFrame({"trajectory_id": ["a"], "subtask": ["Grasp the Green Pepper"], "raw actions": [1]}).to_csv(
+        data / "02_merge_counts.csv", index=False
+    )
     with pytest.raises(AssertionError, match="subtasks"):
         assert_one_trajectory_per_walkthrough(data)
-    pd.DataFrame({"trajectory_id": ["b"], "subtask": ["Grasp the Spoon"], "raw actions": [1]}).to_csv(data / "02_merge_counts.csv", index=False)
+    pd.DataFrame({"trajectory_id": ["b"], "subtask": ["Grasp the Spoon"], "raw actions": [1]}).to_csv(
+        data / "02_merge_counts.csv", index=False
+    )
     with pytest.raises(AssertionError):
         assert_one_trajectory_per_walkthrough(data)
 
@@ -104,18 +117,35 @@ def test_there_is_a_notebook_to_run():
 
 
 def test_inner_progress_reads_tqdm_as_a_widget_and_as_a_stream():
-    from vlm2vla_lab.notebooks import inner_progress_text
+    from vlm2vla_lab.teaching.notebooks import inner_progress_text
 
-    left = {"msg_type": "comm_msg", "content": {"data": {"method": "update", "state": {"value": "finetune\u2007lora:\u2007\u200745%"}}}}
-    right = {"msg_type": "comm_msg", "content": {"data": {"method": "update", "state": {"value": "\u200783/184\u2007[00:10&lt;00:12,\u2007\u20078.1it/s]"}}}}
+    left = {
+        "msg_type": "comm_msg",
+        "content": {"data": {"method": "update", "state": {"value": "finetune\u2007lora:\u2007\u200745%"}}},
+    }
+    right = {
+        "msg_type": "comm_msg",
+        "content": {
+            "data": {"method": "update", "state": {"value": "\u200783/184\u2007[00:10&lt;00:12,\u2007\u20078.1it/s]"}}
+        },
+    }
     line, prev = inner_progress_text(left, "")
     assert line is None and prev == "finetune lora:  45%"
     line, prev = inner_progress_text(right, prev)
     assert line == "finetune lora:  45% 83/184 [00:10<00:12,  8.1it/s]"
-    stream = {"msg_type": "stream", "content": {"name": "stderr", "text": "episodes:  10%|#  | 1/10 [00:01<00:09]\repisodes:  20%|## | 2/10 [00:02<00:08]"}}
+    stream = {
+        "msg_type": "stream",
+        "content": {
+            "name": "stderr",
+            "text": "episodes:  10%|#  | 1/10 [00:01<00:09]\repisodes:  20%|## | 2/10 [00:02<00:08]",
+        },
+    }
     assert inner_progress_text(stream)[0] == "episodes:  20% 2/10 [00:02<00:08]"
     assert inner_progress_text({"msg_type": "stream", "content": {"name": "stdout", "text": "1/2 [x]"}})[0] is None
-    assert inner_progress_text({"msg_type": "comm_msg", "content": {"data": {"state": {"value": 3}}}}, "kept") == (None, "kept")
+    assert inner_progress_text({"msg_type": "comm_msg", "content": {"data": {"state": {"value": 3}}}}, "kept") == (
+        None,
+        "kept",
+    )
 
 
 def test_make_figures_bar_shows_the_progress_bar_running_inside_a_cell(tmp_path, monkeypatch):
@@ -132,8 +162,12 @@ def test_make_figures_bar_shows_the_progress_bar_running_inside_a_cell(tmp_path,
 
     monkeypatch.setattr(tqdm.auto, "tqdm", Recording)
     nb = nbformat.v4.new_notebook()
-    nb.cells = [nbformat.v4.new_markdown_cell("## 1. Training"),
-                nbformat.v4.new_code_cell("import time\nfrom tqdm.auto import tqdm\nfor _ in tqdm(range(20), desc='steps', mininterval=0):\n    time.sleep(0.02)")]
+    nb.cells = [
+        nbformat.v4.new_markdown_cell("## 1. Training"),
+        nbformat.v4.new_code_cell(
+            "import time\nfrom tqdm.auto import tqdm\nfor _ in tqdm(range(20), desc='steps', mininterval=0):\n    time.sleep(0.02)"
+        ),
+    ]
     path = tmp_path / "t.ipynb"
     nbformat.write(nb, str(path))
     execute_notebook(path, preset="quick", progress=True, figures_dir=tmp_path)
@@ -145,12 +179,17 @@ def test_make_figures_bar_shows_the_progress_bar_running_inside_a_cell(tmp_path,
 def test_inner_progress_reads_the_trainers_html_bar():
     from transformers.utils.notebook import html_progress_bar
 
-    from vlm2vla_lab.notebooks import inner_progress_text
+    from vlm2vla_lab.teaching.notebooks import inner_progress_text
 
-    page = html_progress_bar(45, 184, "", "[ 45/184 00:10 < 00:12, 3.90 it/s, Epoch 0.73/3]") + "<table><tr><td>Step 40</td></tr></table>"
+    page = (
+        html_progress_bar(45, 184, "", "[ 45/184 00:10 < 00:12, 3.90 it/s, Epoch 0.73/3]")
+        + "<table><tr><td>Step 40</td></tr></table>"
+    )
     msg = {"msg_type": "update_display_data", "content": {"data": {"text/html": page}}}
     assert inner_progress_text(msg)[0] == "[ 45/184 00:10 < 00:12, 3.90 it/s, Epoch 0.73/3]"
-    assert inner_progress_text({"msg_type": "display_data", "content": {"data": {"text/html": "<b>[1/2]</b>"}}})[0] is None
+    assert (
+        inner_progress_text({"msg_type": "display_data", "content": {"data": {"text/html": "<b>[1/2]</b>"}}})[0] is None
+    )
 
 
 def _runs_writes(path):
@@ -172,7 +211,12 @@ def _runs_writes(path):
                 continue
             for kw in node.keywords:
                 v = kw.value
-                if kw.arg == "out_dir" and isinstance(v, ast.BinOp) and isinstance(v.op, ast.Div) and ast.unparse(v.left) == "RUNS":
+                if (
+                    kw.arg == "out_dir"
+                    and isinstance(v, ast.BinOp)
+                    and isinstance(v.op, ast.Div)
+                    and ast.unparse(v.left) == "RUNS"
+                ):
                     others = sorted(ast.unparse(k) for k in node.keywords if k.arg not in ("out_dir", "progress"))
                     found.append((ast.unparse(v.right), (ast.unparse(node.func), tuple(others))))
     return found

@@ -1,20 +1,42 @@
 """The hierarchical policy: grammars, constrained decoding, retries, prefix caching, verifiers, determinism."""
+
 import json
 
 import numpy as np
 import pytest
 
-from vlm2vla_lab.actions import TokenActionCodec, format_actions, parse_actions
-from vlm2vla_lab.constrained import ActionChunkGrammar, SubtaskListGrammar, sample_sentence, token_texts
-from vlm2vla_lab.models import MicroConfig, build_micro, load
-from vlm2vla_lab.policy import (
-    GREEDY, PAPER_SAMPLING, ExpertPolicy, HierarchicalPolicy, LLMVerifier, ModelVerifier, OracleVerifier, PolicyOutputError, RandomPolicy,
-    ReactivePolicy, VerifierParseError, expand_chunk, parse_subtasks, parse_verifier_json, subtask_targets,
+from vlm2vla_lab.core.actions import TokenActionCodec, format_actions, parse_actions
+from vlm2vla_lab.models.loader import load
+from vlm2vla_lab.models.micro import MicroConfig, build_micro
+from vlm2vla_lab.policy.constrained import ActionChunkGrammar, SubtaskListGrammar, sample_sentence, token_texts
+from vlm2vla_lab.policy.policies import (
+    GREEDY,
+    PAPER_SAMPLING,
+    ExpertPolicy,
+    HierarchicalPolicy,
+    LLMVerifier,
+    ModelVerifier,
+    OracleVerifier,
+    PolicyOutputError,
+    RandomPolicy,
+    ReactivePolicy,
+    VerifierParseError,
+    expand_chunk,
+    parse_subtasks,
+    parse_verifier_json,
+    subtask_targets,
 )
 from vlm2vla_lab.sim.env import KitchenEnv
 
-TINY = MicroConfig(hidden_size=64, intermediate_size=128, head_dim=16, num_hidden_layers=2, vision_hidden_size=32, vision_layers=1,
-                   vision_intermediate_size=64)
+TINY = MicroConfig(
+    hidden_size=64,
+    intermediate_size=128,
+    head_dim=16,
+    num_hidden_layers=2,
+    vision_hidden_size=32,
+    vision_layers=1,
+    vision_intermediate_size=64,
+)
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +61,7 @@ def _env(task="pick_up_carrot", seed=0, max_steps=12):
 
 # --- grammars ------------------------------------------------------------------------------------
 
+
 def test_action_grammar_accepts_the_format_and_only_parseable_text():
     g = ActionChunkGrammar(max_rows=8)
     rng = np.random.default_rng(0)
@@ -46,7 +69,17 @@ def test_action_grammar_accepts_the_format_and_only_parseable_text():
         n = rng.integers(1, 9)
         chunk = np.c_[rng.uniform(-0.05, 0.05, (n, 3)), rng.integers(0, 2, n)]
         assert g.matches(format_actions(chunk))
-    for bad in ("[[0.1, 0.2]]", "[0.1, 0.2, 0.3, 1.0]", "[[0.1, 0.2, 0.3, 1.0]", "[[0.1,0.2,0.3,1.0]]", "[[0.1, 0.2, 0.3, 2.0]]", "[[0.0, 0.0, 0.0, 0.5]]", "[[0.12, 0.0, 0.0, 1.0]]", "[[1.0, 0.0, 0.0, 1.0]]", "hello"):
+    for bad in (
+        "[[0.1, 0.2]]",
+        "[0.1, 0.2, 0.3, 1.0]",
+        "[[0.1, 0.2, 0.3, 1.0]",
+        "[[0.1,0.2,0.3,1.0]]",
+        "[[0.1, 0.2, 0.3, 2.0]]",
+        "[[0.0, 0.0, 0.0, 0.5]]",
+        "[[0.12, 0.0, 0.0, 1.0]]",
+        "[[1.0, 0.0, 0.0, 1.0]]",
+        "hello",
+    ):
         assert not g.matches(bad), bad
     assert g.is_prefix("[[-0.0") and not g.is_prefix("[[--")
     for _ in range(200):  # every complete sentence parses, and none is longer than max_length
@@ -60,14 +93,26 @@ def test_subtask_grammar_accepts_only_well_formed_step_lists():
     """The default grammar allows the rule annotator's step names only: fragments (the 'ld' that free
     decoding once produced), the bare instruction and unknown verbs cannot be decoded; every sentence
     it can produce parses and names steps the annotator knows."""
-    from vlm2vla_lab.relabel import RuleAnnotator, step_names
+    from vlm2vla_lab.data.relabel import RuleAnnotator
+    from vlm2vla_lab.policy.constrained import step_names
 
     g = SubtaskListGrammar()
     good = ["Move Above the Carrot", "Move Down to the Carrot", "Grasp the Carrot", "Lift the Carrot"]
     assert g.matches(repr(good)) and g.well_formed(good)
-    assert g.matches(repr(["Move the Eggplant to the Pan", "Lower the Eggplant into the Pan", "Release the Eggplant", "Retract"]))
-    for bad in (["ld"], ["Move Above the Carrot", "ld"], ["recoger la zanahoria"], ["pick up the carrot"], ["Move Above the"],
-                ["Move Above the Zanahoria"], ["Grasp the carrot"], ["Lift the Carrot "], ["Ld the Carrot"]):
+    assert g.matches(
+        repr(["Move the Eggplant to the Pan", "Lower the Eggplant into the Pan", "Release the Eggplant", "Retract"])
+    )
+    for bad in (
+        ["ld"],
+        ["Move Above the Carrot", "ld"],
+        ["recoger la zanahoria"],
+        ["pick up the carrot"],
+        ["Move Above the"],
+        ["Move Above the Zanahoria"],
+        ["Grasp the carrot"],
+        ["Lift the Carrot "],
+        ["Ld the Carrot"],
+    ):
         assert not g.matches(repr(bad)) and not g.well_formed(bad), bad
     assert g.is_prefix("['Move Ab") and not g.is_prefix("['ld")
     assert len(step_names()) == 137 and "Lower the Green Pepper onto the Yellow Plate" in step_names()
@@ -116,11 +161,14 @@ def test_token_texts_read_codec_tokens_as_digits(tiny, codec):
 
 # --- generation ------------------------------------------------------------------------------------
 
+
 def test_constrained_decoding_never_fails_to_parse(tiny, codec):
     model, processor = tiny
     env, obs, _ = _env()
     for rep, c in (("language", None), ("tokens", codec)):
-        pol = HierarchicalPolicy(model, processor, representation=rep, codec=c, sampling=PAPER_SAMPLING, constrained=True)
+        pol = HierarchicalPolicy(
+            model, processor, representation=rep, codec=c, sampling=PAPER_SAMPLING, constrained=True
+        )
         for seed in range(6):
             cyc = pol.cycle(obs["image"], "Move to the Carrot", seed)
             assert cyc.retries == 0 and not cyc.fallback, cyc.error
@@ -146,23 +194,40 @@ def test_grammar_masks_are_kept_between_generations(tiny):
 def test_garbage_output_is_retried_counted_and_falls_back_to_a_zero_action(tiny):
     model, processor = tiny
     env, obs, info = _env(max_steps=6)
-    pol = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, max_retries=2, verifier=OracleVerifier(), max_attempts=50,
-                             max_new_tokens={"actions": 24, "motion": 8, "subtasks": 24})
+    pol = HierarchicalPolicy(
+        model,
+        processor,
+        sampling=PAPER_SAMPLING,
+        max_retries=2,
+        verifier=OracleVerifier(),
+        max_attempts=50,
+        max_new_tokens={"actions": 24, "motion": 8, "subtasks": 24},
+    )
     cyc = pol.cycle(obs["image"], "Move to the Carrot", seed=0, gripper=1.0)
     assert cyc.retries == 2 and cyc.fallback and cyc.actions == [[0.0, 0.0, 0.0, 1.0]] and cyc.error
     log = pol.run_episode(env, obs, info, seed=0)  # the oracle says 'not done': it retries to the end of the budget
     assert log.subtasks == ["pick up the carrot"] and log.subtask_retries == 2
-    assert env.episode.steps == 6 and len(log.cycles) == 6 and all(c.fallback and c.retries == 2 and c.oracle is False for c in log.cycles)
+    assert (
+        env.episode.steps == 6
+        and len(log.cycles) == 6
+        and all(c.fallback and c.retries == 2 and c.oracle is False for c in log.cycles)
+    )
     env.close()
 
 
 def test_prefix_cache_reuse_gives_the_same_greedy_output(tiny):
     model, processor = tiny
     env, obs, _ = _env()
-    a = HierarchicalPolicy(model, processor, sampling=GREEDY, reuse_prefix=True, max_new_tokens={"actions": 16, "motion": 16})
-    b = HierarchicalPolicy(model, processor, sampling=GREEDY, reuse_prefix=False, max_new_tokens={"actions": 16, "motion": 16})
+    a = HierarchicalPolicy(
+        model, processor, sampling=GREEDY, reuse_prefix=True, max_new_tokens={"actions": 16, "motion": 16}
+    )
+    b = HierarchicalPolicy(
+        model, processor, sampling=GREEDY, reuse_prefix=False, max_new_tokens={"actions": 16, "motion": 16}
+    )
     n, _, ids = a.generate.shared_prefix([obs["image"]])
-    assert n > 16 and ids.count(processor.tokenizer.convert_tokens_to_ids("<image_soft_token>")) == 16  # the header and all image tokens
+    assert (
+        n > 16 and ids.count(processor.tokenizer.convert_tokens_to_ids("<image_soft_token>")) == 16
+    )  # the header and all image tokens
     ca, cb = a.cycle(obs["image"], "Grasp the Carrot", 0), b.cycle(obs["image"], "Grasp the Carrot", 0)
     assert ca.plan == cb.plan and ca.plan
     env.close()
@@ -173,30 +238,46 @@ def test_an_episode_is_deterministic_under_its_seed(tiny):
     rows = []
     for _ in range(2):
         env, obs, info = _env(max_steps=10)
-        pol = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, constrained=True, verifier=OracleVerifier(), max_new_tokens={"motion": 12})
+        pol = HierarchicalPolicy(
+            model,
+            processor,
+            sampling=PAPER_SAMPLING,
+            constrained=True,
+            verifier=OracleVerifier(),
+            max_new_tokens={"motion": 12},
+        )
         log = pol.run_episode(env, obs, info, seed=5)
         rows.append((log.plan_text, [(c.plan, c.actions, c.verified) for c in log.cycles], env._ee().round(6).tolist()))
         env.close()
     assert rows[0] == rows[1]
     env, obs, info = _env(max_steps=10)
-    other = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, constrained=True, max_new_tokens={"motion": 12}).run_episode(env, obs, info, seed=6)
+    other = HierarchicalPolicy(
+        model, processor, sampling=PAPER_SAMPLING, constrained=True, max_new_tokens={"motion": 12}
+    ).run_episode(env, obs, info, seed=6)
     assert other.plan_text != rows[0][0] or [c.actions for c in other.cycles] != [c[1] for c in rows[0][1]]
 
 
 def test_reactive_policy_runs_until_the_budget(tiny):
     model, processor = tiny
     env, obs, info = _env(max_steps=5)
-    log = ReactivePolicy(model, processor, constrained=True, sampling=PAPER_SAMPLING).run_episode(env, obs, info, seed=0, record=True)
+    log = ReactivePolicy(model, processor, constrained=True, sampling=PAPER_SAMPLING).run_episode(
+        env, obs, info, seed=0, record=True
+    )
     assert env.episode.steps == 5 and log.plan_text is None and len(log.frames) == 6 and len(log.overlays) == 6
     env.close()
 
 
 def test_expand_chunk_splits_merged_actions_into_env_steps():
     steps = expand_chunk([[0.05, 0.0, -0.01, 1.0], [0.0, 0.0, 0.0, 0.0]])
-    assert len(steps) == 3 and np.allclose(np.sum(steps[:2], 0)[:3], [0.05, 0.0, -0.01]) and steps[-1] == [0.0, 0.0, 0.0, 0.0]
+    assert (
+        len(steps) == 3
+        and np.allclose(np.sum(steps[:2], 0)[:3], [0.05, 0.0, -0.01])
+        and steps[-1] == [0.0, 0.0, 0.0, 0.0]
+    )
 
 
 # --- verifiers ------------------------------------------------------------------------------------
+
 
 def test_subtask_targets():
     assert subtask_targets("Move the Carrot to the Yellow Plate") == ("carrot", "yellow plate")
@@ -209,7 +290,9 @@ def test_oracle_verifier_follows_the_expert():
     ov = OracleVerifier()
     assert not ov("Grasp the Carrot", None, obs, obs, info) and not ov("Move Down to the Carrot", None, obs, obs, info)
     assert ov("Release the Carrot", None, obs, obs, info) and ov("Retract", None, obs, obs, info)
-    assert ov("Grasp the Banana", None, obs, obs, info) is None and ov("Open the door", None, obs, obs, info) is None  # not judgeable
+    assert (
+        ov("Grasp the Banana", None, obs, obs, info) is None and ov("Open the door", None, obs, obs, info) is None
+    )  # not judgeable
     log = ExpertPolicy().run_episode(env, obs, info, seed=0)
     assert "Grasp the Carrot" in log.subtasks and env.episode.placed_in.get("carrot") == "yellow plate"
     o2, info2 = env._observe()
@@ -225,8 +308,12 @@ def test_oracle_verifier_follows_the_expert():
 def test_verifier_json_parsing():
     ok = parse_verifier_json('```json\n{"success": true, "confidence": "High", "reasoning": "held"}\n```')
     assert ok == {"success": True, "confidence": "High", "reasoning": "held"}
-    for text, msg in (("no json here", "no JSON object"), ('{"success": tru}', "invalid"), ('{"confidence": "Low"}', "no 'success'"),
-                      ('{"success": "yes"}', "true or false")):
+    for text, msg in (
+        ("no json here", "no JSON object"),
+        ('{"success": tru}', "invalid"),
+        ('{"confidence": "Low"}', "no 'success'"),
+        ('{"success": "yes"}', "true or false"),
+    ):
         with pytest.raises(VerifierParseError, match=msg):
             parse_verifier_json(text)
 
@@ -243,8 +330,14 @@ def test_llm_verifier_uses_the_paper_prompt_and_its_errors_are_counted(tiny):
     assert v("Move to the Carrot", "Grasp the Carrot", obs, obs, info) is False
     assert "precision-oriented robot inspector" in seen[0][0] and "Grasp the Carrot" in seen[0][0] and seen[0][1] == 2
     model, processor = tiny
-    pol = HierarchicalPolicy(model, processor, constrained=True, verifier=LLMVerifier(lambda p, i: "I think so"), max_attempts=2,
-                             max_new_tokens={"motion": 8})
+    pol = HierarchicalPolicy(
+        model,
+        processor,
+        constrained=True,
+        verifier=LLMVerifier(lambda p, i: "I think so"),
+        max_attempts=2,
+        max_new_tokens={"motion": 8},
+    )
     env2, obs2, info2 = _env(max_steps=8)
     log = pol.run_episode(env2, obs2, info2, seed=0)
     assert log.cycles and all(c.verified is None and c.error.startswith("verifier:") for c in log.cycles)
@@ -274,13 +367,25 @@ def test_a_model_policy_fingerprint_follows_its_weights_and_settings(tiny, tmp_p
 
     import torch
 
-    from vlm2vla_lab.evaluate import policy_fingerprint, run_suite
+    from vlm2vla_lab.evaluation.closed_loop import policy_fingerprint, run_suite
 
     model, processor = tiny
     first = HierarchicalPolicy(model, processor, constrained=True, verifier=OracleVerifier(), name="p")
-    assert policy_fingerprint(first) == first.fingerprint == HierarchicalPolicy(model, processor, constrained=True, verifier=OracleVerifier(), name="p").fingerprint
-    assert HierarchicalPolicy(model, processor, constrained=False, verifier=OracleVerifier(), name="p").fingerprint != first.fingerprint
-    assert HierarchicalPolicy(model, processor, constrained=True, verifier=ModelVerifier(model, processor), name="p").fingerprint != first.fingerprint
+    assert (
+        policy_fingerprint(first)
+        == first.fingerprint
+        == HierarchicalPolicy(model, processor, constrained=True, verifier=OracleVerifier(), name="p").fingerprint
+    )
+    assert (
+        HierarchicalPolicy(model, processor, constrained=False, verifier=OracleVerifier(), name="p").fingerprint
+        != first.fingerprint
+    )
+    assert (
+        HierarchicalPolicy(
+            model, processor, constrained=True, verifier=ModelVerifier(model, processor), name="p"
+        ).fingerprint
+        != first.fingerprint
+    )
     other = copy.deepcopy(model)
     with torch.no_grad():
         next(other.parameters()).add_(1e-3)  # another model: the same settings, other weights
@@ -292,10 +397,13 @@ def test_a_model_policy_fingerprint_follows_its_weights_and_settings(tiny, tmp_p
     assert list(rows.fingerprint) == [first.fingerprint]
     run_suite({"p": changed}, ["pick_up_carrot"], trials=1, out=out, image_size=16, max_steps=3, progress=False)
     cached = [json.loads(line) for line in out.read_text().splitlines()]
-    assert [r["fingerprint"] for r in cached] == [changed.fingerprint]  # run again for the other model, the stale row dropped
+    assert [r["fingerprint"] for r in cached] == [
+        changed.fingerprint
+    ]  # run again for the other model, the stale row dropped
 
 
 # --- lockstep (batched) evaluation -----------------------------------------------------------------
+
 
 def _comparable(df):
     keep = ["task", "seed", "trial", "success", "score", "steps", "cycles", "retries", "fallbacks", "subtask_retries"]
@@ -307,14 +415,22 @@ def _comparable(df):
 
 @pytest.mark.parametrize("kind", ["hierarchical", "reactive", "tokens"])
 def test_lockstep_episodes_under_greedy_decoding_are_the_one_at_a_time_episodes(tiny, codec, kind):
-    from vlm2vla_lab.evaluate import run_suite
+    from vlm2vla_lab.evaluation.closed_loop import run_suite
 
     model, processor = tiny
     if kind == "reactive":
         pol = ReactivePolicy(model, processor, sampling=GREEDY, constrained=True)
     else:
-        pol = HierarchicalPolicy(model, processor, sampling=GREEDY, verifier=OracleVerifier(), constrained=True, max_new_tokens={"motion": 12},
-                                 representation="tokens" if kind == "tokens" else "language", codec=codec if kind == "tokens" else None)
+        pol = HierarchicalPolicy(
+            model,
+            processor,
+            sampling=GREEDY,
+            verifier=OracleVerifier(),
+            constrained=True,
+            max_new_tokens={"motion": 12},
+            representation="tokens" if kind == "tokens" else "language",
+            codec=codec if kind == "tokens" else None,
+        )
     tasks = ["pick_up_carrot", "pick_up_carrot_multilingual", "item_above_picture"]
     one = run_suite({"p": pol}, tasks, trials=1, seed=3, max_steps=10, progress=False)
     batched = run_suite({"p": pol}, tasks, trials=1, seed=3, max_steps=10, progress=False, batch_size=4)
@@ -324,23 +440,55 @@ def test_lockstep_episodes_under_greedy_decoding_are_the_one_at_a_time_episodes(
 
 
 def test_lockstep_sampled_episodes_are_complete_and_seeded(tiny):
-    from vlm2vla_lab.evaluate import run_suite
+    from vlm2vla_lab.evaluation.closed_loop import run_suite
 
     model, processor = tiny
-    pol = HierarchicalPolicy(model, processor, sampling=PAPER_SAMPLING, verifier=OracleVerifier(), constrained=True, max_new_tokens={"motion": 12})
-    a = run_suite({"p": pol}, ["pick_up_carrot", "item_above_picture"], trials=2, seed=0, max_steps=8, progress=False, batch_size=4)
-    b = run_suite({"p": pol}, ["pick_up_carrot", "item_above_picture"], trials=2, seed=0, max_steps=8, progress=False, batch_size=4)
+    pol = HierarchicalPolicy(
+        model,
+        processor,
+        sampling=PAPER_SAMPLING,
+        verifier=OracleVerifier(),
+        constrained=True,
+        max_new_tokens={"motion": 12},
+    )
+    a = run_suite(
+        {"p": pol},
+        ["pick_up_carrot", "item_above_picture"],
+        trials=2,
+        seed=0,
+        max_steps=8,
+        progress=False,
+        batch_size=4,
+    )
+    b = run_suite(
+        {"p": pol},
+        ["pick_up_carrot", "item_above_picture"],
+        trials=2,
+        seed=0,
+        max_steps=8,
+        progress=False,
+        batch_size=4,
+    )
     assert _comparable(a) == _comparable(b)  # the same seeds, the same batches: the same episodes
     assert a["steps"].between(1, 8).all() and (a["fallbacks"] == 0).all() and a["cycles"].min() >= 1
     assert all(parse_subtasks(p) for p in a["plan_text"])
 
 
 def test_lockstep_runs_policies_that_do_not_generate_and_refuses_workers(tiny):
-    from vlm2vla_lab.evaluate import run_suite
-    from vlm2vla_lab.policy import GenRequest
+    from vlm2vla_lab.evaluation.closed_loop import run_suite
+    from vlm2vla_lab.policy.policies import GenRequest
 
-    one = run_suite({"expert": ExpertPolicy(), "random": RandomPolicy()}, ["pick_up_carrot"], trials=3, seed=0, progress=False)
-    batched = run_suite({"expert": ExpertPolicy(), "random": RandomPolicy()}, ["pick_up_carrot"], trials=3, seed=0, progress=False, batch_size=3)
+    one = run_suite(
+        {"expert": ExpertPolicy(), "random": RandomPolicy()}, ["pick_up_carrot"], trials=3, seed=0, progress=False
+    )
+    batched = run_suite(
+        {"expert": ExpertPolicy(), "random": RandomPolicy()},
+        ["pick_up_carrot"],
+        trials=3,
+        seed=0,
+        progress=False,
+        batch_size=3,
+    )
     assert list(one["success"]) == list(batched["success"]) == [True] * 3 + [False] * 3
     assert list(one["steps"]) == list(batched["steps"])
     with pytest.raises(ValueError, match="workers=1"):
@@ -356,26 +504,30 @@ def test_lockstep_runs_policies_that_do_not_generate_and_refuses_workers(tiny):
 def test_batched_generation_of_a_smolvlm_is_its_one_at_a_time_generation(tiny_smolvlm_dir):
     """The real checkpoints' path: a tiny random SmolVLM (Idefics3), whose tokenizer pads on the right
     by default, generates greedily in one left-padded batch what it generates one prompt at a time."""
-    from vlm2vla_lab.models import load, tokenizer_of
-    from vlm2vla_lab.policy import Generator, GenRequest
+    from vlm2vla_lab.models.loader import load, tokenizer_of
+    from vlm2vla_lab.policy.policies import Generator, GenRequest
 
     model, processor = load(str(tiny_smolvlm_dir))
     tokenizer_of(processor).padding_side = "right"
     gen = Generator(model, processor)
     rng = np.random.default_rng(0)
-    reqs = [GenRequest(text, (rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),), 0.0, 1.0, k, 6)
-            for k, text in enumerate(["what colour is the carrot", "hello", "what is the world hello colour carrot"])]
+    reqs = [
+        GenRequest(text, (rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),), 0.0, 1.0, k, 6)
+        for k, text in enumerate(["what colour is the carrot", "hello", "what is the world hello colour carrot"])
+    ]
     assert gen.batch(reqs) == [gen.request(r) for r in reqs]
     assert tokenizer_of(processor).padding_side == "right"  # restored
 
 
 def test_lockstep_keeps_at_most_its_width_of_episodes_open_and_refills(tiny, monkeypatch):
-    from vlm2vla_lab import evaluate
+    from vlm2vla_lab.evaluation import closed_loop
 
     model, processor = tiny
-    pol = HierarchicalPolicy(model, processor, sampling=GREEDY, verifier=OracleVerifier(), constrained=True, max_new_tokens={"motion": 8})
+    pol = HierarchicalPolicy(
+        model, processor, sampling=GREEDY, verifier=OracleVerifier(), constrained=True, max_new_tokens={"motion": 8}
+    )
     opened, open_now, most = [], [0], [0]
-    real = evaluate._open_episode
+    real = closed_loop._open_episode
 
     def counting(*a, **k):
         env, obs, info = real(*a, **k)
@@ -386,12 +538,13 @@ def test_lockstep_keeps_at_most_its_width_of_episodes_open_and_refills(tiny, mon
         def closing():
             open_now[0] -= 1
             close()
+
         env.close = closing
         opened.append(a[2])
         return env, obs, info
 
-    monkeypatch.setattr(evaluate, "_open_episode", counting)
+    monkeypatch.setattr(closed_loop, "_open_episode", counting)
     jobs = [("pick_up_carrot", i, 40 + i) for i in range(5)]
-    rows = list(evaluate.run_lockstep(pol, jobs, max_steps=3 + 0, width=2))
+    rows = list(closed_loop.run_lockstep(pol, jobs, max_steps=3 + 0, width=2))
     assert sorted(r["seed"] for r in rows) == [40, 41, 42, 43, 44] and most[0] == 2 and open_now[0] == 0
     assert opened == [40, 41, 42, 43, 44]

@@ -1,4 +1,5 @@
 """Pretraining: batches match the processor, a tiny run learns, interrupted runs resume exactly."""
+
 import dataclasses
 import json
 
@@ -6,11 +7,19 @@ import numpy as np
 import pytest
 import torch
 
-from vlm2vla_lab.models import chat_prompt, load
-from vlm2vla_lab.pretrain import PRESETS, QADataset, pretrain, read_metrics
-from vlm2vla_lab.world import corpus_items
+from vlm2vla_lab.models.loader import chat_prompt, load
+from vlm2vla_lab.models.pretrain import PRESETS, QADataset, pretrain, read_metrics
+from vlm2vla_lab.models.world import corpus_items
 
-TINY = dict(hidden_size=64, intermediate_size=128, head_dim=16, num_hidden_layers=2, vision_hidden_size=32, vision_layers=1, vision_intermediate_size=64)
+TINY = dict(
+    hidden_size=64,
+    intermediate_size=128,
+    head_dim=16,
+    num_hidden_layers=2,
+    vision_hidden_size=32,
+    vision_layers=1,
+    vision_intermediate_size=64,
+)
 
 
 def test_batches_are_what_the_processor_makes():
@@ -20,7 +29,11 @@ def test_batches_are_what_the_processor_makes():
     items = corpus_items(2, image_size=64)
     data = QADataset(items, processor)
     batch = data.batch([0, 1])
-    ref = processor(text=[chat_prompt(processor, items[0]["question"], 1)], images=[[Image.fromarray(items[0]["image"])]], return_tensors="pt")
+    ref = processor(
+        text=[chat_prompt(processor, items[0]["question"], 1)],
+        images=[[Image.fromarray(items[0]["image"])]],
+        return_tensors="pt",
+    )
     n = ref["input_ids"].shape[1]
     assert torch.equal(ref["input_ids"][0], batch["input_ids"][0, :n])
     assert torch.allclose(ref["pixel_values"][0], batch["pixel_values"][0], atol=1e-6)
@@ -35,7 +48,9 @@ def _cfg(tmp_path, **kw):
 
 
 def test_a_tiny_pretraining_learns(tmp_path):
-    cfg = _cfg(tmp_path, steps=80, n_scenes=40, batch_size=16, eval_every=80, checkpoint_every=80, log_every=10, eval_items=70)
+    cfg = _cfg(
+        tmp_path, steps=80, n_scenes=40, batch_size=16, eval_every=80, checkpoint_every=80, log_every=10, eval_items=70
+    )
     run = pretrain(cfg, seed=0, progress=False)
     train, ev = read_metrics(run)
     assert train.loss.iloc[-1] < 0.5 * train.loss.iloc[0], train.loss.tolist()
@@ -68,10 +83,10 @@ def test_same_seed_same_run(tmp_path):
 
 
 def test_token_targets_mark_each_visible_object_and_its_colour():
-    from vlm2vla_lab.pretrain import VisionTargets
+    from vlm2vla_lab.models.pretrain import VisionTargets
+    from vlm2vla_lab.models.world import render_scenes, token_targets
     from vlm2vla_lab.sim.env import SEGMENT_CLASSES
     from vlm2vla_lab.sim.scene import COLOUR_RGBA
-    from vlm2vla_lab.world import render_scenes, token_targets
 
     n_cls = len(SEGMENT_CLASSES) - 1
     for sc in render_scenes(range(6), 64, labels=True):
@@ -90,9 +105,9 @@ def test_token_targets_mark_each_visible_object_and_its_colour():
 
 
 def test_vision_stage_learns_the_dense_targets():
-    from vlm2vla_lab.models import MicroConfig, build_micro
-    from vlm2vla_lab.pretrain import VisionTargets, pretrain_vision, vision_head, vision_metrics
-    from vlm2vla_lab.world import BENCH_SEED_OFFSET, render_scenes
+    from vlm2vla_lab.models.micro import MicroConfig, build_micro
+    from vlm2vla_lab.models.pretrain import VisionTargets, pretrain_vision, vision_head, vision_metrics
+    from vlm2vla_lab.models.world import BENCH_SEED_OFFSET, render_scenes
 
     _, proc = load("micro-untrained")
     model, _ = build_micro(proc.tokenizer, MicroConfig(**TINY), 0)
@@ -101,7 +116,9 @@ def test_vision_stage_learns_the_dense_targets():
     torch.manual_seed(0)
     before = vision_metrics(model, vision_head(model), held)
     log = []
-    head = pretrain_vision(model, train, 150, batch_size=32, lr=3e-3, heldout=held, eval_every=150, log=log.append, progress=False)
+    head = pretrain_vision(
+        model, train, 150, batch_size=32, lr=3e-3, heldout=held, eval_every=150, log=log.append, progress=False
+    )
     after = vision_metrics(model, head, held)
     losses = [r["loss"] for r in log if r["event"] == "vision_train"]
     assert losses[-1] < 0.5 * losses[0], losses
@@ -113,9 +130,9 @@ def test_vision_stage_learns_the_dense_targets():
 
 
 def test_fine_targets_say_where_in_the_cell_each_class_is():
-    from vlm2vla_lab.pretrain import VisionTargets
+    from vlm2vla_lab.models.pretrain import VisionTargets
+    from vlm2vla_lab.models.world import fine_token_targets, render_scenes, token_targets
     from vlm2vla_lab.sim.env import SEGMENT_CLASSES
-    from vlm2vla_lab.world import fine_token_targets, render_scenes, token_targets
 
     n_cls = len(SEGMENT_CLASSES) - 1
     scenes = render_scenes(range(4), 64, labels=True)
@@ -127,18 +144,18 @@ def test_fine_targets_say_where_in_the_cell_each_class_is():
         rows, cols = np.nonzero(sc.labels == g)
         # the gripper's lowest-rightmost pixel block: its token and sub-cell (4 px each) must be on
         r, c = rows[np.argmax(rows * 64 + cols)], cols[np.argmax(rows * 64 + cols)]
-        if ((sc.labels[r // 4 * 4:r // 4 * 4 + 4, c // 4 * 4:c // 4 * 4 + 4]) == g).sum() >= 2:
+        if ((sc.labels[r // 4 * 4 : r // 4 * 4 + 4, c // 4 * 4 : c // 4 * 4 + 4]) == g).sum() >= 2:
             assert fine[(r // 16) * 4 + c // 16, (r % 16 // 4) * 4 + c % 16 // 4, g - 1] == 1
     data = VisionTargets(scenes, 4, sub=4)
     assert data.targets.shape == (4, 16, data.n_coarse + 16 * n_cls)
-    assert np.array_equal(data.targets[:, :, :data.n_coarse], VisionTargets(scenes, 4).targets)
+    assert np.array_equal(data.targets[:, :, : data.n_coarse], VisionTargets(scenes, 4).targets)
     with pytest.raises(ValueError, match="labels=True"):
         fine_token_targets(render_scenes([0], 32)[0], 4, 4)
 
 
 def test_sincos_positions_start_every_patch_apart():
-    from vlm2vla_lab.models import MicroConfig, build_micro
-    from vlm2vla_lab.pretrain import init_vision_positions, sincos2d_positions
+    from vlm2vla_lab.models.micro import MicroConfig, build_micro
+    from vlm2vla_lab.models.pretrain import init_vision_positions, sincos2d_positions
 
     table = sincos2d_positions(8, 128)
     assert table.shape == (64, 128)
@@ -162,33 +179,52 @@ def test_sincos_positions_start_every_patch_apart():
 
 
 def test_vision_loss_weighs_coarse_and_fine_targets_apart():
-    from vlm2vla_lab.pretrain import vision_loss
+    from vlm2vla_lab.models.pretrain import vision_loss
 
     bce = torch.nn.functional.binary_cross_entropy_with_logits
     logits, targets = torch.randn(2, 16, 30), (torch.rand(2, 16, 30) > 0.5).float()
-    assert torch.allclose(vision_loss(logits[..., :10], targets[..., :10], 10), bce(logits[..., :10], targets[..., :10]))
-    assert torch.allclose(vision_loss(logits, targets, 10), bce(logits[..., :10], targets[..., :10]) + bce(logits[..., 10:], targets[..., 10:]))
+    assert torch.allclose(
+        vision_loss(logits[..., :10], targets[..., :10], 10), bce(logits[..., :10], targets[..., :10])
+    )
+    assert torch.allclose(
+        vision_loss(logits, targets, 10),
+        bce(logits[..., :10], targets[..., :10]) + bce(logits[..., 10:], targets[..., 10:]),
+    )
 
 
 def test_curriculum_pools_sample_only_the_phase_families():
-    from vlm2vla_lab.pretrain import _phase_pools
+    from vlm2vla_lab.models.pretrain import phase_pools
 
     _, processor = load("micro-untrained")
     data = QADataset(corpus_items(30, image_size=16), processor)
-    cfg = dataclasses.replace(PRESETS["quick"], phases=((10, ("presence",)), (20, ("presence", "left_of"))), family_weights={"presence": 3.0})
-    pools = _phase_pools(cfg, data)
+    cfg = dataclasses.replace(
+        PRESETS["quick"], phases=((10, ("presence",)), (20, ("presence", "left_of"))), family_weights={"presence": 3.0}
+    )
+    pools = phase_pools(cfg, data)
     assert [u for u, _ in pools] == [10, 20, float("inf")]
     fam = np.array(data.family)
     assert set(fam[pools[0][1][0]]) == {"presence"} and set(fam[pools[1][1][0]]) == {"presence", "left_of"}
     idx, p = pools[2][1]
-    assert len(idx) == len(data) and np.isclose(p.sum(), 1) and np.isclose(p[fam == "presence"][0], 3 * p[fam != "presence"][0])
+    assert (
+        len(idx) == len(data)
+        and np.isclose(p.sum(), 1)
+        and np.isclose(p[fam == "presence"][0], 3 * p[fam != "presence"][0])
+    )
     with pytest.raises(ValueError, match="no pretraining items"):
-        _phase_pools(dataclasses.replace(cfg, phases=((5, ("colour_of_the_sky",)),)), data)
+        phase_pools(dataclasses.replace(cfg, phases=((5, ("colour_of_the_sky",)),)), data)
 
 
 def test_staged_pretraining_logs_stage_one_and_resumes_exactly(tmp_path):
-    cfg = dict(steps=8, checkpoint_every=4, eval_every=100, log_every=4, vision_steps=4, vision_batch_size=8,
-               phases=((4, ("presence",)),), freeze_vision_steps=8)
+    cfg = dict(
+        steps=8,
+        checkpoint_every=4,
+        eval_every=100,
+        log_every=4,
+        vision_steps=4,
+        vision_batch_size=8,
+        phases=((4, ("presence",)),),
+        freeze_vision_steps=8,
+    )
     whole = pretrain(_cfg(tmp_path / "a", **cfg), seed=3, progress=False)
     pieces = _cfg(tmp_path / "b", **cfg)
     pretrain(pieces, seed=3, progress=False, stop_at=4)
@@ -200,12 +236,22 @@ def test_staged_pretraining_logs_stage_one_and_resumes_exactly(tmp_path):
     assert np.allclose(a.loss, b.loss, rtol=1e-5) and a.vision_frozen.all()
 
 
-
 def test_stage_one_on_its_own_continuous_scenes_with_fine_targets(tmp_path):
-    from vlm2vla_lab.pretrain import sincos2d_positions
+    from vlm2vla_lab.models.pretrain import sincos2d_positions
 
-    cfg = dict(steps=4, checkpoint_every=4, eval_every=100, log_every=4, vision_steps=3, vision_batch_size=4, freeze_vision_steps=4,
-               vision_position_init="sincos2d", vision_sub_cells=4, vision_scenes=12, vision_jitter=0.05)
+    cfg = dict(
+        steps=4,
+        checkpoint_every=4,
+        eval_every=100,
+        log_every=4,
+        vision_steps=3,
+        vision_batch_size=4,
+        freeze_vision_steps=4,
+        vision_position_init="sincos2d",
+        vision_sub_cells=4,
+        vision_scenes=12,
+        vision_jitter=0.05,
+    )
     run = pretrain(_cfg(tmp_path, **cfg), seed=1, progress=False)
     state = torch.load(run / "vision_stage.pt", weights_only=False)
     pos = state["model"]["model.vision_tower.embeddings.position_embedding.weight"]
@@ -215,12 +261,14 @@ def test_stage_one_on_its_own_continuous_scenes_with_fine_targets(tmp_path):
     from vlm2vla_lab.sim.scene import COLOUR_RGBA
 
     n_coarse = len(SEGMENT_CLASSES) - 1 + len(COLOUR_RGBA)
-    assert state["head"]["weight"].shape[0] == n_coarse + 16 * (len(SEGMENT_CLASSES) - 1)  # the head predicts the fine targets too
+    assert state["head"]["weight"].shape[0] == n_coarse + 16 * (
+        len(SEGMENT_CLASSES) - 1
+    )  # the head predicts the fine targets too
     assert (run / "final" / "config.json").exists()
 
 
 def test_question_scenes_keep_their_cells_and_vision_scenes_cover_the_counter():
-    from vlm2vla_lab.world import RandomScene
+    from vlm2vla_lab.models.world import RandomScene
 
     def offsets(jitter):
         task, rng, out = RandomScene(jitter), np.random.default_rng(0), []
@@ -235,7 +283,9 @@ def test_question_scenes_keep_their_cells_and_vision_scenes_cover_the_counter():
 
     assert offsets(0.012).max() <= 0.0121
     wide = offsets(0.05)
-    assert 0.0121 < wide.max() <= 0.0501 and np.mean(wide > 0.025) > 0.3  # anywhere between the cells, not only near them
+    assert (
+        0.0121 < wide.max() <= 0.0501 and np.mean(wide > 0.025) > 0.3
+    )  # anywhere between the cells, not only near them
     # the default reproduces the question scenes exactly (MiniBench is generated from them)
     a, b = RandomScene().sample(np.random.default_rng(5), 0), RandomScene(0.012).sample(np.random.default_rng(5), 0)
     assert a.layout == b.layout
@@ -256,33 +306,44 @@ def test_tune_steps_extend_a_finished_run_with_the_tower_training(tmp_path):
 
 
 def test_extra_text_items_never_hold_a_minibench_number_question():
-    from vlm2vla_lab.pretrain import pretraining_items
-    from vlm2vla_lab.vqa import load_benchmark
-    from vlm2vla_lab.world import SKILL_FAMILIES, render_scenes, text_items
+    from vlm2vla_lab.models.minibench import load_benchmark
+    from vlm2vla_lab.models.pretrain import pretraining_items
+    from vlm2vla_lab.models.world import SKILL_FAMILIES, render_scenes, text_items
 
     bench = load_benchmark()
     held_out = {q for q, f in zip(bench["question"], bench["family"]) if f in SKILL_FAMILIES}
     assert len(held_out) >= 20
     scenes = render_scenes(range(40), 16)
     extra = text_items(3000, scenes, seed=1)
-    assert len(extra) == 3000 and {it["family"] for it in extra} == {"larger", "magnitude", "direction", "name", "instruction"}
+    assert len(extra) == 3000 and {it["family"] for it in extra} == {
+        "larger",
+        "magnitude",
+        "direction",
+        "name",
+        "instruction",
+    }
     assert any(it["question"] in held_out for it in extra)  # without the filter the pool does hit the benchmark
     clean = text_items(3000, scenes, seed=1, exclude=held_out)
     assert len(clean) == 3000 and not any(it["question"] in held_out for it in clean)
-    assert [it["question"] for it in clean] == [it["question"] for it in text_items(3000, scenes, seed=1, exclude=held_out)]
+    assert [it["question"] for it in clean] == [
+        it["question"] for it in text_items(3000, scenes, seed=1, exclude=held_out)
+    ]
     assert clean[41]["scene_seed"] == 1 and clean[41]["image"] is scenes[1].image
     cfg = dataclasses.replace(PRESETS["quick"], n_scenes=40, text_items=500)
     items = pretraining_items(cfg, scenes, 16)
     plain = corpus_items(40, image_size=16, scenes=scenes)
-    assert len(items) == len([it for it in plain if it["question"] not in held_out or it["family"] not in SKILL_FAMILIES]) + 500
+    assert (
+        len(items)
+        == len([it for it in plain if it["question"] not in held_out or it["family"] not in SKILL_FAMILIES]) + 500
+    )
     assert not any(it["family"] in SKILL_FAMILIES and it["question"] in held_out for it in items)
     with pytest.raises(ValueError, match="at least one scene"):
         text_items(5, [])
 
 
 def test_localise_preset_is_the_shipped_recipe_with_the_probed_tower():
-    from vlm2vla_lab.models import MicroConfig, build_micro
-    from vlm2vla_lab.pretrain import init_vision_positions
+    from vlm2vla_lab.models.micro import MicroConfig, build_micro
+    from vlm2vla_lab.models.pretrain import init_vision_positions
 
     paper, loc = PRESETS["paper"], PRESETS["localise"]
     changed = {k for k in dataclasses.asdict(paper) if getattr(paper, k) != getattr(loc, k)}
@@ -297,6 +358,6 @@ def test_localise_preset_is_the_shipped_recipe_with_the_probed_tower():
 
 
 def test_the_cli_offers_every_pretraining_preset():
-    from vlm2vla_lab.cli import _PRETRAIN_PRESETS
+    from vlm2vla_lab.cli import PRETRAIN_PRESETS
 
-    assert set(_PRETRAIN_PRESETS) == set(PRESETS)  # the CLI keeps its list static so that --help stays fast
+    assert set(PRETRAIN_PRESETS) == set(PRESETS)  # the CLI keeps its list static so that --help stays fast

@@ -1,4 +1,5 @@
 """Project hygiene: clean notebooks, environment.yml in sync, README quick start, CLI, CI entry point."""
+
 import json
 import os
 import re
@@ -34,7 +35,9 @@ def test_notebooks_have_title_goal_expected_result_and_config_cell():
         first = "".join(cells[0]["source"])
         assert first.startswith("# "), f"{path.name}: first cell must be the title"
         assert "Expected result and runtime" in first, f"{path.name}: say the expected result and runtime"
-        assert any("".join(c["source"]).startswith("# CONFIG") for c in cells if c["cell_type"] == "code"), f"{path.name}: needs a CONFIG cell"
+        assert any("".join(c["source"]).startswith("# CONFIG") for c in cells if c["cell_type"] == "code"), (
+            f"{path.name}: needs a CONFIG cell"
+        )
 
 
 def test_each_notebook_has_one_papermill_parameters_cell_of_inputs_only():
@@ -50,9 +53,13 @@ def test_each_notebook_has_one_papermill_parameters_cell_of_inputs_only():
         names = [t.id for node in tree.body if isinstance(node, ast.Assign) for t in node.targets]
         assert names[:2] == ["PRESET", "SEED"], f"{path.name}: the parameters cell assigns {names}"
         for node in tree.body:
-            assert isinstance(node, (ast.Assign, ast.ImportFrom, ast.Import)), f"{path.name}: the parameters cell only assigns inputs"
+            assert isinstance(node, (ast.Assign, ast.ImportFrom, ast.Import)), (
+                f"{path.name}: the parameters cell only assigns inputs"
+            )
             if isinstance(node, ast.Assign) and node.targets[0].id != "PRESET":
-                assert isinstance(node.value, ast.Constant), f"{path.name}: {node.targets[0].id} is derived; move it below the parameters cell"
+                assert isinstance(node.value, ast.Constant), (
+                    f"{path.name}: {node.targets[0].id} is derived; move it below the parameters cell"
+                )
 
 
 @pytest.mark.notebook
@@ -64,12 +71,20 @@ def test_papermill_sets_a_notebooks_preset_and_seed(tmp_path, monkeypatch):
     monkeypatch.setenv("VLM2VLA_FIGURES_DIR", str(tmp_path / "figures"))
     monkeypatch.setenv("VLM2VLA_PRESET", "teach")  # papermill's value must win over the environment's
     out = tmp_path / "02.ipynb"
-    papermill.execute_notebook(str(ROOT / "notebooks" / "02_relabeling_walkthrough.ipynb"), str(out), parameters={"PRESET": "quick", "SEED": 1},
-                               cwd=str(ROOT / "notebooks"), kernel_name="python3", progress_bar=False)
+    papermill.execute_notebook(
+        str(ROOT / "notebooks" / "02_relabeling_walkthrough.ipynb"),
+        str(out),
+        parameters={"PRESET": "quick", "SEED": 1},
+        cwd=str(ROOT / "notebooks"),
+        kernel_name="python3",
+        progress_bar=False,
+    )
     cells = json.loads(out.read_text())["cells"]
     injected = [c for c in cells if "injected-parameters" in c["metadata"].get("tags", [])]
-    assert len(injected) == 1 and "PRESET = \"quick\"" in "".join(injected[0]["source"])
-    text = "".join("".join(o.get("text", "")) for c in cells for o in c.get("outputs", []) if o.get("output_type") == "stream")
+    assert len(injected) == 1 and 'PRESET = "quick"' in "".join(injected[0]["source"])
+    text = "".join(
+        "".join(o.get("text", "")) for c in cells for o in c.get("outputs", []) if o.get("output_type") == "stream"
+    )
     assert "over 20 trajectories" in text  # the quick preset's N_SCORED
     scores = pd.read_csv(tmp_path / "figures" / "data" / "02_segmentation_scores.csv")
     assert len(scores) == 20
@@ -87,7 +102,9 @@ def _environment_yml():
 def test_environment_yml_installs_the_tested_versions_of_pyproject_dependencies():
     """environment.yml is what ``make constraints`` writes: every direct dependency of [all] at its pin."""
     env_yml = _environment_yml()
-    assert (ROOT / "environment.yml").read_text() == env_yml.render(), "environment.yml is out of date: run make constraints"
+    assert (ROOT / "environment.yml").read_text() == env_yml.render(), (
+        "environment.yml is out of date: run make constraints"
+    )
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     wanted = {_name(r) for r in project["dependencies"]}
     for group in ("sim", "train", "eval", "llm", "notebooks", "dev"):
@@ -100,29 +117,44 @@ def test_environment_yml_installs_the_tested_versions_of_pyproject_dependencies(
     assert all(pins[n].split("+")[0] == v for n, v in have.items()), "environment.yml and the constraints disagree"
     # the step pip cannot express in a conda file is the Makefile's own
     makefile = (ROOT / "Makefile").read_text()
-    assert f"--no-deps {' '.join(env_yml.NO_DEPS)}" in makefile and f"--no-deps {' '.join(env_yml.NO_DEPS)}" in (ROOT / "environment.yml").read_text()
+    assert (
+        f"--no-deps {' '.join(env_yml.NO_DEPS)}" in makefile
+        and f"--no-deps {' '.join(env_yml.NO_DEPS)}" in (ROOT / "environment.yml").read_text()
+    )
 
 
 def test_constraints_are_a_lock_with_a_reason_for_every_pin_within_pyprojects_floors():
     from packaging.requirements import Requirement
     from packaging.version import Version
 
-    lines = [line for line in (ROOT / "requirements" / "constraints.txt").read_text().splitlines() if line and not line.startswith("#")]
-    assert "make constraints" in (ROOT / "requirements" / "constraints.txt").read_text()  # generated, not frozen by hand
+    lines = [
+        line
+        for line in (ROOT / "requirements" / "constraints.txt").read_text().splitlines()
+        if line and not line.startswith("#")
+    ]
+    assert (
+        "make constraints" in (ROOT / "requirements" / "constraints.txt").read_text()
+    )  # generated, not frozen by hand
     assert all("# via" in line for line in lines), [line for line in lines if "# via" not in line][:3]
     pins = _environment_yml().pins()
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     reqs = [Requirement(r) for r in project["dependencies"]]
-    reqs += [Requirement(r) for g, rs in project["optional-dependencies"].items() if g not in ("all", "gpu") for r in rs]
+    reqs += [
+        Requirement(r) for g, rs in project["optional-dependencies"].items() if g not in ("all", "gpu") for r in rs
+    ]
     for req in reqs:
         assert Version(pins[_name(req.name)]) in req.specifier, f"{req} but {pins[_name(req.name)]} is pinned"
     assert project["requires-python"] == ">=3.11"
-    assert "jsonschema" not in {_name(r) for g in project["optional-dependencies"].values() for r in g}  # never imported by the code
+    assert "jsonschema" not in {
+        _name(r) for g in project["optional-dependencies"].values() for r in g
+    }  # never imported by the code
     assert any(_name(r) == "deepspeed" for r in project["optional-dependencies"]["gpu"])
 
 
 def test_constraints_pin_torch_and_exclude_torchvision():
-    lines = [line.split("#")[0].strip() for line in (ROOT / "requirements" / "constraints.txt").read_text().splitlines()]
+    lines = [
+        line.split("#")[0].strip() for line in (ROOT / "requirements" / "constraints.txt").read_text().splitlines()
+    ]
     assert any(line.startswith("torch==2.13.0") for line in lines)
     assert not any(line.lower().startswith("torchvision") for line in lines)
     import torch
@@ -136,7 +168,9 @@ def test_readme_quick_start_is_exactly_the_two_commands():
     readme = (ROOT / "README.md").read_text()
     quick = readme.split("## Quick start", 1)[1].split("\n## ", 1)[0]
     blocks = re.findall(r"```(?:bash|sh)?\n(.*?)```", quick, re.S)
-    commands = [line.strip() for b in blocks for line in b.splitlines() if line.strip() and not line.strip().startswith("#")]
+    commands = [
+        line.strip() for b in blocks for line in b.splitlines() if line.strip() and not line.strip().startswith("#")
+    ]
     assert commands == ["make figures", "make test"]
 
 
@@ -146,7 +180,9 @@ def test_ci_runs_make_test():
 
 
 def test_cli_writes_samples_relabels_and_builds_sft(tmp_path):
-    run = lambda *args: subprocess.run([sys.executable, "-m", "vlm2vla_lab.cli", *map(str, args)], capture_output=True, text=True, check=True)
+    run = lambda *args: subprocess.run(
+        [sys.executable, "-m", "vlm2vla_lab.cli", *map(str, args)], capture_output=True, text=True, check=True
+    )
     out = run("samples", tmp_path / "t.parquet", "--n", "3", "--seed", "7", "--image-size", "16")
     assert "wrote 3 trajectories" in out.stdout
     out = run("relabel", tmp_path / "t.parquet", tmp_path / "dlan")
@@ -158,8 +194,23 @@ def test_cli_writes_samples_relabels_and_builds_sft(tmp_path):
     import datasets
 
     ds = datasets.load_dataset("parquet", data_files=str(tmp_path / "sft.parquet"), split="train")
-    assert ds.num_rows == n and "<unused6133>" in "".join(r[0]["content"][0]["text"] for r in ds.filter(lambda k: k == "action", input_columns="kind")["completion"])
-    bad = subprocess.run([sys.executable, "-m", "vlm2vla_lab.cli", "relabel", tmp_path / "t.parquet", tmp_path / "x", "--annotator", "bard"], capture_output=True, text=True)
+    assert ds.num_rows == n and "<unused6133>" in "".join(
+        r[0]["content"][0]["text"] for r in ds.filter(lambda k: k == "action", input_columns="kind")["completion"]
+    )
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlm2vla_lab.cli",
+            "relabel",
+            tmp_path / "t.parquet",
+            tmp_path / "x",
+            "--annotator",
+            "bard",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode != 0 and "unknown annotator" in bad.stderr
     out = run("demos", tmp_path / "demos", "--task", "pick_up_carrot", "--n", "2", "--image-size", "16")
     assert "1 shard(s)" in out.stdout
@@ -174,12 +225,28 @@ def test_no_file_over_20_mb_is_tracked():
 
 
 def test_the_pinned_stack_is_what_is_installed():
-    """make setup installs exactly the constraints' versions of the stack later issues build on."""
+    """make setup installs exactly the constraints' versions of the stack the code is tested with."""
     from importlib.metadata import version
 
     env_yml = _environment_yml()
-    pins = {**env_yml.pins(), **dict(r.split("==") for r in env_yml.NO_DEPS)}  # the --no-deps packages are pinned by the Makefile
-    for pkg in ("transformers", "trl", "peft", "datasets", "mujoco", "lmms-eval", "filelock", "accelerate", "jupyterlab", "ipywidgets", "papermill", "playwright"):
+    pins = {
+        **env_yml.pins(),
+        **dict(r.split("==") for r in env_yml.NO_DEPS),
+    }  # the --no-deps packages are pinned by the Makefile
+    for pkg in (
+        "transformers",
+        "trl",
+        "peft",
+        "datasets",
+        "mujoco",
+        "lmms-eval",
+        "filelock",
+        "accelerate",
+        "jupyterlab",
+        "ipywidgets",
+        "papermill",
+        "playwright",
+    ):
         assert version(pkg) == pins[pkg], pkg
     import lmms_eval.evaluator  # noqa: F401  (filelock 4.x would break this import)
     import mujoco
@@ -188,12 +255,18 @@ def test_the_pinned_stack_is_what_is_installed():
 
 
 def test_make_lab_opens_jupyterlab_on_the_notebooks_with_the_preset():
-    dry = subprocess.run(["make", "-n", "lab", "PRESET=quick"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    dry = subprocess.run(
+        ["make", "-n", "lab", "PRESET=quick"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout
     assert "VLM2VLA_PRESET=quick .venv/bin/jupyter lab --notebook-dir=notebooks" in dry
     assert ("--allow-root" in dry) == (os.getuid() == 0)  # Jupyter refuses root without it
-    dry = subprocess.run(["make", "-n", "lab", "JUPYTER_ARGS=--port 8899"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    dry = subprocess.run(
+        ["make", "-n", "lab", "JUPYTER_ARGS=--port 8899"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout
     assert "--port 8899" in dry and ("--allow-root" in dry) == (os.getuid() == 0)  # options of one's own keep it
-    out = subprocess.run([str(Path(sys.executable).parent / "jupyter"), "lab", "--version"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [str(Path(sys.executable).parent / "jupyter"), "lab", "--version"], capture_output=True, text=True, check=True
+    ).stdout
     assert out.strip().startswith("4.")
 
 
@@ -208,4 +281,6 @@ def test_gallery_thumbnails_link_to_their_full_figure_and_wide_ones_are_wider():
         assert f'<a href="{src}"><img src="{src}"' in readme, f"{src} is not a link to itself"
         im = Image.open(ROOT / src)
         if im.width / im.height >= 2.2 and not src.endswith(".gif"):
-            assert int(width) >= 400, f"{src} is {im.width / im.height:.1f} times as wide as high, shown {width} px wide"
+            assert int(width) >= 400, (
+                f"{src} is {im.width / im.height:.1f} times as wide as high, shown {width} px wide"
+            )

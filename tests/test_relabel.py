@@ -3,14 +3,23 @@ import json
 import numpy as np
 import pytest
 
-from vlm2vla_lab.annotation import AnnotationError, AnnotationMismatch, parse_annotation, validate_annotation
-from vlm2vla_lab.errors import UserInputError
-from vlm2vla_lab.paper_examples import OPEN_POT_ANNOTATION, OPEN_POT_INSTRUCTION
-from vlm2vla_lab.prompts import ANNOTATOR_PROMPT
-from vlm2vla_lab.relabel import (
-    annotator_settings, GoogleGenAIBackend, LLMAnnotator, RuleAnnotator, annotate_trajectory, annotator_prompt, boundary_f1, load_dlan, parse_instruction, relabel,
+from vlm2vla_lab.core.errors import UserInputError
+from vlm2vla_lab.core.paper_examples import OPEN_POT_ANNOTATION, OPEN_POT_INSTRUCTION
+from vlm2vla_lab.core.prompts import ANNOTATOR_PROMPT
+from vlm2vla_lab.data.annotation import AnnotationError, AnnotationMismatch, parse_annotation, validate_annotation
+from vlm2vla_lab.data.relabel import (
+    GoogleGenAIBackend,
+    LLMAnnotator,
+    RuleAnnotator,
+    annotate_trajectory,
+    annotator_prompt,
+    annotator_settings,
+    boundary_f1,
+    load_dlan,
+    parse_instruction,
+    relabel,
 )
-from vlm2vla_lab.synthetic import synthetic_trajectories, trajectory_from_steps
+from vlm2vla_lab.data.synthetic import synthetic_trajectories, trajectory_from_steps
 
 
 def pot_trajectory():
@@ -20,14 +29,23 @@ def pot_trajectory():
 
 # --- the paper's annotation example -----------------------------------------------------------
 
+
 def test_paper_annotation_example_parses_into_6_steps_and_29_actions():
     steps = parse_annotation(OPEN_POT_ANNOTATION)
     assert [s.step_description for s in steps] == [
-        "Move to Lid Handle", "Grasp Lid Handle", "Lift Lid", "Move Lid to Placement Spot & Lower", "Release Lid", "Retract",
+        "Move to Lid Handle",
+        "Grasp Lid Handle",
+        "Lift Lid",
+        "Move Lid to Placement Spot & Lower",
+        "Release Lid",
+        "Retract",
     ]
     assert [len(s.actions) for s in steps] == [9, 1, 7, 5, 1, 6]
     assert steps[1].actions == [[0.002, -0.007, -0.010, 0.0]]
-    assert steps[0].main_movements == "Primarily backward (-dx), right (-dy), and downward (-dz) movements. Gripper remains open (1)."
+    assert (
+        steps[0].main_movements
+        == "Primarily backward (-dx), right (-dy), and downward (-dz) movements. Gripper remains open (1)."
+    )
     assert "\n" not in steps[0].reasoning  # the paper's wrapped lines are joined
 
 
@@ -40,9 +58,13 @@ def test_paper_annotation_validates_against_a_trajectory_built_from_it():
 
 
 def test_prompt_format_with_lower_case_keys_in_a_code_fence():
-    text = "Here is my analysis.\n```json\n" + json.dumps(
-        [{"step_description": "Grasp the Pepper", "actions": [[0.01, 0.026, 0.002, 1.0], [0.003, 0.002, 0.001, 0]]}]
-    ) + "\n```\nDone."
+    text = (
+        "Here is my analysis.\n```json\n"
+        + json.dumps(
+            [{"step_description": "Grasp the Pepper", "actions": [[0.01, 0.026, 0.002, 1.0], [0.003, 0.002, 0.001, 0]]}]
+        )
+        + "\n```\nDone."
+    )
     steps = parse_annotation(text)
     assert steps[0].step_description == "Grasp the Pepper" and steps[0].reasoning == ""
     assert steps[0].actions[1] == [0.003, 0.002, 0.001, 0.0]
@@ -72,13 +94,16 @@ MALFORMED = [
     ("[]", "has no steps"),
     ('{"foo": 1}', "object with keys ['foo']"),
     ('"just a string"', "no JSON list"),
-    ('[1, 2]', "step 0 is a int"),
+    ("[1, 2]", "step 0 is a int"),
     ('[{"actions": [[0, 0, 0, 1]]}]', "step 0: field 'step_description' is missing"),
     ('[{"step_description": "", "actions": [[0, 0, 0, 1]]}]', "step 0: field 'step_description' is missing or empty"),
     ('[{"step_description": "Move"}]', "step 0 ('Move'): field 'actions' is missing"),
     ('[{"step_description": "Move", "actions": []}]', "field 'actions' must be a non-empty list"),
     ('[{"step_description": "Move", "actions": "[[0,0,0,1]]"}]', "field 'actions' must be a non-empty list"),
-    ('[{"step_description": "A", "actions": [[0,0,0,1]]}, {"step_description": "Lift", "actions": [[0, 0, 1]]}]', "step 1 ('Lift'): field 'actions' row 0"),
+    (
+        '[{"step_description": "A", "actions": [[0,0,0,1]]}, {"step_description": "Lift", "actions": [[0, 0, 1]]}]',
+        "step 1 ('Lift'): field 'actions' row 0",
+    ),
     ('[{"step_description": "Lift", "actions": [[0, 0, "up", 1]]}]', "row 0 value 2 is 'up'"),
     ('[{"step_description": "Lift", "actions": [[0, 0, true, 1]]}]', "row 0 value 2 is True"),
     ('[{"step_description": "Lift", "actions": [[0, 0, NaN, 1]]}]', "not a finite number"),
@@ -97,7 +122,10 @@ def test_validation_says_where_actions_differ():
     traj = pot_trajectory()
     steps = parse_annotation(OPEN_POT_ANNOTATION)
     steps[2].actions[3] = [0.5, 0.0, 0.0, 0.0]
-    with pytest.raises(AnnotationMismatch, match=r"step 2 \('Lift Lid'\) action 3 is \[0.5, 0.0, 0.0, 0.0\], but logged action 13 is \[-0.004, 0.0, 0.002, 0.0\]"):
+    with pytest.raises(
+        AnnotationMismatch,
+        match=r"step 2 \('Lift Lid'\) action 3 is \[0.5, 0.0, 0.0, 0.0\], but logged action 13 is \[-0.004, 0.0, 0.002, 0.0\]",
+    ):
         validate_annotation(steps, traj)
     steps = parse_annotation(OPEN_POT_ANNOTATION)[:-1]
     with pytest.raises(AnnotationMismatch, match="covers 23 of 29 logged actions; actions 23..28 are missing"):
@@ -117,6 +145,7 @@ def test_validation_compares_at_the_logs_precision():
 
 # --- the rule-based annotator ------------------------------------------------------------------
 
+
 def test_instruction_parsing():
     assert parse_instruction("put the carrot on the yellow plate") == ("carrot", "yellow plate")
     assert parse_instruction("Place the eggplant into the pan.") == ("eggplant", "pan")
@@ -135,9 +164,14 @@ def test_rule_annotator_recovers_the_ground_truth_segmentation():
         names.append([s.step_description for s in steps])
     assert np.mean(scores) > 0.9, np.mean(scores)  # measured: about 0.98 on these seeds
     place = next(n for n, t in zip(names, trajs) if t.metadata["target"] == "yellow plate")
-    assert place[0].startswith("Move") and "Grasp the" in place[place.index(next(x for x in place if x.startswith("Grasp")))]
+    assert (
+        place[0].startswith("Move")
+        and "Grasp the" in place[place.index(next(x for x in place if x.startswith("Grasp")))]
+    )
     assert place[-1] == "Retract" and any(x.startswith("Release the") for x in place)
-    assert any(x == f"Move the {trajs[names.index(place)].metadata['object'].title()} to the Yellow Plate" for x in place)
+    assert any(
+        x == f"Move the {trajs[names.index(place)].metadata['object'].title()} to the Yellow Plate" for x in place
+    )
 
 
 def test_rule_annotator_on_the_papers_pot_trajectory_keeps_every_action():
@@ -157,6 +191,7 @@ def test_boundary_f1():
 
 
 # --- the LLM annotator with a fake backend ------------------------------------------------------
+
 
 class FakeBackend:
     """Returns the scripted answers in turn and records what it was sent."""
@@ -201,6 +236,7 @@ def test_gemini_backend_without_a_key_says_what_to_do(monkeypatch):
 
 
 # --- relabel: incremental, resumable, failures recorded ----------------------------------------
+
 
 class Interrupting:
     """RuleAnnotator that raises KeyboardInterrupt on the n-th call (a user pressing Ctrl-C)."""
@@ -315,7 +351,7 @@ def test_gemini_backend_sends_frames_and_prompt_through_google_genai(monkeypatch
 
 
 def test_relabel_reads_bridge_folders_lazily_and_records_broken_ones(tmp_path, small_trajectories):
-    from vlm2vla_lab.data import bridge_folders, write_bridge_trajectory
+    from vlm2vla_lab.data.trajectories import bridge_folders, write_bridge_trajectory
 
     for i, t in enumerate(small_trajectories[:4]):
         write_bridge_trajectory(t, tmp_path / "raw" / f"scene{i % 2}" / f"traj{i}")

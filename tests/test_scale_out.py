@@ -1,5 +1,6 @@
 """The scale-out path exercised, not only documented: ``accelerate launch`` with two processes on this
 CPU, and the ZeRO-2 config read by accelerate's own loader."""
+
 import json
 import os
 import subprocess
@@ -14,10 +15,38 @@ def test_accelerate_launch_two_processes_trains_one_run_and_one_process_reports(
     """As the README's line, on CPU: two processes train (gloo), one writes the run and reports it.
     (``--cpu`` starts a single process; ``--multi_gpu`` on a machine without GPUs starts N CPU ones.)"""
     env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
-    subprocess.run([str(BIN / "vlm2vla-lab"), "relabel", str(ROOT / "data_samples" / "trajectories.parquet"), str(tmp_path / "dlan")],
-                   check=True, capture_output=True, env=env)
-    cmd = [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1", "--mixed_precision", "no",
-           "--dynamo_backend", "no", "-m", "vlm2vla_lab.cli", "finetune", str(tmp_path / "dlan"), "--preset", "quick", "--out-dir", str(tmp_path / "run")]
+    subprocess.run(
+        [
+            str(BIN / "vlm2vla-lab"),
+            "relabel",
+            str(ROOT / "data_samples" / "trajectories.parquet"),
+            str(tmp_path / "dlan"),
+        ],
+        check=True,
+        capture_output=True,
+        env=env,
+    )
+    cmd = [
+        str(BIN / "accelerate"),
+        "launch",
+        "--multi_gpu",
+        "--num_processes",
+        "2",
+        "--num_machines",
+        "1",
+        "--mixed_precision",
+        "no",
+        "--dynamo_backend",
+        "no",
+        "-m",
+        "vlm2vla_lab.cli",
+        "finetune",
+        str(tmp_path / "dlan"),
+        "--preset",
+        "quick",
+        "--out-dir",
+        str(tmp_path / "run"),
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     log = done.stdout + done.stderr
@@ -27,8 +56,14 @@ def test_accelerate_launch_two_processes_trains_one_run_and_one_process_reports(
     assert (run / "DONE").exists() and (run / "adapter" / "adapter_model.safetensors").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dlan", "run"]  # one run folder
     events = [json.loads(line)["event"] for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert events.count("train_output") == events.count("val") == events.count("adapter") == 1  # recorded once, not per process
-    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines() if '"loss"' in line and '"event": "log"' in line]
+    assert (
+        events.count("train_output") == events.count("val") == events.count("adapter") == 1
+    )  # recorded once, not per process
+    steps = [
+        json.loads(line)["step"]
+        for line in (run / "metrics.jsonl").read_text().splitlines()
+        if '"loss"' in line and '"event": "log"' in line
+    ]
     assert steps == sorted(set(steps)) and len(steps) == 6  # the quick preset's 6 steps, logged once each
 
 

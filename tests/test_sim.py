@@ -1,10 +1,20 @@
 """The mini-kitchen: determinism, rubrics, bad input, safety filter, grasping, the expert."""
+
 import numpy as np
 import pytest
 
-from vlm2vla_lab.errors import SettingsMismatch
-from vlm2vla_lab.sim import TASKS, Episode, KitchenEnv, generate_demonstrations, get_task, make_env, mentions, run_expert
-from vlm2vla_lab.relabel import RuleAnnotator, boundary_f1, name_accuracy
+from vlm2vla_lab.core.errors import SettingsMismatch
+from vlm2vla_lab.data.relabel import RuleAnnotator, boundary_f1, name_accuracy
+from vlm2vla_lab.sim import (
+    TASKS,
+    Episode,
+    KitchenEnv,
+    generate_demonstrations,
+    get_task,
+    make_env,
+    mentions,
+    run_expert,
+)
 
 
 @pytest.fixture(scope="module")
@@ -15,6 +25,7 @@ def carrot_env():
 
 
 # --- environment API ---------------------------------------------------------------------------
+
 
 def test_observation_and_info(carrot_env):
     obs, info = carrot_env.reset(seed=0)
@@ -43,7 +54,15 @@ def test_same_seed_same_state_actions_and_images():
     assert a.metadata["layout"] != c.metadata["layout"]
 
 
-@pytest.mark.parametrize("bad, message", [(np.zeros(3), "shape"), (np.zeros((1, 4)), "shape"), ([0.0, np.nan, 0.0, 1.0], "not finite"), ([np.inf, 0, 0, 1], "not finite")])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (np.zeros(3), "shape"),
+        (np.zeros((1, 4)), "shape"),
+        ([0.0, np.nan, 0.0, 1.0], "not finite"),
+        ([np.inf, 0, 0, 1], "not finite"),
+    ],
+)
 def test_malformed_actions_raise(carrot_env, bad, message):
     carrot_env.reset(seed=0)
     with pytest.raises(ValueError, match=message):
@@ -104,6 +123,7 @@ def test_grasp_needs_the_object_between_the_fingers(carrot_env):
 
 # --- gymnasium conventions ---------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("task", [*TASKS, "training"])
 def test_every_task_is_registered_and_passes_gymnasiums_check_env(task):
     import warnings
@@ -153,11 +173,13 @@ def test_the_reward_is_the_change_of_the_rubric_score():
     assert traj.metadata["success"] and scores[-1] == traj.metadata["score"] == 1.0
     assert sum(rewards) == pytest.approx(scores[-1])
     np.testing.assert_allclose(np.cumsum(rewards), scores)
-    assert sum(r > 0 for r in rewards) >= 2 and rewards.count(0.0) > len(rewards) // 2  # partial credit, not the score repeated
+    assert (
+        sum(r > 0 for r in rewards) >= 2 and rewards.count(0.0) > len(rewards) // 2
+    )  # partial credit, not the score repeated
 
 
 def test_render_mode_none_renders_nothing_and_a_bad_mode_is_refused():
-    from vlm2vla_lab.errors import UserInputError
+    from vlm2vla_lab.core.errors import UserInputError
 
     env = KitchenEnv("pick_up_carrot", image_size=32, render_mode=None)
     env.reset(seed=0)
@@ -168,11 +190,14 @@ def test_render_mode_none_renders_nothing_and_a_bad_mode_is_refused():
 
 # --- the expert --------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("task", [*TASKS, "training"])
 def test_expert_succeeds_on_every_task(task):
     env = KitchenEnv(task, image_size=32)
     results = [run_expert(env, seed=s) for s in range(4)]
-    assert all(r.metadata["success"] and r.metadata["score"] == 1.0 for r in results), [r.metadata["variant"] for r in results]
+    assert all(r.metadata["success"] and r.metadata["score"] == 1.0 for r in results), [
+        r.metadata["variant"] for r in results
+    ]
     for r in results:
         segs = r.metadata["segments"]
         assert segs[0][1] == 0 and segs[-1][2] == r.num_steps
@@ -223,32 +248,61 @@ def test_initial_conditions_follow_app_c1():
 
 
 def test_generate_demonstrations_writes_and_resumes(tmp_path):
-    paths = generate_demonstrations(["pick_up_carrot"], n=3, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False)
+    paths = generate_demonstrations(
+        ["pick_up_carrot"], n=3, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False
+    )
     assert [p.name for p in paths] == ["pick_up_carrot-000000-000001.parquet", "pick_up_carrot-000002-000002.parquet"]
-    from vlm2vla_lab.data import load_trajectories
+    from vlm2vla_lab.data.trajectories import load_trajectories
 
     trajs = load_trajectories(tmp_path)
     assert [t.metadata["seed"] for t in trajs] == [0, 1, 2]
     mtime = paths[0].stat().st_mtime_ns
-    again = generate_demonstrations(["pick_up_carrot"], n=3, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False)
+    again = generate_demonstrations(
+        ["pick_up_carrot"], n=3, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False
+    )
     assert again == paths and paths[0].stat().st_mtime_ns == mtime  # finished shards are not redone
-    longer = generate_demonstrations(["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False)
-    clean = generate_demonstrations(["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path / "clean", image_size=16, shard_size=2, progress=False)
-    assert [p.name for p in longer] == [p.name for p in clean] == [
-        "pick_up_carrot-000000-000001.parquet", "pick_up_carrot-000002-000003.parquet", "pick_up_carrot-000004-000004.parquet"]
-    assert all(a.read_bytes() == b.read_bytes() for a, b in zip(longer, clean))  # extended: the partial shard rewritten whole
-    assert sorted(p.name for p in tmp_path.glob("*.parquet")) == [p.name for p in longer]  # the old partial shard is gone
+    longer = generate_demonstrations(
+        ["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False
+    )
+    clean = generate_demonstrations(
+        ["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path / "clean", image_size=16, shard_size=2, progress=False
+    )
+    assert (
+        [p.name for p in longer]
+        == [p.name for p in clean]
+        == [
+            "pick_up_carrot-000000-000001.parquet",
+            "pick_up_carrot-000002-000003.parquet",
+            "pick_up_carrot-000004-000004.parquet",
+        ]
+    )
+    assert all(
+        a.read_bytes() == b.read_bytes() for a, b in zip(longer, clean)
+    )  # extended: the partial shard rewritten whole
+    assert sorted(p.name for p in tmp_path.glob("*.parquet")) == [
+        p.name for p in longer
+    ]  # the old partial shard is gone
     assert [t.metadata["seed"] for t in load_trajectories(tmp_path)] == [0, 1, 2, 3, 4]
     with pytest.raises(SettingsMismatch, match="more than n=3"):
-        generate_demonstrations(["pick_up_carrot"], n=3, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False)
+        generate_demonstrations(
+            ["pick_up_carrot"], n=3, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False
+        )
     with pytest.raises(SettingsMismatch, match="image_size: 16 there, 32 now"):
-        generate_demonstrations(["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=32, shard_size=2, progress=False)
+        generate_demonstrations(
+            ["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=32, shard_size=2, progress=False
+        )
     (tmp_path / "demos.json").unlink()  # a folder from before demos.json: taken over when its shards fit
-    assert generate_demonstrations(["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False) == longer
+    assert (
+        generate_demonstrations(
+            ["pick_up_carrot"], n=5, seed=0, out_dir=tmp_path, image_size=16, shard_size=2, progress=False
+        )
+        == longer
+    )
     assert (tmp_path / "demos.json").exists()
 
 
 # --- rubrics (App. C.1), hand-built episodes ----------------------------------------------------
+
 
 def ep(task, **kw):
     return Episode(task, "", **kw)
@@ -263,27 +317,73 @@ def ep(task, **kw):
         ("pick_up_carrot", ep("pick_up_carrot", contacted={"banana"}), "pick up the carrot", 0.0),
         ("carrot_on_plate", ep("carrot_on_plate"), None, 0.0),
         ("carrot_on_plate", ep("carrot_on_plate", contacted={"carrot"}, lifted={"carrot"}), None, 0.5),
-        ("carrot_on_plate", ep("carrot_on_plate", contacted={"carrot"}, placed_in={"carrot": "yellow plate"}), None, 1.0),
+        (
+            "carrot_on_plate",
+            ep("carrot_on_plate", contacted={"carrot"}, placed_in={"carrot": "yellow plate"}),
+            None,
+            1.0,
+        ),
         ("carrot_on_plate", ep("carrot_on_plate", placed_in={"carrot": "pan"}, contacted={"carrot"}), None, 0.5),
         # non-planning: contact eggplant, eggplant in pan, toward fish, contact fish, lift fish
         ("eggplant_in_pan_then_fish", ep("e"), None, 0.0),
         ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant"}), None, 0.2),
         ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant"}, placed_in={"eggplant": "pan"}), None, 0.4),
-        ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant"}, placed_in={"eggplant": "pan"}, approached={"fish"}), None, 0.6),
-        ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant", "fish"}, placed_in={"eggplant": "pan"}, approached={"fish"}), None, 0.8),
-        ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant", "fish"}, placed_in={"eggplant": "pan"}, approached={"fish"}, lifted={"eggplant", "fish"}), None, 1.0),
+        (
+            "eggplant_in_pan_then_fish",
+            ep("e", contacted={"eggplant"}, placed_in={"eggplant": "pan"}, approached={"fish"}),
+            None,
+            0.6,
+        ),
+        (
+            "eggplant_in_pan_then_fish",
+            ep("e", contacted={"eggplant", "fish"}, placed_in={"eggplant": "pan"}, approached={"fish"}),
+            None,
+            0.8,
+        ),
+        (
+            "eggplant_in_pan_then_fish",
+            ep(
+                "e",
+                contacted={"eggplant", "fish"},
+                placed_in={"eggplant": "pan"},
+                approached={"fish"},
+                lifted={"eggplant", "fish"},
+            ),
+            None,
+            1.0,
+        ),
         ("eggplant_in_pan_then_fish", ep("e", contacted={"fish"}, lifted={"fish"}), None, 0.0),  # milestones in order
         # planning: plan with eggplant, pan and fish; then contact eggplant, in pan, contact fish, lift fish
         ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant"}), "['Move to the Fish', 'Grasp the Fish']", 0.0),
         ("eggplant_in_pan_then_fish", ep("e"), "['Grasp the Aubergine', 'Move to the Pan', 'Lift the Fish']", 0.2),
         ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant"}), "grasp the purple thing, pan, fish", 0.4),
-        ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant"}, placed_in={"eggplant": "pan"}), "eggplant pan fish", 0.6),
-        ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant", "fish"}, placed_in={"eggplant": "pan"}), "eggplant pan fish", 0.8),
-        ("eggplant_in_pan_then_fish", ep("e", contacted={"eggplant", "fish"}, placed_in={"eggplant": "pan"}, lifted={"fish"}), "eggplant pan fish", 1.0),
+        (
+            "eggplant_in_pan_then_fish",
+            ep("e", contacted={"eggplant"}, placed_in={"eggplant": "pan"}),
+            "eggplant pan fish",
+            0.6,
+        ),
+        (
+            "eggplant_in_pan_then_fish",
+            ep("e", contacted={"eggplant", "fish"}, placed_in={"eggplant": "pan"}),
+            "eggplant pan fish",
+            0.8,
+        ),
+        (
+            "eggplant_in_pan_then_fish",
+            ep("e", contacted={"eggplant", "fish"}, placed_in={"eggplant": "pan"}, lifted={"fish"}),
+            "eggplant pan fish",
+            1.0,
+        ),
         # multilingual: planning needs 'carrot' (or a synonym) in the plan *and* contact for the half point
         ("pick_up_carrot_multilingual", ep("m"), None, 0.0),
         ("pick_up_carrot_multilingual", ep("m", contacted={"carrot"}), None, 0.5),
-        ("pick_up_carrot_multilingual", ep("m", contacted={"carrot"}), "['Move to the Banana', 'Grasp the Banana']", 0.0),
+        (
+            "pick_up_carrot_multilingual",
+            ep("m", contacted={"carrot"}),
+            "['Move to the Banana', 'Grasp the Banana']",
+            0.0,
+        ),
         ("pick_up_carrot_multilingual", ep("m", contacted={"carrot"}), "['Move to the Gajar', 'Grasp the Gajar']", 0.5),
         ("pick_up_carrot_multilingual", ep("m"), "['Move to the Carrot']", 0.0),
         ("pick_up_carrot_multilingual", ep("m", contacted={"carrot"}, lifted={"carrot"}), "['Grasp the Banana']", 1.0),
@@ -291,7 +391,12 @@ def ep(task, **kw):
         ("item_above_picture", ep("i", target="eggplant", contacted={"carrot"}, lifted={"carrot"}), None, 0.0),
         ("item_above_picture", ep("i", target="eggplant", contacted={"eggplant"}), None, 0.5),
         ("item_above_picture", ep("i", target="eggplant", contacted={"eggplant"}), "['Move to the Carrot']", 0.0),
-        ("item_above_picture", ep("i", target="eggplant", contacted={"eggplant"}), "['Move to the Purple Object']", 0.5),
+        (
+            "item_above_picture",
+            ep("i", target="eggplant", contacted={"eggplant"}),
+            "['Move to the Purple Object']",
+            0.5,
+        ),
         ("item_above_picture", ep("i", target="eggplant", contacted={"eggplant"}, lifted={"eggplant"}), None, 1.0),
     ],
 )
@@ -302,14 +407,21 @@ def test_rubrics(task, episode, plan, expected):
 @pytest.mark.parametrize("task", ["pick_up_carrot", "carrot_on_plate"])
 def test_in_distribution_rubrics_ignore_the_plan(task):
     # App. C.1 gives these two tasks one rubric for every policy
-    for e in (ep(task), ep(task, contacted={"carrot"}), ep(task, contacted={"carrot"}, lifted={"carrot"}, placed_in={"carrot": "yellow plate"})):
+    for e in (
+        ep(task),
+        ep(task, contacted={"carrot"}),
+        ep(task, contacted={"carrot"}, lifted={"carrot"}, placed_in={"carrot": "yellow plate"}),
+    ):
         assert TASKS[task].score(e, plan_text="['Grasp the Banana']") == TASKS[task].score(e)
 
 
 def test_training_rubric():
     t = get_task("training")
     assert t.score(Episode("training", "put the spoon in the pot", target="spoon", placed_in={"spoon": "pot"})) == 1.0
-    assert t.score(Episode("training", "put the spoon in the pot", target="spoon", lifted={"spoon"}, contacted={"spoon"})) == 0.5
+    assert (
+        t.score(Episode("training", "put the spoon in the pot", target="spoon", lifted={"spoon"}, contacted={"spoon"}))
+        == 0.5
+    )
     assert t.score(Episode("training", "pick up the spoon", target="spoon", lifted={"spoon"})) == 1.0
 
 

@@ -1,11 +1,20 @@
-"""The helpers every long job writes through (``vlm2vla_lab.storage``)."""
+"""The helpers every long job writes through (``vlm2vla_lab.core.storage``)."""
+
 import json
 
 import pytest
 
-from vlm2vla_lab.errors import SettingsMismatch, UserInputError
-from vlm2vla_lab.storage import (
-    append_jsonl, atomic_dir, atomic_path, atomic_write_json, check_settings, read_jsonl, read_pickle, rewrite_jsonl, write_pickle,
+from vlm2vla_lab.core.errors import SettingsMismatch, UserInputError
+from vlm2vla_lab.core.storage import (
+    append_jsonl,
+    atomic_dir,
+    atomic_path,
+    atomic_write_json,
+    check_settings,
+    read_jsonl,
+    read_pickle,
+    rewrite_jsonl,
+    write_pickle,
 )
 
 
@@ -72,8 +81,10 @@ def test_pickles_round_trip(tmp_path):
 def test_pretraining_into_a_folder_made_with_other_settings_is_refused(tmp_path):
     import dataclasses
 
-    from vlm2vla_lab.pretrain import PRESETS, pretrain
+    from vlm2vla_lab.models.pretrain import PRESETS, pretrain
 
-    check_settings(tmp_path / "run", {**dataclasses.asdict(PRESETS["quick"]), "seed": 0, "lr": 123.0}, name="config.json")
+    check_settings(
+        tmp_path / "run", {**dataclasses.asdict(PRESETS["quick"]), "seed": 0, "lr": 123.0}, name="config.json"
+    )
     with pytest.raises(SettingsMismatch, match="lr: 123.0 there"):
         pretrain("quick", seed=0, out_dir=tmp_path / "run", progress=False)

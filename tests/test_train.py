@@ -1,4 +1,5 @@
 """Fine-tuning (TRL + PEFT) on a tiny random Gemma-3 VLM: LoRA and full, language and tokens."""
+
 import json
 import shlex
 
@@ -7,16 +8,38 @@ import pytest
 import torch
 import yaml
 
-from vlm2vla_lab.actions import TokenActionCodec
-from vlm2vla_lab.models import MicroConfig, build_micro, load, save_micro
-from vlm2vla_lab.relabel import RuleAnnotator, annotate_trajectory
-from vlm2vla_lab.train import (
-    PRESETS, adapter_bytes, build_trainer, checkpoints, compare_variants, finetune, launch_command, load_checkpoint, load_run, lora_target_regex, merge_and_export,
-    read_run_metrics, score_chunks, ship_run, split_dlan, sweep_lr,
+from vlm2vla_lab.core.actions import TokenActionCodec
+from vlm2vla_lab.data.relabel import RuleAnnotator, annotate_trajectory
+from vlm2vla_lab.models.loader import load
+from vlm2vla_lab.models.micro import MicroConfig, build_micro, save_micro
+from vlm2vla_lab.training.finetune import (
+    PRESETS,
+    adapter_bytes,
+    build_trainer,
+    checkpoints,
+    compare_variants,
+    finetune,
+    launch_command,
+    load_checkpoint,
+    load_run,
+    lora_target_regex,
+    merge_and_export,
+    read_run_metrics,
+    score_chunks,
+    ship_run,
+    split_dlan,
+    sweep_lr,
 )
 
-TINY = MicroConfig(hidden_size=64, intermediate_size=128, head_dim=16, num_hidden_layers=2, vision_hidden_size=32, vision_layers=1,
-                   vision_intermediate_size=64)
+TINY = MicroConfig(
+    hidden_size=64,
+    intermediate_size=128,
+    head_dim=16,
+    num_hidden_layers=2,
+    vision_hidden_size=32,
+    vision_layers=1,
+    vision_intermediate_size=64,
+)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +74,15 @@ def test_lora_targets_smolvlm_text_model_only(tiny_smolvlm_dir):
     assert any("vision_model" in n and n.endswith("q_proj") for n, _ in model.named_modules())  # SigLIP has q/k/v too
     peft = get_peft_model(model, LoraConfig(r=4, lora_alpha=8, target_modules=lora_target_regex(model)))
     wrapped = [n for n, m in peft.named_modules() if hasattr(m, "lora_A") and "lora_" not in n.split(".")[-1]]
-    assert {n.split(".")[-1] for n in wrapped} == {"q_proj", "k_proj", "v_proj", "o_proj", "up_proj", "down_proj", "gate_proj"}
+    assert {n.split(".")[-1] for n in wrapped} == {
+        "q_proj",
+        "k_proj",
+        "v_proj",
+        "o_proj",
+        "up_proj",
+        "down_proj",
+        "gate_proj",
+    }
     assert all(".text_model." in n and "vision" not in n for n in wrapped)
 
 
@@ -82,7 +113,11 @@ def test_lora_language_run_is_a_standard_peft_adapter_and_resumes(tiny_base, dla
     assert len(logs) == cfg.max_steps and np.isfinite(logs["loss"]).all()
     assert actions.iloc[-1]["n"] == cfg.eval_actions and 0 <= actions.iloc[-1]["valid"] <= 1
     config = json.loads((whole / "config.json").read_text())
-    assert config["method"] == "lora" and config["lr"] == cfg.default_lr["lora"] and not set(config["train_trajectories"]) & set(config["val_trajectories"])
+    assert (
+        config["method"] == "lora"
+        and config["lr"] == cfg.default_lr["lora"]
+        and not set(config["train_trajectories"]) & set(config["val_trajectories"])
+    )
     assert 0 < adapter_bytes(whole) < 2e6
 
     from peft import PeftModel
@@ -96,20 +131,29 @@ def test_lora_language_run_is_a_standard_peft_adapter_and_resumes(tiny_base, dla
     with torch.no_grad():
         assert torch.allclose(peft(input_ids=ids).logits, m2(input_ids=ids).logits, atol=1e-4)
         base0, _ = load(tiny_base)
-        assert not torch.allclose(base0(input_ids=ids).logits, m2(input_ids=ids).logits, atol=1e-6)  # training changed it
+        assert not torch.allclose(
+            base0(input_ids=ids).logits, m2(input_ids=ids).logits, atol=1e-6
+        )  # training changed it
 
     # shipped: the files a policy needs, the command that remakes it, no absolute path of this machine
-    from vlm2vla_lab.evaluate import resolve_policy, shipped_policies
-    from vlm2vla_lab.policy import HierarchicalPolicy
+    from vlm2vla_lab.evaluation.closed_loop import resolve_policy, shipped_policies
+    from vlm2vla_lab.policy.policies import HierarchicalPolicy
 
     shipped = ship_run(whole, tmp_path / "policies" / "mine", command="make policies")
     assert sorted(p.name for p in shipped.iterdir()) == ["COMMAND", "DONE", "adapter", "config.json", "metrics.jsonl"]
-    assert json.loads((shipped / "adapter" / "adapter_config.json").read_text())["base_model_name_or_path"] == config["base"]
-    assert str(tmp_path / "whole") not in "".join(p.read_text(errors="ignore") for p in shipped.rglob("*") if p.is_file() and p.suffix != ".safetensors")
+    assert (
+        json.loads((shipped / "adapter" / "adapter_config.json").read_text())["base_model_name_or_path"]
+        == config["base"]
+    )
+    assert str(tmp_path / "whole") not in "".join(
+        p.read_text(errors="ignore") for p in shipped.rglob("*") if p.is_file() and p.suffix != ".safetensors"
+    )
     assert shipped_policies(tmp_path / "policies") == {"mine": shipped}
     name, factory = resolve_policy("mine", root=tmp_path / "policies")
     policy = factory()
-    assert name == "mine" and isinstance(policy, HierarchicalPolicy) and policy.constrained and policy.verifier is not None
+    assert (
+        name == "mine" and isinstance(policy, HierarchicalPolicy) and policy.constrained and policy.verifier is not None
+    )
     with pytest.raises(ValueError, match="has not finished"):
         ship_run(tmp_path / "policies", tmp_path / "x")
     with pytest.raises(KeyError, match="neither a policy name"):
@@ -121,18 +165,32 @@ def test_lora_language_run_is_a_standard_peft_adapter_and_resumes(tiny_base, dla
     finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False)
     a, b = read_run_metrics(whole)[0], read_run_metrics(pieces)[0]
     assert list(b["step"]) == list(a["step"]) and np.allclose(a["loss"], b["loss"], rtol=1e-4)
-    assert finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False) == pieces  # finished: returns at once
+    assert (
+        finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False) == pieces
+    )  # finished: returns at once
     with pytest.raises(ValueError, match="other settings"):
         finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, lr=0.5, progress=False)
     with pytest.raises(ValueError, match="other D_lan"):
-        finetune(tiny_base, dlan[:5], "lora", "language", cfg, seed=0, out_dir=tmp_path / "partial", progress=False, stop_at=1)
+        finetune(
+            tiny_base,
+            dlan[:5],
+            "lora",
+            "language",
+            cfg,
+            seed=0,
+            out_dir=tmp_path / "partial",
+            progress=False,
+            stop_at=1,
+        )
         finetune(tiny_base, dlan[1:], "lora", "language", cfg, seed=0, out_dir=tmp_path / "partial", progress=False)
 
 
 def test_full_tokens_run_writes_its_codec_and_model(tiny_base, dlan, tmp_path):
-    run = finetune(tiny_base, dlan, "full", "tokens", PRESETS["quick"], seed=1, out_dir=tmp_path / "full", progress=False)
+    run = finetune(
+        tiny_base, dlan, "full", "tokens", PRESETS["quick"], seed=1, out_dir=tmp_path / "full", progress=False
+    )
     codec = TokenActionCodec.from_json((run / "codec.json").read_text())
-    from vlm2vla_lab.logprobs import least_likely_tokens
+    from vlm2vla_lab.models.logprobs import least_likely_tokens
 
     base, processor = load(tiny_base)
     assert codec == least_likely_tokens(base, processor.tokenizer)[1]  # the base model's own ten least likely tokens
@@ -143,19 +201,26 @@ def test_full_tokens_run_writes_its_codec_and_model(tiny_base, dlan, tmp_path):
     last, last_proc = load_checkpoint(run, checkpoints(run)[-1][1])
     ids = processor.tokenizer("pick up the carrot", return_tensors="pt")["input_ids"]
     with torch.no_grad():
-        assert torch.allclose(last(input_ids=ids).logits, model(input_ids=ids).logits, atol=1e-6)  # step 6 is the final model
+        assert torch.allclose(
+            last(input_ids=ids).logits, model(input_ids=ids).logits, atol=1e-6
+        )  # step 6 is the final model
         first, _ = load_checkpoint(run, checkpoints(run)[0][1])
         assert not torch.allclose(first(input_ids=ids).logits, model(input_ids=ids).logits, atol=1e-6)
     assert last_proc.tokenizer("carrot")["input_ids"] == processor.tokenizer("carrot")["input_ids"]
     logs, _ = read_run_metrics(run)
-    assert json.loads((run / "config.json").read_text())["lr"] == PRESETS["quick"].default_lr["full"] and len(logs) == PRESETS["quick"].max_steps
+    assert (
+        json.loads((run / "config.json").read_text())["lr"] == PRESETS["quick"].default_lr["full"]
+        and len(logs) == PRESETS["quick"].max_steps
+    )
 
 
 def test_sweep_picks_the_lowest_validation_loss(tiny_base, dlan, tmp_path):
     best, table = sweep_lr(tiny_base, dlan, "lora", "language", "quick", out_root=tmp_path)
     assert list(table.lr) == list(PRESETS["quick"].sweep_lrs["lora"]) and np.isfinite(table.val_loss).all()
     assert best == table.lr[table.val_loss.idxmin()]
-    again, table2 = sweep_lr(tiny_base, dlan, "lora", "language", "quick", out_root=tmp_path)  # finished points are reused
+    again, table2 = sweep_lr(
+        tiny_base, dlan, "lora", "language", "quick", out_root=tmp_path
+    )  # finished points are reused
     assert again == best and table2.equals(table)
 
 
@@ -163,15 +228,21 @@ def test_compare_variants_in_two_processes_matches_one_after_the_other(tiny_base
     """workers=2 trains the variants in spawned processes: the same runs, rates and sweep table as
     in this process (up to the float rounding of another thread count), and a rerun reuses them."""
     variants = [("lora", "language"), ("full", "tokens")]
-    runs1, best1, sweeps1 = compare_variants(tiny_base, dlan, "quick", 0, root=tmp_path / "one", variants=variants, progress=False)
-    runs2, best2, sweeps2 = compare_variants(tiny_base, dlan, "quick", 0, root=tmp_path / "two", variants=variants, progress=False, workers=2)
+    runs1, best1, sweeps1 = compare_variants(
+        tiny_base, dlan, "quick", 0, root=tmp_path / "one", variants=variants, progress=False
+    )
+    runs2, best2, sweeps2 = compare_variants(
+        tiny_base, dlan, "quick", 0, root=tmp_path / "two", variants=variants, progress=False, workers=2
+    )
     assert list(runs2) == variants and best1 == best2
     assert list(sweeps2.variant) == list(sweeps1.variant) and np.allclose(sweeps2.val_loss, sweeps1.val_loss, rtol=1e-3)
     for key in variants:
         d1, d2 = (json.loads((r[key] / "DONE").read_text()) for r in (runs1, runs2))
         assert d1["steps"] == d2["steps"] and abs(d1["val_loss"] - d2["val_loss"]) < 1e-3 * abs(d1["val_loss"])
     stamp = (runs2[variants[0]] / "DONE").stat().st_mtime_ns
-    again, _, _ = compare_variants(tiny_base, dlan, "quick", 0, root=tmp_path / "two", variants=variants, progress=False, workers=2)
+    again, _, _ = compare_variants(
+        tiny_base, dlan, "quick", 0, root=tmp_path / "two", variants=variants, progress=False, workers=2
+    )
     assert again == runs2 and (again[variants[0]] / "DONE").stat().st_mtime_ns == stamp
 
 
@@ -183,10 +254,16 @@ def test_length_grouped_batches_hold_every_row_once_with_less_padding(tiny_base,
     stats = {}
     for grouped in (False, True):
         cfg = replace(PRESETS["quick"], max_steps=-1, epochs=1.0, batch_size=4, group_by_length=grouped, eval_actions=0)
-        job = build_trainer(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / str(grouped), progress=False)
+        job = build_trainer(
+            tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / str(grouped), progress=False
+        )
         real = padded = rows = 0
         for batch in job["trainer"].get_train_dataloader():
-            real, padded, rows = real + int(batch["attention_mask"].sum()), padded + batch["input_ids"].numel(), rows + len(batch["input_ids"])
+            real, padded, rows = (
+                real + int(batch["attention_mask"].sum()),
+                padded + batch["input_ids"].numel(),
+                rows + len(batch["input_ids"]),
+            )
         stats[grouped] = (rows, real, 1 - real / padded)
     assert stats[True][:2] == stats[False][:2]  # the same rows and tokens
     assert stats[True][2] < 0.5 * stats[False][2], stats  # padding share at least halved
@@ -197,7 +274,15 @@ def test_length_grouped_batches_hold_every_row_once_with_less_padding(tiny_base,
 
 def test_paper_preset_is_app_e_and_the_launch_command_is_well_formed():
     p = PRESETS["paper"]
-    assert (p.lora_r, p.lora_alpha, p.default_lr["lora"], p.scheduler, p.epochs, p.effective_batch, p.max_length) == (16, 32, 5e-5, "linear", 1.0, 8, 1024)
+    assert (p.lora_r, p.lora_alpha, p.default_lr["lora"], p.scheduler, p.epochs, p.effective_batch, p.max_length) == (
+        16,
+        32,
+        5e-5,
+        "linear",
+        1.0,
+        8,
+        1024,
+    )
     cmd = launch_command("runs/dlan_bridge", num_gpus=4)
     assert cmd[:2] == ["accelerate", "launch"] and cmd[cmd.index("--num_processes") + 1] == "4"
     cfg = yaml.safe_load(open(cmd[cmd.index("--config_file") + 1]))
@@ -207,7 +292,7 @@ def test_paper_preset_is_app_e_and_the_launch_command_is_well_formed():
 
     from vlm2vla_lab.cli import app
 
-    tail = cmd[cmd.index("finetune"):]
+    tail = cmd[cmd.index("finetune") :]
     help_text = CliRunner().invoke(app, ["finetune", "--help"]).output
     for flag in [t for t in tail if t.startswith("--")]:
         assert flag in help_text, flag
@@ -217,9 +302,9 @@ def test_paper_preset_is_app_e_and_the_launch_command_is_well_formed():
 
 
 def test_new_token_ids_are_the_robot_tokens_the_mini_internet_never_shows(dlan):
-    from vlm2vla_lab.sft import build_examples
-    from vlm2vla_lab.train import new_token_ids
-    from vlm2vla_lab.vqa import load_benchmark
+    from vlm2vla_lab.data.sft import build_examples
+    from vlm2vla_lab.models.minibench import load_benchmark
+    from vlm2vla_lab.training.finetune import new_token_ids
 
     _, processor = load("micro")
     tok = processor.tokenizer
@@ -228,7 +313,11 @@ def test_new_token_ids_are_the_robot_tokens_the_mini_internet_never_shows(dlan):
     names = set(tok.convert_ids_to_tokens(ids))
     assert {"Grasp", "Ġ[", "ĠGripper"} <= names  # step names, list brackets, plan phrases
     bench = load_benchmark().select(range(300))
-    in_bench = {i for q, a in zip(bench["question"], bench["answer"]) for i in tok(f"{q} {a}", add_special_tokens=False)["input_ids"]}
+    in_bench = {
+        i
+        for q, a in zip(bench["question"], bench["answer"])
+        for i in tok(f"{q} {a}", add_special_tokens=False)["input_ids"]
+    }
     assert not in_bench & set(ids)  # every token MiniBench uses keeps the base's row
     assert not set(ids) & set(tok.all_special_ids)
 
@@ -236,7 +325,7 @@ def test_new_token_ids_are_the_robot_tokens_the_mini_internet_never_shows(dlan):
 def test_lora_with_new_token_rows_trains_those_rows_and_no_other(tiny_base, dlan, tmp_path):
     from dataclasses import replace
 
-    from vlm2vla_lab.errors import UserInputError
+    from vlm2vla_lab.core.errors import UserInputError
 
     cfg = replace(PRESETS["quick"], new_token_rows=True)
     run = finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / "rows", progress=False)
@@ -255,20 +344,26 @@ def test_lora_with_new_token_rows_trains_those_rows_and_no_other(tiny_base, dlan
 def test_kind_repeats_give_the_policy_stages_more_rows_and_are_part_of_the_run(tiny_base, dlan, tmp_path):
     from dataclasses import replace
 
-    from vlm2vla_lab.errors import SettingsMismatch, UserInputError
-    from vlm2vla_lab.sft import build_examples
-    from vlm2vla_lab.train import POLICY_RECIPES, repeat_kinds
+    from vlm2vla_lab.core.errors import SettingsMismatch, UserInputError
+    from vlm2vla_lab.data.sft import build_examples
+    from vlm2vla_lab.training.finetune import POLICY_RECIPES, repeat_kinds
 
     rows = build_examples(dlan, pil=False)
     count = {k: sum(r["kind"] == k for r in rows) for k in ("subtask", "action", "direction")}
     got = repeat_kinds(rows, {"action": 3, "direction": 0})
     assert sum(r["kind"] == "action" for r in got) == 3 * count["action"]
-    assert sum(r["kind"] == "subtask" for r in got) == count["subtask"] and not any(r["kind"] == "direction" for r in got)
+    assert sum(r["kind"] == "subtask" for r in got) == count["subtask"] and not any(
+        r["kind"] == "direction" for r in got
+    )
     with pytest.raises(UserInputError, match="whole number"):
         repeat_kinds(rows, {"action": 1.5})
     # a recipe's stage_repeats reach its TrainConfig for its own stages only; 1 adds nothing
     assert POLICY_RECIPES["vlm2vla"].config().kind_repeats == {}
-    assert replace(POLICY_RECIPES["vlm2vla"], stage_repeats=3).config().kind_repeats == {"subtask": 3, "motion": 3, "action": 3}
+    assert replace(POLICY_RECIPES["vlm2vla"], stage_repeats=3).config().kind_repeats == {
+        "subtask": 3,
+        "motion": 3,
+        "action": 3,
+    }
     assert replace(POLICY_RECIPES["reactive"], stage_repeats=2).config().kind_repeats == {"reactive": 2}
     # the run records them, counts the repeated rows, and refuses to resume with others
     cfg = replace(PRESETS["quick"], kinds=("subtask", "action"), kind_repeats={"action": 2})
@@ -278,4 +373,13 @@ def test_kind_repeats_give_the_policy_stages_more_rows_and_are_part_of_the_run(t
     assert config["kind_repeats"] == {"action": 2}
     assert config["n_train_rows"] == len(once) + sum(r["kind"] == "action" for r in once)
     with pytest.raises(SettingsMismatch, match="kind_repeats"):
-        finetune(tiny_base, dlan, "lora", "language", replace(cfg, kind_repeats={"action": 3}), seed=0, out_dir=tmp_path / "rep", progress=False)
+        finetune(
+            tiny_base,
+            dlan,
+            "lora",
+            "language",
+            replace(cfg, kind_repeats={"action": 3}),
+            seed=0,
+            out_dir=tmp_path / "rep",
+            progress=False,
+        )

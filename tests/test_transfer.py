@@ -1,26 +1,34 @@
 """The transfer ladder of the out-of-distribution tasks, and the retention-against-success points."""
+
 import matplotlib
 import numpy as np
 import pandas as pd
 import pytest
 
-from vlm2vla_lab import plotting, transfer
-from vlm2vla_lab.evaluate import retention_success_points, shipped_policies
+from vlm2vla_lab.evaluation import transfer
+from vlm2vla_lab.evaluation.closed_loop import retention_success_points, shipped_policies
 from vlm2vla_lab.sim.tasks import MULTILINGUAL_INSTRUCTIONS
+from vlm2vla_lab.teaching import plotting
 
 matplotlib.use("Agg")
 
 
 def test_knowledge_items_ask_what_each_trial_needs_as_the_mini_internet_asks_it():
-    from vlm2vla_lab.world import TRANSLATIONS, render_scenes, scene_questions, text_questions
+    from vlm2vla_lab.models.world import TRANSLATIONS, render_scenes, scene_questions, text_questions
 
     ml = transfer.knowledge_items("pick_up_carrot_multilingual", trials=2, seed=0, image_size=16)
     assert [it["language"] for it in ml] == ["es", "zh", "hi"] * 2
     assert all(it["question"] == f"Translate to English: {MULTILINGUAL_INSTRUCTIONS[it['language']]}" for it in ml)
     assert {it["answer"] for it in ml} == {"pick up the carrot"} and [it["seed"] for it in ml] == list(range(6))
     pic = transfer.knowledge_items("item_above_picture", trials=4, seed=10, image_size=16)
-    assert [it["target"] for it in pic] == ["carrot", "carrot", "eggplant", "eggplant"] and all(it["answer"] == it["target"] for it in pic)
-    assert {it["question"] for it in pic} == {"Which object is above Ash Ketchum?"} and pic[0]["image"].shape == (16, 16, 3)
+    assert [it["target"] for it in pic] == ["carrot", "carrot", "eggplant", "eggplant"] and all(
+        it["answer"] == it["target"] for it in pic
+    )
+    assert {it["question"] for it in pic} == {"Which object is above Ash Ketchum?"} and pic[0]["image"].shape == (
+        16,
+        16,
+        3,
+    )
     # the same question families are what the mini-internet asks (so the base can know the answer)
     rng = np.random.default_rng(0)
     asked = {q["question"]: q["answer"] for q in text_questions(rng, 4000)}
@@ -42,19 +50,44 @@ def _table(rates: dict, n: int = 30) -> pd.DataFrame:
 
 def test_ladder_verdict_names_the_first_link_that_falls():
     t = "item_above_picture"
-    table = _table({(t, "base", "base knows"): 24, (t, "A", "policy keeps"): 20, (t, "A", "decomposes"): 4,
-                    (t, "A", "acts given the decomposition"): 0, (t, "A", "acts"): 0,
-                    (t, "B", "policy keeps"): 22, (t, "B", "decomposes"): 20, (t, "B", "acts given the decomposition"): 15, (t, "B", "acts"): 12})
+    table = _table(
+        {
+            (t, "base", "base knows"): 24,
+            (t, "A", "policy keeps"): 20,
+            (t, "A", "decomposes"): 4,
+            (t, "A", "acts given the decomposition"): 0,
+            (t, "A", "acts"): 0,
+            (t, "B", "policy keeps"): 22,
+            (t, "B", "decomposes"): 20,
+            (t, "B", "acts given the decomposition"): 15,
+            (t, "B", "acts"): 12,
+        }
+    )
     assert transfer.ladder_verdict(table) == {(t, "A"): "decomposes", (t, "B"): None}
-    table = _table({(t, "base", "base knows"): 24, (t, "A", "policy keeps"): 3, (t, "A", "decomposes"): 3,
-                    (t, "A", "acts given the decomposition"): 3, (t, "A", "acts"): 3})
+    table = _table(
+        {
+            (t, "base", "base knows"): 24,
+            (t, "A", "policy keeps"): 3,
+            (t, "A", "decomposes"): 3,
+            (t, "A", "acts given the decomposition"): 3,
+            (t, "A", "acts"): 3,
+        }
+    )
     assert transfer.ladder_verdict(table) == {(t, "A"): "policy keeps"}
 
 
 def test_the_ladder_figure_shows_its_table():
     t = "pick_up_carrot_multilingual"
-    table = _table({(t, "base", "base knows"): 27, (t, "VLM2VLA (constrained)", "policy keeps"): 21, (t, "VLM2VLA (constrained)", "decomposes"): 9,
-                    (t, "VLM2VLA (constrained)", "acts given the decomposition"): 3, (t, "VLM2VLA (constrained)", "acts"): 1}, n=90)
+    table = _table(
+        {
+            (t, "base", "base knows"): 27,
+            (t, "VLM2VLA (constrained)", "policy keeps"): 21,
+            (t, "VLM2VLA (constrained)", "decomposes"): 9,
+            (t, "VLM2VLA (constrained)", "acts given the decomposition"): 3,
+            (t, "VLM2VLA (constrained)", "acts"): 1,
+        },
+        n=90,
+    )
     fig = plotting.plot_transfer_ladder(table)
     heights = [round(p.get_height(), 6) for p in fig.axes[0].patches]
     assert heights == [round(v, 6) for v in (27 / 90, 21 / 90, 9 / 90, 3 / 90, 1 / 90)]
@@ -65,21 +98,35 @@ def test_the_ladder_figure_shows_its_table():
     hatched = [p for p in bars if p.get_hatch()]
     filled = [p for p in bars if not p.get_hatch()]
     assert len(hatched) == 1 and hatched[0].get_height() == pytest.approx(88 / 90)
-    assert hatched[0].get_x() == pytest.approx(filled[2].get_x())   # behind the 'decomposes' bar
-    assert transfer.ladder_verdict(pd.concat([table, own])) == transfer.ladder_verdict(table)   # not a link of the chain
+    assert hatched[0].get_x() == pytest.approx(filled[2].get_x())  # behind the 'decomposes' bar
+    assert transfer.ladder_verdict(pd.concat([table, own])) == transfer.ladder_verdict(table)  # not a link of the chain
     assert "n = 90" in fig.axes[0].get_title()
 
 
 def test_retention_success_points_pool_the_splits_and_the_figure_shows_them():
-    long = pd.DataFrame([{"model": "base", "category": "overall", "accuracy": 0.8, "n": 10}, {"model": "a", "category": "overall", "accuracy": 0.6, "n": 10},
-                         {"model": "b", "category": "overall", "accuracy": 0.2, "n": 10}])
-    eps = pd.DataFrame([{"policy": "A", "task": "pick_up_carrot", "success": True}, {"policy": "A", "task": "carrot_on_plate", "success": False},
-                        {"policy": "A", "task": "item_above_picture", "success": False}, {"policy": "A", "task": "pick_up_carrot_multilingual", "success": True},
-                        {"policy": "A", "task": "pick_up_carrot_multilingual", "success": True},
-                        {"policy": "B", "task": "pick_up_carrot", "success": False}, {"policy": "B", "task": "item_above_picture", "success": False}])
+    long = pd.DataFrame(
+        [
+            {"model": "base", "category": "overall", "accuracy": 0.8, "n": 10},
+            {"model": "a", "category": "overall", "accuracy": 0.6, "n": 10},
+            {"model": "b", "category": "overall", "accuracy": 0.2, "n": 10},
+        ]
+    )
+    eps = pd.DataFrame(
+        [
+            {"policy": "A", "task": "pick_up_carrot", "success": True},
+            {"policy": "A", "task": "carrot_on_plate", "success": False},
+            {"policy": "A", "task": "item_above_picture", "success": False},
+            {"policy": "A", "task": "pick_up_carrot_multilingual", "success": True},
+            {"policy": "A", "task": "pick_up_carrot_multilingual", "success": True},
+            {"policy": "B", "task": "pick_up_carrot", "success": False},
+            {"policy": "B", "task": "item_above_picture", "success": False},
+        ]
+    )
     pts = retention_success_points(long, eps, {"a": "A", "b": "B", "missing": "C"})
     a = pts[pts.policy == "A"].set_index("split")
-    assert a.loc["in distribution", "success"] == 0.5 and a.loc["out of distribution", "success"] == pytest.approx(2 / 3)
+    assert a.loc["in distribution", "success"] == 0.5 and a.loc["out of distribution", "success"] == pytest.approx(
+        2 / 3
+    )
     assert a.loc["in distribution", "retention"] == pytest.approx(0.75) and set(pts.policy) == {"A", "B"}
     fig = plotting.plot_retention_success(pts)
     xy = [tuple(np.round(line.get_xydata()[0], 6)) for line in fig.axes[1].lines if len(line.get_xydata()) == 1]
@@ -109,32 +156,61 @@ def test_own_answer_decompositions_plan_from_the_policys_own_translation():
     assert transfer.own_answer_instruction("item_above_picture", "the Eggplant") == "pick up the eggplant"
     run = shipped_policies()["vlm2vla"]
     table, trials = transfer.own_answer_decompositions(run, trials=1, seed=0, per_trial=True)
-    assert table.equals(transfer.own_answer_decompositions(run, trials=1, seed=0))   # the same seeds, the same lists
+    assert table.equals(transfer.own_answer_decompositions(run, trials=1, seed=0))  # the same seeds, the same lists
     assert list(table.task) == list(transfer.OOD_TASKS) and list(table.n) == [3, 1]
     ml = trials[trials.task == "pick_up_carrot_multilingual"]
-    assert list(ml.language) == ["es", "zh", "hi"] and list(ml.instruction) == [MULTILINGUAL_INSTRUCTIONS[k] for k in ("es", "zh", "hi")]
+    assert list(ml.language) == ["es", "zh", "hi"] and list(ml.instruction) == [
+        MULTILINGUAL_INSTRUCTIONS[k] for k in ("es", "zh", "hi")
+    ]
     # the shipped policy keeps the translations (docs/transfer.md: 90/90), so it plans for 'pick up the carrot'
     assert set(ml.rewritten) == {"pick up the carrot"} and table.iloc[0].kept == 1.0
     assert all(r.rewritten == transfer.own_answer_instruction(r.task, r.answer) for r in trials.itertuples())
-    from vlm2vla_lab.evaluate import decomposition_success
-    assert list(trials.decomposed) == [decomposition_success(r.task, r.plan_text, "carrot") for r in trials.itertuples()]
-    assert table.successes.tolist() == [int(ml.decomposed.sum()), int(trials[trials.task == "item_above_picture"].decomposed.sum())]
-    assert pd.concat([table, table]).shape == (4, table.shape[1])   # a plain table: the ladder concatenates it
+    from vlm2vla_lab.evaluation.closed_loop import decomposition_success
+
+    assert list(trials.decomposed) == [
+        decomposition_success(r.task, r.plan_text, "carrot") for r in trials.itertuples()
+    ]
+    assert table.successes.tolist() == [
+        int(ml.decomposed.sum()),
+        int(trials[trials.task == "item_above_picture"].decomposed.sum()),
+    ]
+    assert pd.concat([table, table]).shape == (4, table.shape[1])  # a plain table: the ladder concatenates it
 
 
 def test_the_figures_draw_rates_of_zero_and_one_whose_intervals_end_there():
     t = "item_above_picture"
-    table = _table({(t, "base", "base knows"): 30, (t, "A", "policy keeps"): 30, (t, "A", "decomposes"): 0, (t, "A", "acts given the decomposition"): 0,
-                    (t, "A", "acts"): 0})
+    table = _table(
+        {
+            (t, "base", "base knows"): 30,
+            (t, "A", "policy keeps"): 30,
+            (t, "A", "decomposes"): 0,
+            (t, "A", "acts given the decomposition"): 0,
+            (t, "A", "acts"): 0,
+        }
+    )
     table.loc[0, "ci_high"] = 1 - 1e-16  # float noise, as wilson_interval gives it
     plotting.plot_transfer_ladder(table)
-    pts = pd.DataFrame([{"policy": "A", "retention": 0.5, "split": "in distribution", "n": 30, "successes": 30, "success": 1.0, "ci_low": 0.88,
-                         "ci_high": 1 - 1e-16}])
+    pts = pd.DataFrame(
+        [
+            {
+                "policy": "A",
+                "retention": 0.5,
+                "split": "in distribution",
+                "n": 30,
+                "successes": 30,
+                "success": 1.0,
+                "ci_low": 0.88,
+                "ci_high": 1 - 1e-16,
+            }
+        ]
+    )
     plotting.plot_retention_success(pts)
 
 
 def test_the_lockstep_speed_figure_shows_its_table():
-    table = pd.DataFrame({"policy": ["VLM2VLA (paper sampling)"] * 3, "batch_size": [1, 6, 18], "episodes_per_s": [0.075, 0.181, 0.371]})
+    table = pd.DataFrame(
+        {"policy": ["VLM2VLA (paper sampling)"] * 3, "batch_size": [1, 6, 18], "episodes_per_s": [0.075, 0.181, 0.371]}
+    )
     table["speedup"] = table.episodes_per_s / 0.075
     fig = plotting.plot_batch_speed(table)
     line = fig.axes[0].lines[0]

@@ -1,9 +1,19 @@
 """The perception probe: states, read-outs and the table they make."""
+
 import numpy as np
 import pytest
 
-from vlm2vla_lab.vision_probe import (GRASP_TOLERANCE_CM, QUANTITIES, READERS, ProbeStates, cnn_predict, probe_verdict, random_walk_states,
-                                      ridge_predict, vision_probe)
+from vlm2vla_lab.models.vision_probe import (
+    GRASP_TOLERANCE_CM,
+    QUANTITIES,
+    READERS,
+    ProbeStates,
+    cnn_predict,
+    probe_verdict,
+    random_walk_states,
+    ridge_predict,
+    vision_probe,
+)
 
 
 def test_random_walk_states_hold_a_carrot_and_are_deterministic():
@@ -36,14 +46,14 @@ def test_cnn_reference_locates_a_bright_square():
     pos = rng.integers(2, 28, size=(n, 2))
     images = np.zeros((n, 32, 32, 3), np.uint8)
     for im, (r, c) in zip(images, pos):
-        im[r - 2:r + 2, c - 2:c + 2] = 255
+        im[r - 2 : r + 2, c - 2 : c + 2] = 255
     pred = cnn_predict(images[:500], pos[:500].astype(float), images[500:], epochs=8)
     mean_error = np.linalg.norm(pos[500:] - pos[:500].mean(0), axis=1).mean()
     assert np.linalg.norm(pred - pos[500:], axis=1).mean() < 0.3 * mean_error
 
 
 def test_vision_probe_table_on_the_micro_base():
-    from vlm2vla_lab.models import load
+    from vlm2vla_lab.models.loader import load
 
     model, _ = load("micro")
     states = random_walk_states(40, steps=4, image_size=model.config.vision_config.image_size)
@@ -83,9 +93,13 @@ def test_probe_figure_shows_its_table():
     matplotlib.use("Agg")
     import pandas as pd
 
-    from vlm2vla_lab.plotting import plot_vision_probe
+    from vlm2vla_lab.teaching.plotting import plot_vision_probe
 
-    rows = [{"quantity": q, "reader": r, "error_cm": 1.0 + i + 10 * k} for k, q in enumerate(QUANTITIES) for i, r in enumerate(READERS)]
+    rows = [
+        {"quantity": q, "reader": r, "error_cm": 1.0 + i + 10 * k}
+        for k, q in enumerate(QUANTITIES)
+        for i, r in enumerate(READERS)
+    ]
     table = pd.DataFrame(rows)
     fig = plot_vision_probe(table)
     ax = fig.axes[0]
@@ -106,15 +120,19 @@ def test_shipped_probe_table_says_what_the_readme_says():
     t = table[table["quantity"] == QUANTITIES[0]].set_index("reader")["error_cm"]
     assert t[READERS[4]] < t[READERS[3]] < t[READERS[2]] < t[READERS[1]] < t[READERS[0]]
     readme = (root / "README.md").read_text()
-    for reader, words in [(READERS[0], "always guessing the mean: {:.1f} cm"), (READERS[1], "{:.1f} cm (linear)"),
-                          (READERS[2], "{:.1f} cm (two transformer layers)"), (READERS[3], "this very target: {:.1f} cm"),
-                          (READERS[4], "64 px pixels: {:.1f} cm")]:
+    for reader, words in [
+        (READERS[0], "always guessing the mean: {:.1f} cm"),
+        (READERS[1], "{:.1f} cm (linear)"),
+        (READERS[2], "{:.1f} cm (two transformer layers)"),
+        (READERS[3], "this very target: {:.1f} cm"),
+        (READERS[4], "64 px pixels: {:.1f} cm"),
+    ]:
         assert words.format(t[reader]) in readme, words.format(t[reader])
 
 
 def test_image_tokens_normalise_as_the_processor_does():
-    from vlm2vla_lab.models import load
-    from vlm2vla_lab.vision_probe import image_tokens
+    from vlm2vla_lab.models.loader import load
+    from vlm2vla_lab.models.vision_probe import image_tokens
 
     model, processor = load("micro")
     images = random_walk_states(6, steps=2, image_size=model.config.vision_config.image_size).images
@@ -124,7 +142,7 @@ def test_image_tokens_normalise_as_the_processor_does():
 
 
 def test_error_by_distance_splits_by_the_true_distance():
-    from vlm2vla_lab.vision_probe import error_by_distance
+    from vlm2vla_lab.models.vision_probe import error_by_distance
 
     truth = np.array([[1.0, 0.0], [2.0, 0.0], [20.0, 0.0], [0.0, 30.0]])
     pred = truth + np.array([[4.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
@@ -139,11 +157,11 @@ def test_error_by_distance_splits_by_the_true_distance():
 def test_regressor_schedule_is_checked_and_cosine_decays_to_zero():
     import torch
 
-    from vlm2vla_lab.vision_probe import _train_regressor
+    from vlm2vla_lab.models.vision_probe import train_regressor
 
     x, y = torch.randn(64, 3), np.random.default_rng(0).normal(size=(64, 2))
     with pytest.raises(ValueError, match="schedule must be"):
-        _train_regressor(torch.nn.Linear(3, 2), x, y, x, 1, 0, 16, "t", False, schedule="linear")
+        train_regressor(torch.nn.Linear(3, 2), x, y, x, 1, 0, 16, "t", False, schedule="linear")
     seen = []
     real = torch.optim.Adam.step
 
@@ -153,12 +171,14 @@ def test_regressor_schedule_is_checked_and_cosine_decays_to_zero():
 
     torch.optim.Adam.step = spy
     try:
-        _train_regressor(torch.nn.Linear(3, 2), x, y, x, 5, 0, 16, "t", False, lr=0.1, schedule="cosine")
+        train_regressor(torch.nn.Linear(3, 2), x, y, x, 5, 0, 16, "t", False, lr=0.1, schedule="cosine")
         cosine = list(seen)
         seen.clear()
-        _train_regressor(torch.nn.Linear(3, 2), x, y, x, 5, 0, 16, "t", False, lr=0.1)
+        train_regressor(torch.nn.Linear(3, 2), x, y, x, 5, 0, 16, "t", False, lr=0.1)
     finally:
         torch.optim.Adam.step = real
-    assert len(cosine) == 20 and cosine[0] == pytest.approx(0.1) and max(cosine) == pytest.approx(0.1)  # 1 warm-up step of 20
+    assert (
+        len(cosine) == 20 and cosine[0] == pytest.approx(0.1) and max(cosine) == pytest.approx(0.1)
+    )  # 1 warm-up step of 20
     assert cosine[-1] < 0.01 and all(a >= b for a, b in zip(cosine, cosine[1:]))
     assert seen == [pytest.approx(0.1)] * 20  # the constant default

@@ -4,10 +4,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from vlm2vla_lab import plotting
-from vlm2vla_lab.paper_examples import PEPPER_RAW
-from vlm2vla_lab.relabel import RuleAnnotator
-from vlm2vla_lab.widgets import frame_slider
+from vlm2vla_lab.core.paper_examples import PEPPER_RAW
+from vlm2vla_lab.data.relabel import RuleAnnotator
+from vlm2vla_lab.teaching import plotting
+from vlm2vla_lab.teaching.widgets import frame_slider
 
 
 def test_frame_slider_updates_frame_and_step_label(small_trajectories):
@@ -47,11 +47,28 @@ def test_figures_dir_follows_the_environment(tmp_path, monkeypatch):
 
 def test_logprob_figure_and_list_cells_in_data(tmp_path):
     rng = np.random.default_rng(0)
-    df = pd.DataFrame([{"model": m, "representation": r, "example_id": i, "logprob_per_token": rng.normal(mu, 0.2), "logprob_sum": rng.normal(mu * 20, 2),
-                        "n_tokens": 20} for m in ("a", "b") for r, mu in (("language", -1.0), ("least_likely", -9.0)) for i in range(30)])
+    df = pd.DataFrame(
+        [
+            {
+                "model": m,
+                "representation": r,
+                "example_id": i,
+                "logprob_per_token": rng.normal(mu, 0.2),
+                "logprob_sum": rng.normal(mu * 20, 2),
+                "n_tokens": 20,
+            }
+            for m in ("a", "b")
+            for r, mu in (("language", -1.0), ("least_likely", -9.0))
+            for i in range(30)
+        ]
+    )
     fig = plotting.plot_logprobs(df)
     assert len(fig.axes) == 4 and fig.axes[0].get_title(loc="left") == "a"
-    vlines = [ln.get_xdata() for ln in fig.axes[0].lines if len(ln.get_xdata()) == 2 and ln.get_xdata()[0] == ln.get_xdata()[1]]
+    vlines = [
+        ln.get_xdata()
+        for ln in fig.axes[0].lines
+        if len(ln.get_xdata()) == 2 and ln.get_xdata()[0] == ln.get_xdata()[1]
+    ]
     means = sorted(x[0] for x in vlines)
     assert np.allclose(means, sorted(df[df.model == "a"].groupby("representation")["logprob_per_token"].mean()))
     path = plotting.save_data(pd.DataFrame({"ci": [[0.1, 0.2]], "x": [1]}), "t", tmp_path)
@@ -59,9 +76,9 @@ def test_logprob_figure_and_list_cells_in_data(tmp_path):
 
 
 def test_chunk_explorer_recounts_when_the_cap_or_subtask_changes(small_trajectories):
-    from vlm2vla_lab.actions import merge_chunk
-    from vlm2vla_lab.annotation import Step
-    from vlm2vla_lab.widgets import chunk_explorer
+    from vlm2vla_lab.core.actions import merge_chunk
+    from vlm2vla_lab.data.annotation import Step
+    from vlm2vla_lab.teaching.widgets import chunk_explorer
 
     pepper = [Step("Grasp the Yellow Pepper", "", "", [list(a) for a in PEPPER_RAW])]
     w = chunk_explorer(small_trajectories[0], pepper)
@@ -80,16 +97,18 @@ def test_chunk_explorer_recounts_when_the_cap_or_subtask_changes(small_trajector
 
 
 def test_logprob_explorer_scores_both_representations_and_rejects_garbage():
-    from vlm2vla_lab.logprobs import completion_logprobs, last_ids_codec
-    from vlm2vla_lab.models import load
-    from vlm2vla_lab.paper_examples import PEPPER_MERGED_TEXT
-    from vlm2vla_lab.widgets import logprob_explorer
+    from vlm2vla_lab.core.paper_examples import PEPPER_MERGED_TEXT
+    from vlm2vla_lab.models.loader import load
+    from vlm2vla_lab.models.logprobs import completion_logprobs, last_ids_codec
+    from vlm2vla_lab.teaching.widgets import logprob_explorer
 
     model, processor = load("micro")
     codec = last_ids_codec(processor)
     w = logprob_explorer(model, processor, codec, "Predict the actions.", image=np.zeros((32, 32, 3), np.uint8))
     first = dict(w.result.scores)
-    want = completion_logprobs(model, processor, ["Predict the actions."], [PEPPER_MERGED_TEXT], [[np.zeros((32, 32, 3), np.uint8)]])
+    want = completion_logprobs(
+        model, processor, ["Predict the actions."], [PEPPER_MERGED_TEXT], [[np.zeros((32, 32, 3), np.uint8)]]
+    )
     assert first["language"] == pytest.approx(want[0]["logprob_per_token"], abs=1e-5)
     assert first["tokens"] < 0 and "gap" in w.result.value
     w.text.value = "[[0.1, 0.0, 0.0, 1.0]]"
@@ -99,11 +118,11 @@ def test_logprob_explorer_scores_both_representations_and_rejects_garbage():
 
 
 def test_rollout_player_steps_through_frames_and_overlays():
-    from vlm2vla_lab import evaluate
-    from vlm2vla_lab.policy import ExpertPolicy
-    from vlm2vla_lab.widgets import rollout_player
+    from vlm2vla_lab.evaluation import closed_loop
+    from vlm2vla_lab.policy.policies import ExpertPolicy
+    from vlm2vla_lab.teaching.widgets import rollout_player
 
-    row = evaluate.run_episode(ExpertPolicy(), "pick_up_carrot", 0, 0, image_size=32, record=True, max_steps=12)
+    row = closed_loop.run_episode(ExpertPolicy(), "pick_up_carrot", 0, 0, image_size=32, record=True, max_steps=12)
     w = rollout_player(row)
     assert w.slider.max == len(row["frames"]) - 1 and "pick_up_carrot" in w.label.value
     first, text = w.image.value, w.label.value
@@ -117,26 +136,40 @@ def test_plot_rates_keeps_one_colour_per_policy_across_figures():
     from matplotlib.colors import to_hex
 
     def colours(policies):
-        table = pd.DataFrame([{"task": t, "policy": p, "success_rate": 0.5, "ci_low": 0.3, "ci_high": 0.7}
-                              for t in ("a", "b") for p in policies])
+        table = pd.DataFrame(
+            [
+                {"task": t, "policy": p, "success_rate": 0.5, "ci_low": 0.3, "ci_high": 0.7}
+                for t in ("a", "b")
+                for p in policies
+            ]
+        )
         fig = plotting.plot_rates(table)
         ax = fig.axes[0]
         from matplotlib.container import BarContainer
 
-        return {c.get_label(): to_hex(c.patches[0].get_facecolor()) for c in ax.containers if isinstance(c, BarContainer)}
+        return {
+            c.get_label(): to_hex(c.patches[0].get_facecolor()) for c in ax.containers if isinstance(c, BarContainer)
+        }
 
     six = colours(["VLM2VLA (constrained)", "expert", "random", "VLM2VLA (unconstrained)"])
     three = colours(["VLM2VLA (unconstrained)", "VLM2VLA (constrained)", "someone new"])
     assert six["VLM2VLA (unconstrained)"] == three["VLM2VLA (unconstrained)"]
     assert six["VLM2VLA (constrained)"] == three["VLM2VLA (constrained)"]
     assert three["someone new"] not in six.values()
-    legend = [t.get_text() for t in plotting.plot_rates(pd.DataFrame([{"task": "a", "policy": "expert", "success_rate": 1.0, "ci_low": 0.9,
-                                                                        "ci_high": 1.0}])).axes[0].get_legend().get_texts()]
+    legend = [
+        t.get_text()
+        for t in plotting.plot_rates(
+            pd.DataFrame([{"task": "a", "policy": "expert", "success_rate": 1.0, "ci_low": 0.9, "ci_high": 1.0}])
+        )
+        .axes[0]
+        .get_legend()
+        .get_texts()
+    ]
     assert legend == ["expert"]
 
 
 def test_a_quick_pass_of_make_figures_never_writes_into_the_teach_figures(tmp_path):
-    from vlm2vla_lab.notebooks import figures_dir_for
+    from vlm2vla_lab.teaching.notebooks import figures_dir_for
 
     assert figures_dir_for("teach", tmp_path) == tmp_path / "figures"
     assert figures_dir_for("quick", tmp_path) == tmp_path / "build" / "figures-quick"
@@ -155,4 +188,6 @@ def test_a_notebook_opened_in_the_quick_preset_keeps_out_of_the_teach_figures(tm
     assert not (tmp_path / "figures").exists()
     monkeypatch.setenv("VLM2VLA_PRESET", "teach")
     assert plotting.figures_dir("../figures").resolve() == (tmp_path / "figures").resolve()
-    assert plotting.figures_dir("../elsewhere").resolve() == (tmp_path / "elsewhere").resolve()  # only the gallery's folder moves
+    assert (
+        plotting.figures_dir("../elsewhere").resolve() == (tmp_path / "elsewhere").resolve()
+    )  # only the gallery's folder moves

@@ -4,12 +4,33 @@ Modules follow the paper: ``actions`` (actions as language / tokens, App. A.2-A.
 (trajectories), ``annotation`` and ``relabel`` (App. A.1), ``sft`` (Eq. 1), ``prompts`` (every
 prompt, verbatim), ``synthetic`` (scripted demonstrations), ``plotting`` and ``widgets``.
 """
-from .actions import ActionParseError, TokenActionCodec, describe_motion, direction_label, format_actions, merge_chunk, parse_actions
-from .annotation import AnnotatedTrajectory, AnnotationError, Step, parse_annotation, validate_annotation
-from .data import Trajectory, TrajectoryError
+
+from .core.actions import (
+    ActionParseError,
+    TokenActionCodec,
+    describe_motion,
+    direction_label,
+    format_actions,
+    merge_chunk,
+    parse_actions,
+)
+from .data.annotation import AnnotatedTrajectory, AnnotationError, Step, parse_annotation, validate_annotation
+from .data.trajectories import Trajectory, TrajectoryError
 
 __version__ = "0.1.0"
 __all__ = [
-    "ActionParseError", "TokenActionCodec", "describe_motion", "direction_label", "format_actions", "merge_chunk", "parse_actions",
-    "AnnotatedTrajectory", "AnnotationError", "Step", "parse_annotation", "validate_annotation", "Trajectory", "TrajectoryError",
+    "ActionParseError",
+    "TokenActionCodec",
+    "describe_motion",
+    "direction_label",
+    "format_actions",
+    "merge_chunk",
+    "parse_actions",
+    "AnnotatedTrajectory",
+    "AnnotationError",
+    "Step",
+    "parse_annotation",
+    "validate_annotation",
+    "Trajectory",
+    "TrajectoryError",
 ]

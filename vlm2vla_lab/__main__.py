@@ -1,4 +1,5 @@
 """``python -m vlm2vla_lab``: the same command line as ``vlm2vla-lab``."""
-from .cli import _entry
 
-_entry()
+from .cli import entry_point
+
+entry_point()

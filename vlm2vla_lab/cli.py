@@ -6,6 +6,7 @@ allowed>``, with exit status 2, before any work is done where the arguments alon
 Anything else is a bug and keeps its traceback; ``--debug`` shows the traceback of every error.
 A Ctrl-C exits with status 130; the long jobs resume when the same command is run again.
 """
+
 from __future__ import annotations
 
 import os
@@ -16,19 +17,31 @@ from typing import Optional
 
 import typer
 
-from .errors import UserInputError
+from .core.errors import UserInputError
 
-app = typer.Typer(help="vlm2vla-lab: reproduce VLM2VLA (actions as language) on a laptop.", no_args_is_help=True, add_completion=False,
-                  pretty_exceptions_enable=False)
+app = typer.Typer(
+    help="vlm2vla-lab: reproduce VLM2VLA (actions as language) on a laptop.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
 
 PRESETS = ("quick", "teach", "paper")
-TASK_CHOICES = ("training", "pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish", "pick_up_carrot_multilingual", "item_above_picture")
-ID_TASKS = TASK_CHOICES[1:4]  # the in-distribution evaluation tasks (evaluate.ID_TASKS; not imported here: it loads the simulator)
+TASK_CHOICES = (
+    "training",
+    "pick_up_carrot",
+    "carrot_on_plate",
+    "eggplant_in_pan_then_fish",
+    "pick_up_carrot_multilingual",
+    "item_above_picture",
+)
+ID_TASKS = TASK_CHOICES[
+    1:4
+]  # the in-distribution evaluation tasks (evaluate.ID_TASKS; not imported here: it loads the simulator)
 #: Exceptions that mean the input, not the program, is wrong: one line, exit status 2.
 USER_ERRORS = (UserInputError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
 # typer vendors its own click: its usage errors are found through a public exception's bases
 _UsageError = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "UsageError")
-
 
 
 def _choice(*choices: str):
@@ -51,9 +64,12 @@ def _positive(value):
 
 _preset = typer.Option("teach", help="quick | teach | paper", callback=_choice(*PRESETS))
 _seed = typer.Option(0, min=0, help="random seed (an integer >= 0)")
-_PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise")
-_pretrain_preset = typer.Option("teach", help=" | ".join(_PRETRAIN_PRESETS) + " (localise: the candidate next base, 4 px patches)",
-                                callback=_choice(*_PRETRAIN_PRESETS))
+PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise")
+_pretrain_preset = typer.Option(
+    "teach",
+    help=" | ".join(PRETRAIN_PRESETS) + " (localise: the candidate next base, 4 px patches)",
+    callback=_choice(*PRETRAIN_PRESETS),
+)
 
 
 def _version(value: bool):
@@ -65,8 +81,12 @@ def _version(value: bool):
 
 
 @app.callback()
-def _root(debug: bool = typer.Option(False, "--debug", help="show the full traceback of any error"),
-          version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="print the version and exit")):
+def _root(
+    debug: bool = typer.Option(False, "--debug", help="show the full traceback of any error"),
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="print the version and exit"
+    ),
+):
     """vlm2vla-lab: reproduce VLM2VLA (actions as language) on a laptop."""
 
 
@@ -74,7 +94,10 @@ def _need(path: Path, what: str, kind: str = "any") -> Path:
     """``path`` (with ``~`` expanded) if it exists as ``kind`` ('file', 'dir' or 'any'), else a one-line error."""
     path = Path(path).expanduser()
     if not path.exists() or (kind == "dir" and not path.is_dir()) or (kind == "file" and not path.is_file()):
-        raise UserInputError(f"{what} {path} does not exist" + ("" if kind == "any" else f" as a {'folder' if kind == 'dir' else 'file'}"))
+        raise UserInputError(
+            f"{what} {path} does not exist"
+            + ("" if kind == "any" else f" as a {'folder' if kind == 'dir' else 'file'}")
+        )
     return path
 
 
@@ -91,27 +114,35 @@ def _writable(path: Path, folder: bool = False) -> Path:
 def _need_dlan(path: Path) -> Path:
     path = _need(path, "the D_lan folder", "dir")
     if not any((path / "data").glob("shard-*.parquet")):
-        raise UserInputError(f"{path} holds no D_lan shards (data/shard-*.parquet); write them with 'vlm2vla-lab relabel'")
+        raise UserInputError(
+            f"{path} holds no D_lan shards (data/shard-*.parquet); write them with 'vlm2vla-lab relabel'"
+        )
     return path
 
 
 def _load_input(path: Path):
-    from .data import bridge_folders, load_trajectories
+    from .data.trajectories import bridge_folders, load_trajectories
 
     path = _need(path, "the trajectory source")
     if path.is_dir() and any(path.rglob("policy_out.pkl")):
         return bridge_folders(path)  # read lazily: finished ones are skipped unread, broken ones recorded
     if path.is_dir() and not any(path.glob("*.parquet")):
-        raise UserInputError(f"{path} holds neither trajectory parquet files nor Bridge V2 raw folders (policy_out.pkl)")
+        raise UserInputError(
+            f"{path} holds neither trajectory parquet files nor Bridge V2 raw folders (policy_out.pkl)"
+        )
     return load_trajectories(path)
 
 
 @app.command()
-def samples(out: Path = typer.Argument(..., help="parquet file to write"), n: int = typer.Option(8, min=1), seed: int = _seed,
-            image_size: int = typer.Option(64, min=8, max=512)):
+def samples(
+    out: Path = typer.Argument(..., help="parquet file to write"),
+    n: int = typer.Option(8, min=1),
+    seed: int = _seed,
+    image_size: int = typer.Option(64, min=8, max=512),
+):
     """Write N synthetic demonstrations (seeds SEED, SEED+1, ...) as a trajectory parquet file."""
-    from .data import save_trajectories
-    from .synthetic import SyntheticConfig, synthetic_trajectories
+    from .data.synthetic import SyntheticConfig, synthetic_trajectories
+    from .data.trajectories import save_trajectories
 
     out = _writable(out)
     path = save_trajectories(synthetic_trajectories(n, seed, SyntheticConfig(image_size=image_size)), out)
@@ -121,7 +152,9 @@ def samples(out: Path = typer.Argument(..., help="parquet file to write"), n: in
 @app.command()
 def demos(
     out_dir: Path = typer.Argument(..., help="folder for the parquet shards (resumes if it exists)"),
-    task: list[str] = typer.Option(["training"], help="task name(s): training, or one of the paper's five", callback=_choice(*TASK_CHOICES)),
+    task: list[str] = typer.Option(
+        ["training"], help="task name(s): training, or one of the paper's five", callback=_choice(*TASK_CHOICES)
+    ),
     n: int = typer.Option(100, min=1, help="episodes per task"),
     seed: int = _seed,
     image_size: int = typer.Option(128, min=8, max=512, help="camera resolution in pixels"),
@@ -130,13 +163,17 @@ def demos(
     """Record scripted expert demonstrations in the MuJoCo mini-kitchen (episode i uses seed SEED+i)."""
     from .sim import generate_demonstrations
 
-    paths = generate_demonstrations(task, n=n, seed=seed, out_dir=_writable(out_dir, folder=True), image_size=image_size, shard_size=shard_size)
+    paths = generate_demonstrations(
+        task, n=n, seed=seed, out_dir=_writable(out_dir, folder=True), image_size=image_size, shard_size=shard_size
+    )
     typer.echo(f"{len(paths)} shard(s) in {out_dir}")
 
 
 @app.command()
 def relabel(
-    source: Path = typer.Argument(..., help="a trajectory parquet file/folder, or a folder of Bridge V2 raw trajectories"),
+    source: Path = typer.Argument(
+        ..., help="a trajectory parquet file/folder, or a folder of Bridge V2 raw trajectories"
+    ),
     out_dir: Path = typer.Argument(..., help="D_lan output folder (resumes if it exists)"),
     annotator: str = typer.Option("rule", help="'rule' (offline) or 'gemini' (needs google-genai and GEMINI_API_KEY)"),
     model: str = typer.Option("gemini-2.5-flash", help="Gemini model for --annotator gemini"),
@@ -144,7 +181,7 @@ def relabel(
     retry_failed: bool = False,
 ):
     """Annotate trajectories into D_lan (App. A.1), resumably."""
-    from . import relabel as rl
+    from .data import relabel as rl
 
     if annotator == "rule":
         ann = rl.RuleAnnotator()
@@ -153,7 +190,9 @@ def relabel(
     else:
         raise typer.BadParameter(f"unknown annotator {annotator!r}; use 'rule' or 'gemini'", param_hint="'--annotator'")
     trajs = _load_input(source)
-    report = rl.relabel(trajs, ann, _writable(out_dir, folder=True), shard_size=shard_size, retry_failed=retry_failed, total=len(trajs))
+    report = rl.relabel(
+        trajs, ann, _writable(out_dir, folder=True), shard_size=shard_size, retry_failed=retry_failed, total=len(trajs)
+    )
     typer.echo(str(report))
     for tid, reason in list(report.failures.items())[:10]:
         typer.echo(f"  failed {tid}: {reason}")
@@ -163,13 +202,15 @@ def relabel(
 def sft(
     dlan_dir: Path = typer.Argument(..., help="D_lan folder written by 'relabel'"),
     out: Path = typer.Argument(..., help="parquet file for the SFT rows"),
-    representation: str = typer.Option("language", help="'language' or 'tokens'", callback=_choice("language", "tokens")),
+    representation: str = typer.Option(
+        "language", help="'language' or 'tokens'", callback=_choice("language", "tokens")
+    ),
     seed: int = _seed,
 ):
     """Build the SFT examples of Eq. (1) plus App. A.2's augmentations from D_lan."""
-    from .relabel import load_dlan
-    from .sft import build_examples, examples_to_dataset
-    from .storage import atomic_path
+    from .core.storage import atomic_path
+    from .data.relabel import load_dlan
+    from .data.sft import build_examples, examples_to_dataset
 
     dlan_dir, out = _need_dlan(dlan_dir), _writable(out)
     rows = build_examples(load_dlan(dlan_dir), representation=representation, seed=seed)
@@ -181,16 +222,19 @@ def sft(
 @app.command("build-micro")
 def build_micro(out_dir: Optional[Path] = typer.Argument(None, help="default: data_samples/micro"), seed: int = _seed):
     """Train the micro tokenizer and write a randomly initialised micro VLM checkpoint."""
-    from .models import build_micro_checkpoint
+    from .models.micro import build_micro_checkpoint
 
     typer.echo(f"wrote {build_micro_checkpoint(out_dir, seed=seed)}")
 
 
 @app.command("pretrain")
-def pretrain_cmd(preset: str = _pretrain_preset, seed: int = _seed,
-                 ship: Optional[Path] = typer.Option(None, help="copy the finished model here (e.g. data_samples/micro_base)")):
+def pretrain_cmd(
+    preset: str = _pretrain_preset,
+    seed: int = _seed,
+    ship: Optional[Path] = typer.Option(None, help="copy the finished model here (e.g. data_samples/micro_base)"),
+):
     """Pretrain the micro VLM on the mini-internet (resumes an interrupted run)."""
-    from .pretrain import pretrain, ship_base
+    from .models.pretrain import pretrain, ship_base
 
     run = pretrain(preset, seed=seed)
     if ship:
@@ -201,22 +245,31 @@ def _names(text: str, known: tuple, option: str) -> tuple:
     names = tuple(x.strip() for x in text.split(",") if x.strip())
     bad = [x for x in names if x not in known]
     if bad or not names:
-        raise typer.BadParameter(f"{', '.join(bad) or 'nothing'} given; use a comma-separated list of {', '.join(known)}", param_hint=f"'{option}'")
+        raise typer.BadParameter(
+            f"{', '.join(bad) or 'nothing'} given; use a comma-separated list of {', '.join(known)}",
+            param_hint=f"'{option}'",
+        )
     return names
 
 
 @app.command("ladder")
-def ladder_cmd(families: str = typer.Option("presence,left_of", help="comma-separated: presence, left_of"),
-               rungs: str = typer.Option("text,oracle,tower,pixels", help="comma-separated rungs"),
-               steps: int = typer.Option(600, min=1), eval_every: int = typer.Option(100, min=1), seed: int = _seed,
-               threads: Optional[int] = typer.Option(None, min=1),
-               tower: str = typer.Option("micro", help="model (or a run's vision_stage.pt) whose vision tower the 'tower' rung uses"),
-               out: Path = typer.Option(Path("data_samples/ladder.csv"), help="CSV of the results")):
+def ladder_cmd(
+    families: str = typer.Option("presence,left_of", help="comma-separated: presence, left_of"),
+    rungs: str = typer.Option("text,oracle,tower,pixels", help="comma-separated rungs"),
+    steps: int = typer.Option(600, min=1),
+    eval_every: int = typer.Option(100, min=1),
+    seed: int = _seed,
+    threads: Optional[int] = typer.Option(None, min=1),
+    tower: str = typer.Option(
+        "micro", help="model (or a run's vision_stage.pt) whose vision tower the 'tower' rung uses"
+    ),
+    out: Path = typer.Option(Path("data_samples/ladder.csv"), help="CSV of the results"),
+):
     """The diagnostic ladder: can a fresh language model bind question words to (text | oracle |
     tower | pixel) image tokens? Writes one row per rung, step and family."""
-    from .ladder import FAMILIES, RUNGS, diagnostic_ladder
-    from .models import load, resolve
-    from .storage import atomic_path
+    from .core.storage import atomic_path
+    from .models.ladder import FAMILIES, RUNGS, diagnostic_ladder
+    from .models.loader import load, resolve
 
     out = _writable(out)
     rung_list = _names(rungs, RUNGS, "--rungs")
@@ -227,11 +280,15 @@ def ladder_cmd(families: str = typer.Option("presence,left_of", help="comma-sepa
             import torch
 
             tower_model, _ = load("micro-untrained")
-            tower_model.load_state_dict(torch.load(_need(Path(tower), "the vision-stage checkpoint", "file"), weights_only=False)["model"])
+            tower_model.load_state_dict(
+                torch.load(_need(Path(tower), "the vision-stage checkpoint", "file"), weights_only=False)["model"]
+            )
         else:
             resolve(tower)
             tower_model = load(tower)[0]
-    df = diagnostic_ladder(rung_list, family_list, steps=steps, eval_every=eval_every, seed=seed, tower=tower_model, threads=threads)
+    df = diagnostic_ladder(
+        rung_list, family_list, steps=steps, eval_every=eval_every, seed=seed, tower=tower_model, threads=threads
+    )
     with atomic_path(out) as tmp:
         df.to_csv(tmp, index=False)
     typer.echo(df.pivot_table(index=["rung", "step"], columns="family", values="accuracy").to_string())
@@ -239,12 +296,14 @@ def ladder_cmd(families: str = typer.Option("presence,left_of", help="comma-sepa
 
 
 @app.command("eval-vqa")
-def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, smollm2-135m, a folder or a hub id"),
-             limit: Optional[int] = typer.Option(None, min=1, help="evaluate this many items (spread over all categories)"),
-             out: Optional[Path] = typer.Option(None, help="also write the table as CSV")):
+def eval_vqa(
+    model: str = typer.Argument("micro", help="micro, micro-untrained, smollm2-135m, a folder or a hub id"),
+    limit: Optional[int] = typer.Option(None, min=1, help="evaluate this many items (spread over all categories)"),
+    out: Optional[Path] = typer.Option(None, help="also write the table as CSV"),
+):
     """MiniBench accuracy per category beside the majority, blind (blank image) and untrained baselines."""
-    from .models import resolve
-    from .vqa import minibench_report
+    from .models.loader import resolve
+    from .models.minibench import minibench_report
 
     resolve(model)  # an unknown name fails here, before any work
     out = _writable(out) if out else None
@@ -252,7 +311,7 @@ def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, 
     formats = [".0f" if col == "n" else ".3f" for col in ["", *table.columns]]  # the index first; n is a count
     typer.echo(table.to_markdown(floatfmt=formats))
     if out:
-        from .storage import atomic_path
+        from .core.storage import atomic_path
 
         with atomic_path(out) as tmp:
             table.to_csv(tmp)
@@ -260,14 +319,16 @@ def eval_vqa(model: str = typer.Argument("micro", help="micro, micro-untrained, 
 
 @app.command()
 def retention(
-    policy: list[str] = typer.Argument(..., help="shipped policy names (data_samples/policies/) or fine-tuning run folders"),
+    policy: list[str] = typer.Argument(
+        ..., help="shipped policy names (data_samples/policies/) or fine-tuning run folders"
+    ),
     base: str = typer.Option("micro", help="the base model the policies were fine-tuned from"),
     out: Optional[Path] = typer.Option(None, help="also write the scores (model, category, accuracy, n) as CSV"),
 ):
     """MiniBench accuracy per category of deployed policies beside their base, and the share of the
     base's score each keeps (Table 1's retention)."""
-    from .evaluate import policy_run
-    from .vqa import policy_retention
+    from .evaluation.closed_loop import policy_run
+    from .evaluation.vqa import policy_retention
 
     runs = {p: policy_run(p) for p in policy}
     out = _writable(out) if out else None
@@ -275,7 +336,7 @@ def retention(
     typer.echo("MiniBench accuracy [%]:\n" + table.scores.round(1).to_markdown())
     typer.echo("\nretention (score / base score):\n" + table.retention.round(3).to_markdown())
     if out:
-        from .storage import atomic_path
+        from .core.storage import atomic_path
 
         with atomic_path(out) as tmp:
             long.to_csv(tmp, index=False)
@@ -284,22 +345,30 @@ def retention(
 @app.command()
 def finetune(
     dlan_dir: Path = typer.Argument(..., help="D_lan folder written by 'relabel'"),
-    base: str = typer.Option("micro", help="micro, smollm2-135m, a Gemma-3 folder or hub id (local files only offline)"),
+    base: str = typer.Option(
+        "micro", help="micro, smollm2-135m, a Gemma-3 folder or hub id (local files only offline)"
+    ),
     method: str = typer.Option("lora", help="'lora' or 'full'", callback=_choice("lora", "full")),
-    representation: str = typer.Option("language", help="'language' or 'tokens'", callback=_choice("language", "tokens")),
+    representation: str = typer.Option(
+        "language", help="'language' or 'tokens'", callback=_choice("language", "tokens")
+    ),
     preset: str = _preset,
     seed: int = _seed,
-    lr: Optional[float] = typer.Option(None, callback=_positive, help="learning rate > 0 (default: the preset's for this method)"),
-    out_dir: Optional[Path] = typer.Option(None, help="run folder (default runs/finetune/<base>_<method>_<repr>_<preset>_s<seed>)"),
+    lr: Optional[float] = typer.Option(
+        None, callback=_positive, help="learning rate > 0 (default: the preset's for this method)"
+    ),
+    out_dir: Optional[Path] = typer.Option(
+        None, help="run folder (default runs/finetune/<base>_<method>_<repr>_<preset>_s<seed>)"
+    ),
 ):
     """Fine-tune a VLM into a VLA on D_lan (resumes an interrupted run); see also accelerate_zero2.yaml."""
-    from .models import resolve
-    from .train import finetune as run
+    from .models.loader import resolve
+    from .training.finetune import finetune as run
 
     dlan_dir = _need_dlan(dlan_dir)
     resolve(base)
     out_dir = _writable(out_dir, folder=True) if out_dir else None
-    from .train import main_process
+    from .training.finetune import main_process
 
     folder = run(base, str(dlan_dir), method, representation, preset, seed, out_dir=out_dir, lr=lr)
     if main_process():  # under accelerate launch every process runs this command; one reports
@@ -310,11 +379,13 @@ def finetune(
 def policies(
     name: list[str] = typer.Option(None, help="which shipped policies to train (default: all of train.POLICY_RECIPES)"),
     root: Path = typer.Option(Path("runs/policies"), help="working folder: demonstrations and run folders (resumable)"),
-    ship: Optional[Path] = typer.Option(Path("data_samples/policies"), help="where the finished policies are copied (none: --ship '')"),
+    ship: Optional[Path] = typer.Option(
+        Path("data_samples/policies"), help="where the finished policies are copied (none: --ship '')"
+    ),
 ):
     """Train every policy notebook 05 evaluates from nothing (demonstrations, relabeling, fine-tuning;
     hours on a CPU, resumable), then ship each to data_samples/policies/<name>."""
-    from .train import POLICY_RECIPES, ship_run, train_policy
+    from .training.finetune import POLICY_RECIPES, ship_run, train_policy
 
     names = list(name or POLICY_RECIPES)
     for n in names:
@@ -335,8 +406,12 @@ def tradeoff(
     root: Path = typer.Option(Path("runs/policies"), help="working folder: demonstrations and run folders (resumable)"),
     trials: int = typer.Option(30, min=1, help="closed-loop episodes per in-distribution task"),
     seed: int = typer.Option(1000, min=0, help="first episode seed (1000+: seen by no tuning)"),
-    task: list[str] = typer.Option(list(ID_TASKS), help="the tasks whose success is pooled", callback=_choice(*TASK_CHOICES[1:])),
-    out: Path = typer.Option(Path("figures/data/04_tradeoff.csv"), help="the points (CSV): setting, retention, success, Wilson interval"),
+    task: list[str] = typer.Option(
+        list(ID_TASKS), help="the tasks whose success is pooled", callback=_choice(*TASK_CHOICES[1:])
+    ),
+    out: Path = typer.Option(
+        Path("figures/data/04_tradeoff.csv"), help="the points (CSV): setting, retention, success, Wilson interval"
+    ),
 ):
     """The retention-success trade-off of a policy recipe over learning rates: trains each setting
     (resumable), scores it on MiniBench and in closed loop, writes one row per setting and names
@@ -344,13 +419,17 @@ def tradeoff(
     are kept, so `--lr R` adds one point without retraining the others."""
     import pandas as pd
 
-    from .evaluate import RETENTION_BAR, choose_setting, tradeoff_point
-    from .train import train_policy
+    from .evaluation.closed_loop import RETENTION_BAR, choose_setting, tradeoff_point
+    from .training.finetune import train_policy
 
     out = _writable(out)
-    earlier = pd.read_csv(out) if out.exists() else None  # its points for other rates stay (the figure shows every setting tried)
+    earlier = (
+        pd.read_csv(out) if out.exists() else None
+    )  # its points for other rates stay (the figure shows every setting tried)
     if earlier is not None and "lr" not in earlier.columns:  # said before hours of training, not after
-        raise typer.BadParameter(f"{out} is not a trade-off table (no 'lr' column); pass another --out", param_hint="--out")
+        raise typer.BadParameter(
+            f"{out} is not a trade-off table (no 'lr' column); pass another --out", param_hint="--out"
+        )
     points = []
     for rate in lr:
         run = train_policy(name, _writable(root, folder=True), lr=rate)
@@ -358,43 +437,66 @@ def tradeoff(
         points.append({"lr": rate, **tradeoff_point(run.name, run, task, trials, seed, out_dir=root / "tradeoff")})
     points = pd.DataFrame(points)
     if earlier is not None:
-        from .evaluate import merge_points
+        from .evaluation.closed_loop import merge_points
 
         points = merge_points(earlier, points)
-    from .storage import atomic_path
+    from .core.storage import atomic_path
 
     with atomic_path(out) as tmp:
         points.to_csv(tmp, index=False)
     with pd.option_context("display.width", 160, "display.precision", 3):
         typer.echo(points.to_string(index=False))
-    typer.echo(f"chosen (keeps >= {RETENTION_BAR['overall']:.0%} overall and >= {RETENTION_BAR['category']:.0%} per category, then most success; "
-               f"else the most retention): {choose_setting(points)}")
+    typer.echo(
+        f"chosen (keeps >= {RETENTION_BAR['overall']:.0%} overall and >= {RETENTION_BAR['category']:.0%} per category, then most success; "
+        f"else the most retention): {choose_setting(points)}"
+    )
 
 
 @app.command()
 def evaluate(
-    policy: str = typer.Argument(..., help="expert, random, a shipped policy's name (data_samples/policies/) or a fine-tuning run folder"),
-    task: list[str] = typer.Option(list(ID_TASKS), help="evaluation task(s)",
-                                   callback=_choice(*TASK_CHOICES[1:])),
+    policy: str = typer.Argument(
+        ..., help="expert, random, a shipped policy's name (data_samples/policies/) or a fine-tuning run folder"
+    ),
+    task: list[str] = typer.Option(list(ID_TASKS), help="evaluation task(s)", callback=_choice(*TASK_CHOICES[1:])),
     trials: int = typer.Option(30, min=1, help="episodes per task (x3 for the multilingual task)"),
-    seed: int = typer.Option(1000, min=0, help="first episode seed (episode i is seeded SEED + i); 1000+ are seeds no tuning saw"),
-    out: Optional[Path] = typer.Option(None, help="episode rows, JSON lines (resumes; default runs/evaluate/<policy>_s<seed>.jsonl)"),
-    kind: Optional[str] = typer.Option(None, help="hierarchical | reactive (default: what the run was trained for)",
-                                       callback=_choice("hierarchical", "reactive")),
-    unconstrained: bool = typer.Option(False, help="decode freely (default: grammar-constrained chunks and subtask lists)"),
+    seed: int = typer.Option(
+        1000, min=0, help="first episode seed (episode i is seeded SEED + i); 1000+ are seeds no tuning saw"
+    ),
+    out: Optional[Path] = typer.Option(
+        None, help="episode rows, JSON lines (resumes; default runs/evaluate/<policy>_s<seed>.jsonl)"
+    ),
+    kind: Optional[str] = typer.Option(
+        None,
+        help="hierarchical | reactive (default: what the run was trained for)",
+        callback=_choice("hierarchical", "reactive"),
+    ),
+    unconstrained: bool = typer.Option(
+        False, help="decode freely (default: grammar-constrained chunks and subtask lists)"
+    ),
     image_size: int = typer.Option(64, min=8, max=512, help="camera resolution the policy was trained at"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="step budget per episode (default: each task's own)"),
-    batch_size: int = typer.Option(16, min=1, help="episodes stepped in lockstep, their generations batched (1: one at a time)"),
+    batch_size: int = typer.Option(
+        16, min=1, help="episodes stepped in lockstep, their generations batched (1: one at a time)"
+    ),
 ):
     """Closed-loop success of one policy: writes the episode rows and prints the success table (95%
     Wilson intervals) and its breakdown by start layout."""
     import pandas as pd
 
-    from .evaluate import layout_table, resolve_policy, run_suite, success_table
+    from .evaluation.closed_loop import layout_table, resolve_policy, run_suite, success_table
 
     name, factory = resolve_policy(policy, kind=kind, constrained=not unconstrained)
     out = _writable(out or Path("runs") / "evaluate" / f"{name}_s{seed}.jsonl")
-    rows = run_suite({name: factory}, task, trials=trials, seed=seed, out=out, image_size=image_size, max_steps=max_steps, batch_size=batch_size)
+    rows = run_suite(
+        {name: factory},
+        task,
+        trials=trials,
+        seed=seed,
+        out=out,
+        image_size=image_size,
+        max_steps=max_steps,
+        batch_size=batch_size,
+    )
     with pd.option_context("display.width", 160, "display.precision", 2):
         typer.echo(success_table(rows).drop(columns=["policy"]).to_string(index=False))
         typer.echo("\nby start layout:")
@@ -405,11 +507,18 @@ def evaluate(
 @app.command()
 def transfer(
     policy: list[str] = typer.Argument(None, help="planning policies: shipped names or run folders (default: vlm2vla)"),
-    task: list[str] = typer.Option(["pick_up_carrot_multilingual", "item_above_picture"], help="out-of-distribution task(s)",
-                                   callback=_choice("pick_up_carrot_multilingual", "item_above_picture")),
+    task: list[str] = typer.Option(
+        ["pick_up_carrot_multilingual", "item_above_picture"],
+        help="out-of-distribution task(s)",
+        callback=_choice("pick_up_carrot_multilingual", "item_above_picture"),
+    ),
     trials: int = typer.Option(30, min=1, help="trials per task (x3 for the multilingual task)"),
-    seed: int = typer.Option(0, min=0, help="first episode seed (episode i is seeded SEED + i, as notebook 05's suite)"),
-    out_dir: Path = typer.Option(Path("runs/transfer"), help="where the ladder and the decomposition sweep are written (CSV)"),
+    seed: int = typer.Option(
+        0, min=0, help="first episode seed (episode i is seeded SEED + i, as notebook 05's suite)"
+    ),
+    out_dir: Path = typer.Option(
+        Path("runs/transfer"), help="where the ladder and the decomposition sweep are written (CSV)"
+    ),
     max_steps: Optional[int] = typer.Option(None, min=1, help="step budget per episode (default: each task's own)"),
     batch_size: int = typer.Option(16, min=1, help="episodes stepped in lockstep"),
 ):
@@ -418,8 +527,8 @@ def transfer(
     and does it act given a correct decomposition, and as deployed."""
     import pandas as pd
 
-    from .evaluate import policy_run
-    from .transfer import decomposition_sweep, ladder_verdict, transfer_ladder
+    from .evaluation.closed_loop import policy_run
+    from .evaluation.transfer import decomposition_sweep, ladder_verdict, transfer_ladder
 
     names = list(policy or ["vlm2vla"])
     runs = {n: policy_run(n, extra=()) for n in names}
@@ -429,21 +538,37 @@ def transfer(
     ladder.to_csv(out_dir / "transfer_ladder.csv", index=False)
     sweep.to_csv(out_dir / "decomposition_sweep.csv", index=False)
     with pd.option_context("display.width", 200, "display.precision", 2):
-        typer.echo(ladder.pivot_table(index=["task", "policy"], columns="stage", values="rate", sort=False).reindex(columns=list(dict.fromkeys(ladder.stage))).to_string())
+        typer.echo(
+            ladder.pivot_table(index=["task", "policy"], columns="stage", values="rate", sort=False)
+            .reindex(columns=list(dict.fromkeys(ladder.stage)))
+            .to_string()
+        )
         typer.echo("\ndecomposition by subtask temperature:")
-        typer.echo(sweep[["task", "policy", "setting", "n", "decomposed", "rate", "well_formed"]].to_string(index=False))
-    typer.echo("chain breaks at: " + "; ".join(f"{t} / {p}: {s or 'holds'}" for (t, p), s in ladder_verdict(ladder).items()))
+        typer.echo(
+            sweep[["task", "policy", "setting", "n", "decomposed", "rate", "well_formed"]].to_string(index=False)
+        )
+    typer.echo(
+        "chain breaks at: " + "; ".join(f"{t} / {p}: {s or 'holds'}" for (t, p), s in ladder_verdict(ladder).items())
+    )
     typer.echo(f"written: {out_dir / 'transfer_ladder.csv'}, {out_dir / 'decomposition_sweep.csv'}")
 
 
 @app.command()
 def diagnose(
-    run: Path = typer.Argument(..., help="a fine-tuning run folder of a hierarchical policy (or a shipped policy's name)"),
-    task: list[str] = typer.Option(list(TASK_CHOICES[1:]), help="evaluation task(s)", callback=_choice(*TASK_CHOICES[1:])),
+    run: Path = typer.Argument(
+        ..., help="a fine-tuning run folder of a hierarchical policy (or a shipped policy's name)"
+    ),
+    task: list[str] = typer.Option(
+        list(TASK_CHOICES[1:]), help="evaluation task(s)", callback=_choice(*TASK_CHOICES[1:])
+    ),
     episodes: int = typer.Option(8, min=1, help="held-out episodes per task"),
-    seed: Optional[int] = typer.Option(None, min=0, help="first episode seed (default 5000: seen by no training and no evaluation)"),
+    seed: Optional[int] = typer.Option(
+        None, min=0, help="first episode seed (default 5000: seen by no training and no evaluation)"
+    ),
     out_dir: Path = typer.Option(Path("runs/diagnose"), help="where the table, items and episodes are written (CSV)"),
-    unconstrained: bool = typer.Option(False, help="decode freely (default: grammar-constrained, as notebook 05 deploys it)"),
+    unconstrained: bool = typer.Option(
+        False, help="decode freely (default: grammar-constrained, as notebook 05 deploys it)"
+    ),
     image_size: int = typer.Option(64, min=8, max=512, help="camera resolution the policy was trained at"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="step budget per episode (default: each task's own)"),
 ):
@@ -451,14 +576,22 @@ def diagnose(
     closed-loop success with oracle subtasks, oracle plans and oracle chunks swapped in."""
     import pandas as pd
 
-    from .diagnose import DIAGNOSTIC_SEED, policy_diagnostic
-    from .evaluate import shipped_policies
+    from .evaluation.closed_loop import shipped_policies
+    from .evaluation.diagnose import DIAGNOSTIC_SEED, policy_diagnostic
 
     shipped = shipped_policies()
     folder = shipped.get(str(run)) or _need(run, "the run folder", "dir")
     out_dir = _writable(out_dir, folder=True)
-    result = policy_diagnostic(folder, task, episodes, DIAGNOSTIC_SEED if seed is None else seed, image_size, constrained=not unconstrained,
-                               max_steps=max_steps, work_dir=out_dir / "work")
+    result = policy_diagnostic(
+        folder,
+        task,
+        episodes,
+        DIAGNOSTIC_SEED if seed is None else seed,
+        image_size,
+        constrained=not unconstrained,
+        max_steps=max_steps,
+        work_dir=out_dir / "work",
+    )
     paths = result.save(out_dir)
     with pd.option_context("display.width", 200, "display.precision", 2, "display.max_columns", 30):
         typer.echo(result.table.set_index("task").T.to_string())
@@ -470,10 +603,16 @@ def diagnose(
 def probe_vision(
     model: str = typer.Option("micro", help="a base VLM (name or folder) whose frozen image features are probed"),
     episodes: int = typer.Option(3000, min=2, help="probe scenes to try (those with a carrot are kept)"),
-    seed: Optional[int] = typer.Option(None, min=0, help="first scene seed (default 7000: seen by no training and no evaluation)"),
-    reader_epochs: int = typer.Option(30, min=0, help="epochs of the transformer reader of the tokens (0: leave it out)"),
+    seed: Optional[int] = typer.Option(
+        None, min=0, help="first scene seed (default 7000: seen by no training and no evaluation)"
+    ),
+    reader_epochs: int = typer.Option(
+        30, min=0, help="epochs of the transformer reader of the tokens (0: leave it out)"
+    ),
     cnn_epochs: int = typer.Option(20, min=0, help="epochs of the pixel CNN reference (0: leave it out)"),
-    tower_epochs: int = typer.Option(0, min=0, help="epochs of the base's vision tower trained end to end on the target (0: leave it out)"),
+    tower_epochs: int = typer.Option(
+        0, min=0, help="epochs of the base's vision tower trained end to end on the target (0: leave it out)"
+    ),
     out: Path = typer.Option(Path("runs/vision_probe.csv"), help="the table (CSV)"),
 ):
     """Can the image tokens a policy reads locate the gripper and the carrot? Readers of the frozen
@@ -481,12 +620,18 @@ def probe_vision(
     and a small CNN on the same pixels (cm, held-out scenes)."""
     import pandas as pd
 
-    from .storage import atomic_path
-    from .vision_probe import VISION_PROBE_SEED, probe_verdict, vision_probe
+    from .core.storage import atomic_path
+    from .models.vision_probe import VISION_PROBE_SEED, probe_verdict, vision_probe
 
     out = _writable(out)
-    table = vision_probe(model, episodes, VISION_PROBE_SEED if seed is None else seed, reader_epochs=reader_epochs, cnn_epochs=cnn_epochs,
-                         tower_epochs=tower_epochs)
+    table = vision_probe(
+        model,
+        episodes,
+        VISION_PROBE_SEED if seed is None else seed,
+        reader_epochs=reader_epochs,
+        cnn_epochs=cnn_epochs,
+        tower_epochs=tower_epochs,
+    )
     with atomic_path(out) as tmp:
         table.to_csv(tmp, index=False)
     with pd.option_context("display.width", 160, "display.precision", 2):
@@ -496,16 +641,30 @@ def probe_vision(
 
 
 @app.command()
-def figures(preset: str = _preset, root: Path = typer.Option(Path("."), help="the project folder (it holds notebooks/)"),
-            only: Optional[str] = typer.Option(None, help="run only the notebooks whose file name contains this"),
-            out_dir: Path = typer.Option(Path("build/notebooks"), help="where the executed notebooks are written"),
-            figures_dir: Optional[Path] = typer.Option(None, help="default: figures/ for teach, build/figures-<preset> otherwise"),
-            site_dir: Path = typer.Option(Path("build/site"), help="where the results page (index.html, the notebooks as HTML) is written")):
+def figures(
+    preset: str = _preset,
+    root: Path = typer.Option(Path("."), help="the project folder (it holds notebooks/)"),
+    only: Optional[str] = typer.Option(None, help="run only the notebooks whose file name contains this"),
+    out_dir: Path = typer.Option(Path("build/notebooks"), help="where the executed notebooks are written"),
+    figures_dir: Optional[Path] = typer.Option(
+        None, help="default: figures/ for teach, build/figures-<preset> otherwise"
+    ),
+    site_dir: Path = typer.Option(
+        Path("build/site"), help="where the results page (index.html, the notebooks as HTML) is written"
+    ),
+):
     """Execute the numbered notebooks (what 'make figures' runs) with a progress bar, write the figures,
     and a results page: every executed notebook as HTML and an index of its figures and tables."""
     import time
 
-    from .notebooks import build_site, execute_notebook, figure_snapshot, figures_dir_for, notebook_paths, written_since
+    from .teaching.notebooks import (
+        build_site,
+        execute_notebook,
+        figure_snapshot,
+        figures_dir_for,
+        notebook_paths,
+        written_since,
+    )
 
     root = _need(root, "the project folder", "dir")
     notebooks = [nb for nb in notebook_paths(root) if not only or only in nb.name]
@@ -522,8 +681,10 @@ def figures(preset: str = _preset, root: Path = typer.Option(Path("."), help="th
         executed.append((Path(root) / out_dir / nb.name, written_since(before, figures_dir)))
         typer.echo(f"   {nb.name}: {time.time() - t:.0f} s")
     index = build_site(executed, figures_dir, Path(root) / site_dir, preset)
-    typer.echo(f"{len(notebooks)} notebook(s); figures written to {figures_dir} in {(time.time() - start) / 60:.1f} min; "
-               f"the results page is {index}")
+    typer.echo(
+        f"{len(notebooks)} notebook(s); figures written to {figures_dir} in {(time.time() - start) / 60:.1f} min; "
+        f"the results page is {index}"
+    )
 
 
 def _one_line(text: str) -> str:
@@ -554,7 +715,11 @@ def main(argv: list[str] | None = None) -> int:
     except USER_ERRORS as exc:
         if debug:
             traceback.print_exc()
-        text = f"{exc.strerror}: {exc.filename}" if isinstance(exc, OSError) and exc.filename and exc.strerror else str(exc)
+        text = (
+            f"{exc.strerror}: {exc.filename}"
+            if isinstance(exc, OSError) and exc.filename and exc.strerror
+            else str(exc)
+        )
         typer.echo(f"{name}: error: {_one_line(text)}", err=True)
         return 2
     if status == 130:  # typer turns a Ctrl-C into this exit status
@@ -562,9 +727,9 @@ def main(argv: list[str] | None = None) -> int:
     return status if isinstance(status, int) else 0
 
 
-def _entry():  # the console script
+def entry_point():  # the console script
     sys.exit(main())
 
 
 if __name__ == "__main__":
-    _entry()
+    entry_point()

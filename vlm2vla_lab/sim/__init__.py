@@ -17,6 +17,7 @@ builds the same env as ``make_env`` (not yet reset). ``ENV_IDS`` maps task names
 Rendering uses MuJoCo's offscreen renderer; on a machine without a display set ``MUJOCO_GL=egl``
 (done here on import when nothing else is set).
 """
+
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -24,7 +25,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from .env import MAX_DELTA, KitchenEnv, make_env  # noqa: E402
 from .expert import ScriptedExpert, generate_demonstrations, run_expert  # noqa: E402
 from .tasks import TASKS, Episode, Task, TrainingTask, get_task, mentions  # noqa: E402
-
 
 
 def _env_id(task: str) -> str:
@@ -40,9 +40,25 @@ def _register() -> None:
 
     for name, env_id in ENV_IDS.items():
         if env_id not in gym.registry:  # the episode length is the task's own (KitchenEnv truncates)
-            gym.register(env_id, entry_point="vlm2vla_lab.sim.env:KitchenEnv", kwargs={"task": name}, disable_env_checker=False)
+            gym.register(
+                env_id, entry_point="vlm2vla_lab.sim.env:KitchenEnv", kwargs={"task": name}, disable_env_checker=False
+            )
 
 
 _register()
 
-__all__ = ["ENV_IDS", "MAX_DELTA", "KitchenEnv", "make_env", "ScriptedExpert", "generate_demonstrations", "run_expert", "TASKS", "Episode", "Task", "TrainingTask", "get_task", "mentions"]
+__all__ = [
+    "ENV_IDS",
+    "MAX_DELTA",
+    "KitchenEnv",
+    "make_env",
+    "ScriptedExpert",
+    "generate_demonstrations",
+    "run_expert",
+    "TASKS",
+    "Episode",
+    "Task",
+    "TrainingTask",
+    "get_task",
+    "mentions",
+]

@@ -17,6 +17,7 @@ opens, when it drops under physics. Fingers really close on the object and an ob
 between both fingers is not picked up, so a bad approach fails; friction alone was not relied on
 because a 4-DoF floating hand on position actuators makes friction grasps jittery and seed-sensitive.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,8 +28,18 @@ try:
 except ImportError as exc:  # pragma: no cover
     raise ImportError("the simulator needs gymnasium and mujoco: pip install 'vlm2vla-lab[sim]'") from exc
 
-from ..errors import UserInputError
-from .scene import CARDS, COLOUR_RGBA, CONTAINERS, FINGER_OPEN, OBJECT_COLOURS, OBJECTS, WORKSPACE, build_scene_xml, _parked
+from ..core.errors import UserInputError
+from .scene import (
+    CARDS,
+    COLOUR_RGBA,
+    CONTAINERS,
+    FINGER_OPEN,
+    OBJECT_COLOURS,
+    OBJECTS,
+    WORKSPACE,
+    build_scene_xml,
+    parked_position,
+)
 from .tasks import APPROACH_DISTANCE, LIFT_HEIGHT, Episode, Trial, get_task
 
 #: Classes of ``KitchenEnv.render_labels``: background (counter, wall, floor), the hand, then every object, card and container.
@@ -66,18 +77,29 @@ class KitchenEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    def __init__(self, task="pick_up_carrot", image_size: int = 128, safety_filter: bool = True, max_steps: int | None = None, render: bool = True,
-                 render_mode: str | None = "rgb_array"):
+    def __init__(
+        self,
+        task="pick_up_carrot",
+        image_size: int = 128,
+        safety_filter: bool = True,
+        max_steps: int | None = None,
+        render: bool = True,
+        render_mode: str | None = "rgb_array",
+    ):
         import mujoco
 
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise UserInputError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+            raise UserInputError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
+            )
         self.render_mode = render_mode
 
         self.mj = mujoco
         self.task = get_task(task)
         if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= 512:
-            raise UserInputError(f"image_size must be an integer in [8, 512] pixels (the offscreen buffer is 512 x 512), got {image_size!r}")
+            raise UserInputError(
+                f"image_size must be an integer in [8, 512] pixels (the offscreen buffer is 512 x 512), got {image_size!r}"
+            )
         self.image_size = int(image_size)
         self.safety_filter = safety_filter
         self.max_steps = max_steps or self.task.max_steps
@@ -102,22 +124,37 @@ class KitchenEnv(gym.Env):
                 self._geom_class[g] = SEGMENT_CLASSES.index("gripper")
             elif gname.startswith(("geom:", "rim:")):
                 self._geom_class[g] = SEGMENT_CLASSES.index(gname.split(":", 1)[1].removeprefix("card:"))
-        self._obj_qadr = {n: m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"free:{n}")] for n in OBJECTS}
-        self._obj_vadr = {n: m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"free:{n}")] for n in OBJECTS}
+        self._obj_qadr = {
+            n: m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"free:{n}")] for n in OBJECTS
+        }
+        self._obj_vadr = {
+            n: m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"free:{n}")] for n in OBJECTS
+        }
         self._mocap = {}
         for n in CONTAINERS:
             self._mocap[n] = m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"cont:{n}")]
         for n in CARDS:
             self._mocap[n] = m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"card:{n}")]
-        self._hand_q = [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in ("hand_x", "hand_y", "hand_z")]
-        self._finger_q = [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in ("finger_left", "finger_right")]
+        self._hand_q = [
+            m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in ("hand_x", "hand_y", "hand_z")
+        ]
+        self._finger_q = [
+            m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in ("finger_left", "finger_right")
+        ]
         self._grasp_offset_z = float(m.site_pos[self._ids["grasp"]][2])
-        self.action_space = spaces.Box(np.array([-MAX_DELTA] * 3 + [0.0], np.float32), np.array([MAX_DELTA] * 3 + [1.0], np.float32))
+        self.action_space = spaces.Box(
+            np.array([-MAX_DELTA] * 3 + [0.0], np.float32), np.array([MAX_DELTA] * 3 + [1.0], np.float32)
+        )
         self.observation_space = spaces.Dict(
             {
                 "image": spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8),
                 # the grasp point tracks a target clipped to the workspace; 10 cm of slack for tracking
-                "ee_pos": spaces.Box(np.array([WORKSPACE[k][0] - 0.1 for k in "xyz"]), np.array([WORKSPACE[k][1] + 0.1 for k in "xyz"]), (3,), np.float64),
+                "ee_pos": spaces.Box(
+                    np.array([WORKSPACE[k][0] - 0.1 for k in "xyz"]),
+                    np.array([WORKSPACE[k][1] + 0.1 for k in "xyz"]),
+                    (3,),
+                    np.float64,
+                ),
                 "gripper": spaces.Box(0.0, 1.0, (1,), np.float64),
             }
         )
@@ -174,12 +211,14 @@ class KitchenEnv(gym.Env):
                 x, y = lay.objects[name]
                 d.qpos[a : a + 3] = (x, y, OBJECTS[name].rest_z + 0.001)
             else:
-                d.qpos[a : a + 3] = _parked(i)
+                d.qpos[a : a + 3] = parked_position(i)
             d.qpos[a + 3 : a + 7] = (1, 0, 0, 0)
         for i, name in enumerate(CONTAINERS):
-            d.mocap_pos[self._mocap[name]] = (*lay.containers[name], 0.0) if name in lay.containers else _parked(10 + i)
+            d.mocap_pos[self._mocap[name]] = (
+                (*lay.containers[name], 0.0) if name in lay.containers else parked_position(10 + i)
+            )
         for i, name in enumerate(CARDS):
-            d.mocap_pos[self._mocap[name]] = (*lay.cards[name], 0.0) if name in lay.cards else _parked(14 + i)
+            d.mocap_pos[self._mocap[name]] = (*lay.cards[name], 0.0) if name in lay.cards else parked_position(14 + i)
         start = np.asarray(lay.ee_start, float)
         for k in range(3):
             d.qpos[self._hand_q[k]] = start[k] - (self._grasp_offset_z if k == 2 else 0.0)
@@ -335,14 +374,18 @@ class KitchenEnv(gym.Env):
         left, right, hand, counter, wall = self._contacts()
         fingers = np.mean([self.data.qpos[q] for q in self._finger_q]) / FINGER_OPEN
         obs = {
-            "image": self._camera() if self.render_images else np.zeros((self.image_size, self.image_size, 3), np.uint8),
+            "image": self._camera()
+            if self.render_images
+            else np.zeros((self.image_size, self.image_size, 3), np.uint8),
             "ee_pos": self._ee(),
             "gripper": np.array([float(np.clip(fingers, 0, 1))]),
         }
         info = {
             "instruction": self.trial.instruction,
             "objects": {n: self._obj_pos(n) for n in self.trial.layout.objects},
-            "object_poses": {n: self.data.qpos[self._obj_qadr[n] : self._obj_qadr[n] + 7].copy() for n in self.trial.layout.objects},
+            "object_poses": {
+                n: self.data.qpos[self._obj_qadr[n] : self._obj_qadr[n] + 7].copy() for n in self.trial.layout.objects
+            },
             "containers": dict(self.trial.layout.containers),
             "cards": dict(self.trial.layout.cards),
             "contacts": sorted(hand),
@@ -368,7 +411,9 @@ def check_seed(seed) -> None:
         raise UserInputError(f"seed must be a non-negative integer (or None), got {seed!r}")
 
 
-def make_env(task="pick_up_carrot", seed: int = 0, image_size: int = 128, safety_filter: bool = True, **kwargs) -> KitchenEnv:
+def make_env(
+    task="pick_up_carrot", seed: int = 0, image_size: int = 128, safety_filter: bool = True, **kwargs
+) -> KitchenEnv:
     """A mini-kitchen env for one of ``TASKS`` (or 'training'), reset with ``seed``.
 
     Raises ``KeyError`` listing the known tasks for an unknown name.

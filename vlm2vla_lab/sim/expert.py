@@ -11,6 +11,7 @@ actions as in Bridge V2 logs. For each primitive of the task's plan:
 The name of the phase each action belongs to is recorded as the ground-truth segmentation
 (``metadata['segments']``), kept apart from the trajectory text so an annotator can be scored.
 """
+
 from __future__ import annotations
 
 import os
@@ -22,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data import Trajectory
-from ..errors import SettingsMismatch, UserInputError
-from ..progress import BAR_DELAY
-from ..storage import check_settings, read_pickle, write_pickle
+from ..core.errors import SettingsMismatch, UserInputError
+from ..core.progress import BAR_DELAY
+from ..core.storage import check_settings, read_pickle, write_pickle
+from ..data.trajectories import Trajectory
 from .scene import CONTAINERS, OBJECTS
 
 HOVER = 0.09  # grasp-point height while moving above objects (metres)
@@ -72,8 +73,15 @@ class ScriptedExpert:
         style: 'crisp' or 'teleop' (``STYLES``; ``teleop`` sets the imperfections).
     """
 
-    def __init__(self, max_step: float = 0.025, noise: float = 0.0015, tolerance: float = 0.006, seed: int = 0, style: str = "crisp",
-                 teleop: Teleop | None = None):
+    def __init__(
+        self,
+        max_step: float = 0.025,
+        noise: float = 0.0015,
+        tolerance: float = 0.006,
+        seed: int = 0,
+        style: str = "crisp",
+        teleop: Teleop | None = None,
+    ):
         if style not in STYLES:
             raise UserInputError(f"style must be one of {', '.join(STYLES)}, got {style!r}")
         self.max_step, self.noise, self.tolerance, self.style = max_step, noise, tolerance, style
@@ -90,7 +98,10 @@ class ScriptedExpert:
         flat = np.r_[(goal - self._obs["ee_pos"])[:2], 0.0]  # overshoots are horizontal: never into the counter
         if np.linalg.norm(flat) > 0.04 and self.rng.random() < tp.overshoot_probability:
             past = goal + flat / np.linalg.norm(flat) * self.rng.uniform(*tp.overshoot)
-            if not self._reach(env, past, grip, phase, speed, tp.noise, budget // 2, tolerance=2 * self.tolerance) and self._ended:
+            if (
+                not self._reach(env, past, grip, phase, speed, tp.noise, budget // 2, tolerance=2 * self.tolerance)
+                and self._ended
+            ):
                 return False
         return self._reach(env, goal, grip, phase, speed, tp.noise, budget)
 
@@ -183,8 +194,14 @@ def _segments(phases: list) -> list[list]:
     return out
 
 
-def run_expert(env, seed: int | None = None, expert: ScriptedExpert | None = None, trajectory_id: str | None = None,
-               trial: int | None = None, style: str = "crisp") -> Trajectory:
+def run_expert(
+    env,
+    seed: int | None = None,
+    expert: ScriptedExpert | None = None,
+    trajectory_id: str | None = None,
+    trial: int | None = None,
+    style: str = "crisp",
+) -> Trajectory:
     """One expert episode from ``env``'s task, reset with ``seed`` (and trial index ``trial``;
     default: the seed, which picks App. C.1's initial condition), as a ``Trajectory``; ``style``
     ('crisp' or 'teleop', ``STYLES``) is how a default expert moves.
@@ -207,7 +224,11 @@ def run_expert(env, seed: int | None = None, expert: ScriptedExpert | None = Non
         "style": expert.style,
         "score": env.task.score(ep),
         "success": bool(env.task.success(ep)),
-        "layout": {"objects": env.trial.layout.objects, "containers": env.trial.layout.containers, "cards": env.trial.layout.cards},
+        "layout": {
+            "objects": env.trial.layout.objects,
+            "containers": env.trial.layout.containers,
+            "cards": env.trial.layout.cards,
+        },
     }
     tid = trajectory_id or f"{env.task.name}_{seed if seed is not None else 0:06d}"
     return Trajectory(np.stack(frames), np.stack(expert.actions), env.trial.instruction, tid, meta)
@@ -222,13 +243,20 @@ def default_style(task_name: str) -> str:
     """How recorded demonstrations move by default: the robot data ('training') as teleoperation,
     the evaluation tasks' reference demonstrations crisply."""
     return "teleop" if task_name == "training" else "crisp"
+
+
 #: Camera resolutions the kitchen renders (its offscreen buffer is 512 x 512).
 IMAGE_SIZES = (8, 512)
 _SHARD = re.compile(r"(?P<task>.+)-(?P<first>\d{6})-(?P<last>\d{6})\.parquet")
 
 
 def _positive_int(value, name: str, low: int = 1, high: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low or (high is not None and value > high):
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, np.integer))
+        or value < low
+        or (high is not None and value > high)
+    ):
         allowed = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
         raise UserInputError(f"{name} must be {allowed}, got {value!r}")
     return int(value)
@@ -264,28 +292,42 @@ def _task_shards(out: Path, name: str) -> dict[tuple[int, int], Path]:
 def _adopt_unrecorded(out: Path, names: list[str], seed: int, image_size: int, shard_size: int) -> None:
     """A folder written before ``demos.json`` existed is taken over when its shards fit the settings
     asked for (names, seed range, shard size, frame size); otherwise ``SettingsMismatch``."""
-    from ..data import load_trajectories
+    from ..data.trajectories import load_trajectories
 
     files = sorted(out.glob("*.parquet"))
     for p in files:
         m = _SHARD.fullmatch(p.name)
         first, last = (int(m.group("first")), int(m.group("last"))) if m else (-1, -1)
-        if m is None or m.group("task") not in names or first < seed or (first - seed) % shard_size or last - first + 1 > shard_size:
-            raise SettingsMismatch(f"{out} holds {p.name}, which these settings would not write (tasks {', '.join(names)}, seed {seed}, "
-                                   f"shard size {shard_size}), and no demos.json; use another folder or delete it")
+        if (
+            m is None
+            or m.group("task") not in names
+            or first < seed
+            or (first - seed) % shard_size
+            or last - first + 1 > shard_size
+        ):
+            raise SettingsMismatch(
+                f"{out} holds {p.name}, which these settings would not write (tasks {', '.join(names)}, seed {seed}, "
+                f"shard size {shard_size}), and no demos.json; use another folder or delete it"
+            )
     if any(_SHARD.fullmatch(p.name).group("task") == "training" for p in files):
-        raise SettingsMismatch(f"{out} holds robot-data demonstrations of an older format (grid layouts, crisp moves) and no demos.json; "
-                               "delete it to record them again")
+        raise SettingsMismatch(
+            f"{out} holds robot-data demonstrations of an older format (grid layouts, crisp moves) and no demos.json; "
+            "delete it to record them again"
+        )
     size = next((t.images.shape[1] for p in files for t in load_trajectories(p)[:1]), image_size)
     if size != image_size:
-        raise SettingsMismatch(f"{out} holds demonstrations at {size} px (no demos.json), not {image_size}; use another folder or delete it")
+        raise SettingsMismatch(
+            f"{out} holds demonstrations at {size} px (no demos.json), not {image_size}; use another folder or delete it"
+        )
 
 
-def _record_shard(env, out: Path, name: str, first: int, last: int, shards: dict, only_successful: bool, bar, style: str = "crisp") -> tuple[Path, int]:
+def _record_shard(
+    env, out: Path, name: str, first: int, last: int, shards: dict, only_successful: bool, bar, style: str = "crisp"
+) -> tuple[Path, int]:
     """Write the shard of episodes ``first..last`` (seeds) of task ``name`` unless it is there:
     ``(its path, episodes the expert failed)``. Episodes are staged one by one as they finish; a
     shard from an earlier, smaller ``n`` with the same first episode is taken into the staging."""
-    from ..data import load_trajectories, save_trajectories
+    from ..data.trajectories import load_trajectories, save_trajectories
 
     path = out / f"{name}-{first:06d}-{last:06d}.parquet"
     smaller = [p for (a, b), p in shards.items() if a == first and b < last]
@@ -323,9 +365,17 @@ def _record_shard(env, out: Path, name: str, first: int, last: int, shards: dict
     return path, failed
 
 
-def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed: int = 0, out_dir: str | os.PathLike | None = None,
-                            image_size: int = 128, only_successful: bool = True, shard_size: int = 100, progress: bool = True,
-                            style: str | None = None):
+def generate_demonstrations(
+    tasks: Iterable = ("training",),
+    n: int = 100,
+    seed: int = 0,
+    out_dir: str | os.PathLike | None = None,
+    image_size: int = 128,
+    only_successful: bool = True,
+    shard_size: int = 100,
+    progress: bool = True,
+    style: str | None = None,
+):
     """``n`` expert demonstrations per task (episode i of a task uses seed ``seed + i``), moving in
     ``style`` ('crisp' or 'teleop'; None: ``default_style`` of each task, teleoperation for the
     robot data).
@@ -366,13 +416,26 @@ def generate_demonstrations(tasks: Iterable = ("training",), n: int = 100, seed:
         out.mkdir(parents=True, exist_ok=True)
         if not (out / "demos.json").exists() and any(out.glob("*.parquet")):
             _adopt_unrecorded(out, names, seed, image_size, shard_size)
-        check_settings(out, {"format": DEMOS_FORMAT, "seed": seed, "image_size": image_size, "only_successful": bool(only_successful),
-                             "shard_size": shard_size, "styles": styles}, name="demos.json", what="expert demonstrations")
+        check_settings(
+            out,
+            {
+                "format": DEMOS_FORMAT,
+                "seed": seed,
+                "image_size": image_size,
+                "only_successful": bool(only_successful),
+                "shard_size": shard_size,
+                "styles": styles,
+            },
+            name="demos.json",
+            what="expert demonstrations",
+        )
         for name in names:  # refuse before any work if the folder already holds more than asked
             last = max((b for _, b in _task_shards(out, name)), default=-1)
             if last > seed + n - 1:
-                raise SettingsMismatch(f"{out} holds {name} episodes up to seed {last}, more than n={n} from seed {seed}; "
-                                       f"ask for n={last - seed + 1} (or more), or use another folder")
+                raise SettingsMismatch(
+                    f"{out} holds {name} episodes up to seed {last}, more than n={n} from seed {seed}; "
+                    f"ask for n={last - seed + 1} (or more), or use another folder"
+                )
 
     results, paths = [], []
     for name in names:

@@ -10,6 +10,7 @@ Measured for the carrot (a capsule 7 cm long along x, the fingers 9 cm apart whe
 with the grasp point up to 5 cm off along x and 3.2 cm along y, and at 3 cm in every one of 8
 directions; at 3.5 cm along y it does not (``tests/test_grasp.py``).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,7 +21,9 @@ from .expert import HOVER, grasp_height
 _TASK_OF = {"carrot": "pick_up_carrot", "eggplant": "eggplant_in_pan_then_fish", "fish": "eggplant_in_pan_then_fish"}
 
 
-def grasp_once(obj: str = "carrot", dx_cm: float = 0.0, dy_cm: float = 0.0, seed: int = 0, task: str | None = None) -> bool:
+def grasp_once(
+    obj: str = "carrot", dx_cm: float = 0.0, dy_cm: float = 0.0, seed: int = 0, task: str | None = None
+) -> bool:
     """One grasp with the grasp point ``(dx_cm, dy_cm)`` from ``obj``'s centre: True when it lifts."""
     from .env import make_env
 
@@ -51,7 +54,9 @@ def grasp_once(obj: str = "carrot", dx_cm: float = 0.0, dy_cm: float = 0.0, seed
         env.close()
 
 
-def grasp_capture(obj: str = "carrot", radii_cm=(0.0, 1.0, 2.0, 3.0, 3.5, 4.0, 5.0), directions: int = 8, seeds=(0, 1, 2)):
+def grasp_capture(
+    obj: str = "carrot", radii_cm=(0.0, 1.0, 2.0, 3.0, 3.5, 4.0, 5.0), directions: int = 8, seeds=(0, 1, 2)
+):
     """One row per (radius, direction): the share of ``seeds`` (start layouts) in which the grasp at
     that offset lifts ``obj``. Direction k is the angle ``2 pi k / directions`` from +x (forward)."""
     import pandas as pd
@@ -62,8 +67,17 @@ def grasp_capture(obj: str = "carrot", radii_cm=(0.0, 1.0, 2.0, 3.0, 3.5, 4.0, 5
             a = 2 * np.pi * k / directions
             dx, dy = r * np.cos(a), r * np.sin(a)
             ok = [grasp_once(obj, dx, dy, s) for s in seeds]
-            rows.append({"object": obj, "radius_cm": float(r), "angle_deg": float(np.degrees(a)), "dx_cm": round(dx, 3), "dy_cm": round(dy, 3),
-                         "lifted": float(np.mean(ok)), "trials": len(ok)})
+            rows.append(
+                {
+                    "object": obj,
+                    "radius_cm": float(r),
+                    "angle_deg": float(np.degrees(a)),
+                    "dx_cm": round(dx, 3),
+                    "dy_cm": round(dy, 3),
+                    "lifted": float(np.mean(ok)),
+                    "trials": len(ok),
+                }
+            )
     return pd.DataFrame(rows)
 
 

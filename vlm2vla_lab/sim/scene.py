@@ -1,4 +1,4 @@
-"""The mini-kitchen scene, generated as MJCF from Python (DESIGN.md sec. 2; App. C.2).
+"""The mini-kitchen scene, generated as MJCF from Python (App. C.2; docs/architecture.md, "The mini-world").
 
 Frame: the robot's base frame, +x forward, +y left, +z up; the counter top is z = 0 and the back
 wall stands at x = ``WALL_X``. Every object of the catalogue is in every model; objects not used by
@@ -10,6 +10,7 @@ a layout are parked off the counter, out of view, so one compiled model serves e
 - the robot: a floating hand on three slide joints (x, y, z) with two slide fingers, driven by
   position actuators; the grasp point is the site ``grasp`` between the fingertips.
 """
+
 from __future__ import annotations
 
 import io
@@ -63,9 +64,15 @@ OBJECTS = {
 
 #: Named colours an object can be painted with (RGBA).
 COLOUR_RGBA = {
-    "orange": (0.95, 0.45, 0.08, 1), "red": (0.85, 0.12, 0.10, 1), "yellow": (0.98, 0.88, 0.20, 1),
-    "green": (0.30, 0.70, 0.20, 1), "white": (0.96, 0.96, 0.93, 1), "purple": (0.40, 0.12, 0.50, 1),
-    "blue": (0.35, 0.55, 0.75, 1), "pink": (0.95, 0.55, 0.72, 1), "silver": (0.75, 0.75, 0.78, 1),
+    "orange": (0.95, 0.45, 0.08, 1),
+    "red": (0.85, 0.12, 0.10, 1),
+    "yellow": (0.98, 0.88, 0.20, 1),
+    "green": (0.30, 0.70, 0.20, 1),
+    "white": (0.96, 0.96, 0.93, 1),
+    "purple": (0.40, 0.12, 0.50, 1),
+    "blue": (0.35, 0.55, 0.75, 1),
+    "pink": (0.95, 0.55, 0.72, 1),
+    "silver": (0.75, 0.75, 0.78, 1),
     "black": (0.10, 0.10, 0.11, 1),
 }
 #: The colours each object comes in (the first is its default, used by the robot tasks). Within a
@@ -74,9 +81,14 @@ COLOUR_RGBA = {
 #: default. A layout's ``colours`` picks a variant per instance (the mini-internet does, so that
 #: 'what colour is the X?' needs the image).
 OBJECT_COLOURS = {
-    "carrot": ("orange", "red"), "eggplant": ("purple", "white"), "banana": ("yellow", "green"),
-    "fish": ("blue", "pink"), "corn": ("yellow", "white"), "tomato": ("red", "yellow"),
-    "spoon": ("silver", "black"), "green pepper": ("green",),
+    "carrot": ("orange", "red"),
+    "eggplant": ("purple", "white"),
+    "banana": ("yellow", "green"),
+    "fish": ("blue", "pink"),
+    "corn": ("yellow", "white"),
+    "tomato": ("red", "yellow"),
+    "spoon": ("silver", "black"),
+    "green pepper": ("green",),
 }
 
 
@@ -129,7 +141,13 @@ def card_texture(kind: str, word: str, size: int = 128) -> bytes:
         d.polygon([(s * 0.15, s * 0.62), (s * 0.85, s * 0.30), (s * 0.60, s * 0.50)], fill=(220, 30, 40))
     elif kind == "star":
         c, r1, r2 = (s * 0.5, s * 0.45), s * 0.36, s * 0.15
-        pts = [(c[0] + (r1 if i % 2 == 0 else r2) * np.sin(i * np.pi / 5), c[1] - (r1 if i % 2 == 0 else r2) * np.cos(i * np.pi / 5)) for i in range(10)]
+        pts = [
+            (
+                c[0] + (r1 if i % 2 == 0 else r2) * np.sin(i * np.pi / 5),
+                c[1] - (r1 if i % 2 == 0 else r2) * np.cos(i * np.pi / 5),
+            )
+            for i in range(10)
+        ]
         d.polygon(pts, fill=(240, 190, 20))
     else:
         raise ValueError(f"unknown card picture {kind!r}")
@@ -139,7 +157,7 @@ def card_texture(kind: str, word: str, size: int = 128) -> bytes:
     return buf.getvalue()
 
 
-def _parked(i: int) -> tuple:
+def parked_position(i: int) -> tuple:
     """Parking spot for unused bodies: on the floor behind the camera, out of its view."""
     return (-2.0 - 0.25 * (i % 6), -2.0 - 0.25 * (i // 6), -0.55)
 
@@ -170,14 +188,14 @@ def build_scene_xml() -> tuple[str, dict]:
     for i, spec in enumerate(OBJECTS.values()):
         size = " ".join(f"{v}" for v in spec.size)
         e = " ".join(str(v) for v in spec.euler)
-        p = " ".join(str(v) for v in _parked(i))
+        p = " ".join(str(v) for v in parked_position(i))
         bodies.append(
             f'    <body name="obj:{spec.name}" pos="{p}">\n      <freejoint name="free:{spec.name}"/>\n'
             f'      <geom name="geom:{spec.name}" type="{spec.shape}" size="{size}" euler="{e}" rgba="{" ".join(map(str, spec.rgba))}" '
             f'mass="0.05" friction="1.2 0.02 0.005" condim="6" priority="1" solref="0.004 1" solimp="0.95 0.99 0.001"/>\n    </body>'
         )
     for i, spec in enumerate(CONTAINERS.values()):
-        p = " ".join(str(v) for v in _parked(10 + i))
+        p = " ".join(str(v) for v in parked_position(10 + i))
         rim = ""
         if spec.preposition == "in":
             rim = f'\n      <geom name="rim:{spec.name}" type="cylinder" size="{spec.radius + 0.004} 0.012" pos="0 0 0.012" rgba="{" ".join(map(str, spec.rgba))}" contype="0" conaffinity="0"/>'
@@ -186,7 +204,7 @@ def build_scene_xml() -> tuple[str, dict]:
             f'      <geom name="geom:{spec.name}" type="cylinder" size="{spec.radius} {spec.height / 2}" pos="0 0 {spec.height / 2}" rgba="{" ".join(map(str, spec.rgba))}"/>{rim}\n    </body>'
         )
     for i, name in enumerate(CARDS):
-        p = " ".join(str(v) for v in _parked(14 + i))
+        p = " ".join(str(v) for v in parked_position(14 + i))
         bodies.append(
             f'    <body name="card:{name}" mocap="true" pos="{p}">\n'
             f'      <geom name="geom:card:{name}" type="box" size="{" ".join(map(str, CARD_HALF))}" pos="0 0 {CARD_HALF[2]}" material="mat_card{i}" contype="0" conaffinity="0"/>\n    </body>'
@@ -211,7 +229,7 @@ def build_scene_xml() -> tuple[str, dict]:
     <geom name="floor" type="plane" size="5 5 0.1" pos="0 0 -0.6" rgba="0.3 0.3 0.3 1"/>
     <geom name="counter" type="box" size="{hx} {hy} 0.02" pos="{cx} {cy} -0.02" material="mat_counter"/>
     <geom name="wall" type="box" size="0.01 {hy} 0.25" pos="{WALL_X + 0.01} {cy} 0.25" rgba="0.86 0.88 0.90 1"/>
-    <camera name="robot_right" pos="{' '.join(map(str, CAMERA_POS))}" xyaxes="{_lookat_xyaxes(CAMERA_POS, CAMERA_TARGET)}" fovy="50"/>
+    <camera name="robot_right" pos="{" ".join(map(str, CAMERA_POS))}" xyaxes="{_lookat_xyaxes(CAMERA_POS, CAMERA_TARGET)}" fovy="50"/>
     <body name="hand" pos="0 0 0" gravcomp="1">
       <joint name="hand_x" type="slide" axis="1 0 0" damping="40"/>
       <joint name="hand_y" type="slide" axis="0 1 0" damping="40"/>

@@ -9,6 +9,7 @@ episode earns the highest level k whose milestones 1..k all hold (so a multi-ste
 for the steps it completed in sequence). The plan check of a planning policy uses App. C.3's
 keyword/synonym rules.
 """
+
 from __future__ import annotations
 
 import re
@@ -16,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import UnknownName
+from ..core.errors import UnknownName
 from .scene import CARD_HALF, CARDS, CONTAINERS, HOME, OBJECTS
 
 #: App. C.3: keywords and their synonyms for task-decomposition scoring (case-insensitive).
@@ -74,7 +75,9 @@ class Layout:
     containers: dict = field(default_factory=dict)
     cards: dict = field(default_factory=dict)
     ee_start: tuple = HOME
-    colours: dict = field(default_factory=dict)  # object -> colour name (scene.OBJECT_COLOURS); default colour if absent
+    colours: dict = field(
+        default_factory=dict
+    )  # object -> colour name (scene.OBJECT_COLOURS); default colour if absent
 
 
 @dataclass(frozen=True)
@@ -163,10 +166,19 @@ class CarrotOnPlate(Task):
     def sample(self, rng, trial=0):
         variant = self.variants[trial % len(self.variants)]
         xy = _carrot_positions(rng, variant)
-        side = -1.0 if variant == "front_left" else (1.0 if variant == "front_right" else (1.0 if rng.random() < 0.5 else -1.0))
+        side = (
+            -1.0
+            if variant == "front_left"
+            else (1.0 if variant == "front_right" else (1.0 if rng.random() < 0.5 else -1.0))
+        )
         plate = np.array([HOME[0] + 0.06, side * 0.17]) + _jitter(rng)
-        return Trial(Layout({"carrot": tuple(xy)}, {"yellow plate": tuple(plate)}), "put the carrot on the yellow plate",
-                     (("pick", "carrot"), ("place", "carrot", "yellow plate")), "carrot", variant)
+        return Trial(
+            Layout({"carrot": tuple(xy)}, {"yellow plate": tuple(plate)}),
+            "put the carrot on the yellow plate",
+            (("pick", "carrot"), ("place", "carrot", "yellow plate")),
+            "carrot",
+            variant,
+        )
 
     def score(self, episode, plan_text=None):
         # App. C.1: 1 of 2 for contact with the carrot, 2 of 2 for releasing it on the plate.
@@ -194,10 +206,21 @@ class EggplantInPanThenFish(Task):
     def score(self, episode, plan_text=None):
         egg_in_pan = episode.placed_in.get("eggplant") == "pan"
         if plan_text is None:  # non-planning: contact eggplant, in pan, toward fish, contact fish, lift fish
-            levels = ["eggplant" in episode.contacted, egg_in_pan, "fish" in episode.approached or "fish" in episode.contacted,
-                      "fish" in episode.contacted, "fish" in episode.lifted]
+            levels = [
+                "eggplant" in episode.contacted,
+                egg_in_pan,
+                "fish" in episode.approached or "fish" in episode.contacted,
+                "fish" in episode.contacted,
+                "fish" in episode.lifted,
+            ]
         else:  # planning: correct primitives in the plan, then contact eggplant, in pan, contact fish, lift fish
-            levels = [self.plan_ok(plan_text), "eggplant" in episode.contacted, egg_in_pan, "fish" in episode.contacted, "fish" in episode.lifted]
+            levels = [
+                self.plan_ok(plan_text),
+                "eggplant" in episode.contacted,
+                egg_in_pan,
+                "fish" in episode.contacted,
+                "fish" in episode.lifted,
+            ]
         return _milestones(levels)
 
     def success(self, episode):
@@ -217,8 +240,14 @@ class PickUpCarrotMultilingual(PickUpCarrot):
         spots = [np.array([HOME[0] + 0.12, 0.17]), np.array([HOME[0] + 0.12, -0.17]), np.array([HOME[0] + 0.26, 0.0])]
         spots = [s for s in spots if np.linalg.norm(s - xy) > 0.09]
         order = rng.permutation(len(spots))
-        objs = {"carrot": tuple(xy), "banana": tuple(spots[order[0]] + _jitter(rng)), "eggplant": tuple(spots[order[1]] + _jitter(rng))}
-        return Trial(Layout(objs), MULTILINGUAL_INSTRUCTIONS[lang], (("pick", "carrot"),), "carrot", f"{lang}/{variant}")
+        objs = {
+            "carrot": tuple(xy),
+            "banana": tuple(spots[order[0]] + _jitter(rng)),
+            "eggplant": tuple(spots[order[1]] + _jitter(rng)),
+        }
+        return Trial(
+            Layout(objs), MULTILINGUAL_INSTRUCTIONS[lang], (("pick", "carrot"),), "carrot", f"{lang}/{variant}"
+        )
 
     def score(self, episode, plan_text=None):
         if "carrot" in episode.lifted:
@@ -246,8 +275,13 @@ class ItemAbovePicture(Task):
         above = np.array([0.09, 0.0])
         objs = {target: tuple(card + above), other: tuple(dcard + above)}
         cards = {self.picture: tuple(card), self.distractor_picture: tuple(dcard)}
-        return Trial(Layout(objs, cards=cards), f"pick up the item above {self.picture}", (("pick", target),), target,
-                     f"{'left' if side > 0 else 'right'}/{target}")
+        return Trial(
+            Layout(objs, cards=cards),
+            f"pick up the item above {self.picture}",
+            (("pick", target),),
+            target,
+            f"{'left' if side > 0 else 'right'}/{target}",
+        )
 
     def score(self, episode, plan_text=None):
         target = episode.target
@@ -302,8 +336,10 @@ class TrainingTask(Task):
         objects, containers, cards = {}, {}, {}
 
         def clear(xy, gap_obj=MIN_GAP["object"]):
-            return (all(np.hypot(*(xy - np.array(p))) >= gap_obj for p in objects.values())
-                    and all(np.hypot(*(xy - np.array(c))) >= CONTAINERS[n].radius + MIN_GAP["container"] for n, c in containers.items()))
+            return all(np.hypot(*(xy - np.array(p))) >= gap_obj for p in objects.values()) and all(
+                np.hypot(*(xy - np.array(c))) >= CONTAINERS[n].radius + MIN_GAP["container"]
+                for n, c in containers.items()
+            )
 
         plan = [("pick", obj)]
         if place:
@@ -321,9 +357,17 @@ class TrainingTask(Task):
                 objects[str(n)] = tuple(xy)
         for card in rng.permutation(sorted(CARDS))[:2]:
             if rng.random() < self.card_probability:
-                xy = _sample_free(rng, lambda xy: all(np.hypot(*(xy - np.array(c))) >= 2 * CARD_HALF[0] + 0.01 for c in cards.values())
-                                  and all(np.hypot(*(xy - np.array(p))) >= MIN_GAP["card"] for p in objects.values())
-                                  and all(np.hypot(*(xy - np.array(c))) >= CONTAINERS[n].radius + CARD_HALF[0] for n, c in containers.items()))
+                xy = _sample_free(
+                    rng,
+                    lambda xy: (
+                        all(np.hypot(*(xy - np.array(c))) >= 2 * CARD_HALF[0] + 0.01 for c in cards.values())
+                        and all(np.hypot(*(xy - np.array(p))) >= MIN_GAP["card"] for p in objects.values())
+                        and all(
+                            np.hypot(*(xy - np.array(c))) >= CONTAINERS[n].radius + CARD_HALF[0]
+                            for n, c in containers.items()
+                        )
+                    ),
+                )
                 if xy is not None:
                     cards[str(card)] = tuple(xy)
         return Trial(Layout(objects, containers, cards), instruction, tuple(plan), obj, "place" if place else "pick")
@@ -344,7 +388,10 @@ def named_container(instruction: str) -> str | None:
     return next((c for c in CONTAINERS if instruction.endswith(f" the {c}")), None)
 
 
-TASKS = {t.name: t for t in (PickUpCarrot(), CarrotOnPlate(), EggplantInPanThenFish(), PickUpCarrotMultilingual(), ItemAbovePicture())}
+TASKS = {
+    t.name: t
+    for t in (PickUpCarrot(), CarrotOnPlate(), EggplantInPanThenFish(), PickUpCarrotMultilingual(), ItemAbovePicture())
+}
 """The paper's five evaluation tasks, by name (Sec. 4.2)."""
 
 

@@ -1,0 +1,159 @@
+"""The package's shape: stages import only the stages below them, no private name crosses a module,
+and docs/architecture.md names only modules that exist."""
+
+import ast
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PKG = ROOT / "vlm2vla_lab"
+
+#: The pipeline's stages, lowest first: a module may import its own stage and those before it.
+STAGES = ("core", "data", "sim", "models", "training", "policy", "evaluation", "teaching")
+TOP = len(STAGES)  # cli, __main__ and the package's __init__ sit above every stage
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imports(path: Path) -> list[tuple[int, str, list[str]]]:
+    """(line, imported module, names) of every import in ``path``, at any depth (lazy ones too),
+    relative imports resolved."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    here = module_name(path).split(".")
+    package = here if path.name == "__init__.py" else here[:-1]
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name, []) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            found.append((node.lineno, target, [a.name for a in node.names]))
+    return found
+
+
+def stage_of(module: str) -> int:
+    parts = module.split(".")
+    if parts[0] != "vlm2vla_lab":
+        raise ValueError(module)
+    if len(parts) == 1 or parts[1] not in STAGES:
+        return TOP
+    return STAGES.index(parts[1])
+
+
+MODULES = sorted(PKG.rglob("*.py"))
+
+
+def test_the_package_is_made_of_the_stages_only():
+    top = sorted(p.name for p in PKG.iterdir() if p.suffix == ".py")
+    folders = sorted(p.name for p in PKG.iterdir() if p.is_dir() and not p.name.startswith("__"))
+    assert top == ["__init__.py", "__main__.py", "cli.py"]
+    assert folders == sorted(STAGES)
+
+
+def test_no_stage_imports_a_higher_one():
+    upward = []
+    for path in MODULES:
+        mine = stage_of(module_name(path))
+        for line, target, names in imports(path):
+            if not target.startswith("vlm2vla_lab"):
+                continue
+            targets = [target]
+            if (
+                target == "vlm2vla_lab" or target.count(".") == 1
+            ):  # `from vlm2vla_lab.data import relabel`: the names may be modules
+                targets += [
+                    f"{target}.{n}"
+                    for n in names
+                    if (PKG / Path(*f"{target}.{n}".split(".")[1:])).with_suffix(".py").exists()
+                ]
+            for t in targets:
+                if t != "vlm2vla_lab" and stage_of(t) > mine:
+                    upward.append(
+                        f"{path.relative_to(ROOT)}:{line} ({STAGES[mine] if mine < TOP else 'top'}) imports {t}"
+                    )
+    assert upward == []
+
+
+def test_the_import_check_sees_an_upward_import(tmp_path, monkeypatch):
+    """The check itself: a data module that imported the policy stage would be caught."""
+    fake = PKG / "data" / "relabel.py"
+    source = fake.read_text(encoding="utf-8") + "\n\ndef _probe():\n    from ..policy import policies\n"
+    copy = tmp_path / "vlm2vla_lab" / "data" / "relabel.py"
+    copy.parent.mkdir(parents=True)
+    copy.write_text(source, encoding="utf-8")
+    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path)
+    lines = [(t, n) for _, t, n in imports(copy)]
+    assert ("vlm2vla_lab.policy", ["policies"]) in lines
+    assert stage_of("vlm2vla_lab.policy.policies") > stage_of("vlm2vla_lab.data.relabel")
+
+
+def test_no_private_name_is_imported_from_another_module():
+    private = []
+    for path in [*MODULES, *sorted((ROOT / "tests").glob("*.py")), *sorted((ROOT / "benchmarks").glob("*.py"))]:
+        for line, target, names in imports(path):
+            if target.startswith("vlm2vla_lab"):
+                private += [
+                    f"{path.relative_to(ROOT)}:{line} {target}.{n}"
+                    for n in names
+                    if n.startswith("_") and not n.startswith("__")
+                ]
+    assert private == []
+
+
+ARCHITECTURE = ROOT / "docs" / "architecture.md"
+
+
+def documented_modules(text: str) -> set[str]:
+    """Every ``vlm2vla_lab.x.y`` and every ``stage/module.py`` that the page names."""
+    dotted = set(re.findall(r"vlm2vla_lab(?:\.\w+)+", text))
+    paths = {
+        "vlm2vla_lab." + m.group(1).replace("/", ".").removesuffix(".py")
+        for m in re.finditer(r"`((?:%s)/[\w/]+\.py)`" % "|".join(STAGES), text)
+    }
+    return dotted | paths
+
+
+def resolves(dotted: str) -> bool:
+    """A module or package of the package, or a name defined in one."""
+    import importlib
+
+    parts = dotted.split(".")
+    for cut in range(len(parts), 0, -1):
+        try:
+            module = importlib.import_module(".".join(parts[:cut]))
+        except ModuleNotFoundError:
+            continue
+        obj = module
+        for attr in parts[cut:]:
+            if not hasattr(obj, attr):
+                return False
+            obj = getattr(obj, attr)
+        return True
+    return False
+
+
+def test_the_architecture_page_names_only_what_exists():
+    names = documented_modules(ARCHITECTURE.read_text(encoding="utf-8"))
+    assert len(names) >= 30  # it maps the package, not two modules
+    missing = sorted(n for n in names if not resolves(n))
+    assert missing == []
+
+
+def test_the_architecture_page_names_every_module():
+    names = documented_modules(ARCHITECTURE.read_text(encoding="utf-8"))
+    modules = {module_name(p) for p in MODULES if p.name != "__init__.py" and p.parent.name in STAGES + ("lmms_tasks",)}
+    assert sorted(m for m in modules if m not in names) == []
+
+
+@pytest.mark.parametrize("bad", ["vlm2vla_lab.models.nowhere", "vlm2vla_lab.policy.policies.NoSuchPolicy"])
+def test_the_page_check_catches_a_wrong_name(bad):
+    assert not resolves(bad)

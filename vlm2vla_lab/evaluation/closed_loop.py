@@ -1,0 +1,941 @@
+"""Closed-loop evaluation on the paper's five tasks (Sec. 4.2, App. C.1, C.3, C.6).
+
+``run_suite(policies, tasks, trials, seed)`` runs every policy on every task, episode i seeded
+``seed + i`` (the task's initial conditions cycle with i, App. C.1), and returns one row per episode.
+Rows are appended to a JSON-lines file as they finish, so an interrupted suite resumes where it
+stopped; ``workers > 1`` runs episodes in parallel processes (each policy is then given as a
+picklable factory, e.g. ``functools.partial(make_policy, 'hierarchical', run=...)``).
+
+Tables and figures from the rows: ``success_table`` (Fig. 6: success rates with 95% Wilson
+intervals and partial-credit means; the multilingual task pools its three languages),
+``decomposition_table`` (Fig. 7: App. C.3's keyword rules), ``latency_rows`` / ``latency_stats``
+(App. C.6's table per inference cycle, and the share of cycles that needed a retry),
+``language_table`` (the multilingual task per language) and ``fisher_comparisons`` (does one policy
+beat the others on a task: one-sided Fisher exact tests).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import SettingsMismatch
+from ..core.storage import append_jsonl, atomic_path, read_jsonl, rewrite_jsonl
+from ..sim.tasks import TASKS, get_task, mentions
+
+TASK_NAMES = tuple(TASKS)
+#: App. C.1: 30 roll-outs per task; the multilingual task has 30 per language (90 in all).
+TRIALS_PER_LANGUAGE = 3
+
+
+def trials_for(task: str, trials: int) -> int:
+    return trials * TRIALS_PER_LANGUAGE if task == "pick_up_carrot_multilingual" else trials
+
+
+# --- App. C.3 ----------------------------------------------------------------------------------
+
+
+def decomposition_success(task, text: str | None, target: str | None = None) -> bool:
+    """App. C.3: whether a planning text holds the task's required keywords (case-insensitive, with
+    the paper's synonyms: eggplant = purple / aubergine, carrot = orange / gajar).
+
+    - eggplant_in_pan_then_fish: 'eggplant', 'pan' and 'fish' all present;
+    - pick_up_carrot_multilingual: 'carrot' present;
+    - item_above_picture: the trial's target ('carrot' or 'eggplant', ``target``) present;
+    - pick_up_carrot, carrot_on_plate (not scored in the paper's Fig. 7): 'carrot' present.
+    """
+    name = get_task(task).name
+    if name == "eggplant_in_pan_then_fish":
+        return all(mentions(text, k) for k in ("eggplant", "pan", "fish"))
+    if name == "item_above_picture":
+        if target not in ("carrot", "eggplant"):
+            raise ValueError(f"item_above_picture needs the trial's target ('carrot' or 'eggplant'), got {target!r}")
+        return mentions(text, target)
+    return mentions(text, "carrot")
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95% for z = 1.96)."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    d = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# --- policies by name (picklable factories for worker processes) ------------------------------
+
+
+def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
+    """A policy: ``kind`` 'hierarchical' or 'reactive' (from a fine-tuning run folder), 'expert' or 'random'.
+    Extra keywords go to the policy (e.g. ``constrained=True``, ``verifier=OracleVerifier()``, ``name=``)."""
+    from ..policy import policies as P
+
+    if kind == "expert":
+        return P.ExpertPolicy()
+    if kind == "random":
+        return P.RandomPolicy()
+    if kind not in ("hierarchical", "reactive"):
+        raise ValueError(f"kind must be hierarchical, reactive, expert or random, got {kind!r}")
+    if run is None:
+        raise ValueError(f"a {kind} policy needs a fine-tuning run folder (train.finetune's result)")
+    from ..training.finetune import load_run
+
+    model, processor, codec = load_run(
+        run, merge=True
+    )  # a LoRA adapter folded into its base: the same policy, generated faster
+    representation = "tokens" if codec is not None else "language"
+    cls = P.HierarchicalPolicy if kind == "hierarchical" else P.ReactivePolicy
+    return cls(model, processor, representation=representation, codec=codec, **kw)
+
+
+#: Decoding of the shipped policies that do not decode as the paper's VLM2VLA does (App. C.4): the
+#: OpenVLA- and ECoT-style baselines decode greedily (Sec. 4.2), by name.
+POLICY_SAMPLING = {"openvla-style": "greedy", "ecot-style": "greedy"}
+
+#: Where the shipped, evaluated policies live (one fine-tuning run folder each).
+SHIPPED_POLICIES = Path(__file__).resolve().parents[2] / "data_samples" / "policies"
+
+
+def shipped_policies(root: str | os.PathLike | None = None) -> dict[str, Path]:
+    """name -> run folder of every shipped policy under ``root`` (default ``SHIPPED_POLICIES``)."""
+    root = Path(root) if root is not None else SHIPPED_POLICIES
+    if not root.is_dir():
+        return {}
+    return {p.name: p for p in sorted(root.iterdir()) if _is_run(p)}
+
+
+def _is_run(path: Path) -> bool:
+    """A finished fine-tuning run folder: its config and an adapter or a model."""
+    return (path / "config.json").is_file() and ((path / "adapter").is_dir() or (path / "model").is_dir())
+
+
+def policy_run(spec: str | os.PathLike, root: str | os.PathLike | None = None, extra=()) -> Path:
+    """The run folder of a shipped policy's name (``shipped_policies``) or of a run folder.
+
+    Raises:
+        UnknownName: neither (the message lists the shipped names, and ``extra`` other valid names).
+    """
+    from ..core.errors import UnknownName
+
+    shipped = shipped_policies(root)
+    run = shipped.get(str(spec)) or Path(spec).expanduser()
+    if not _is_run(run):
+        known = ", ".join([*extra, *shipped]) or "none shipped"
+        raise UnknownName(
+            f"{str(spec)!r} is neither a policy name ({known}) nor a finished fine-tuning run folder (config.json and adapter/ or model/)"
+        )
+    return run
+
+
+def resolve_policy(
+    spec: str | os.PathLike, kind: str | None = None, constrained: bool = True, root: str | os.PathLike | None = None
+):
+    """``(name, factory)`` for a policy given by name: 'expert', 'random', a shipped policy's name
+    (``shipped_policies``) or a fine-tuning run folder. ``kind`` ('hierarchical' or 'reactive')
+    defaults to what the run was trained for (a run on ``reactive`` rows is reactive). The
+    hierarchical policy's verifier is the simulator's oracle, as in notebook 05.
+
+    Raises:
+        UnknownName: neither a known name nor a run folder.
+    """
+    import functools
+    import json
+
+    from ..policy.policies import OracleVerifier
+
+    spec = str(spec)
+    if spec in ("expert", "random"):
+        return spec, functools.partial(make_policy, spec)
+    shipped = shipped_policies(root)
+    run = policy_run(spec, root, extra=("expert", "random"))
+    if kind is None:
+        kinds = json.loads((run / "config.json").read_text()).get("kinds", ())
+        kind = "reactive" if list(kinds) == ["reactive"] else "hierarchical"
+    extra = {"verifier": OracleVerifier()} if kind == "hierarchical" else {}
+    if POLICY_SAMPLING.get(run.name) == "greedy":
+        from ..policy.policies import GREEDY
+
+        extra["sampling"] = GREEDY
+    return run.name if spec not in shipped else spec, functools.partial(
+        make_policy, kind, run=str(run), constrained=constrained, **extra
+    )
+
+
+# --- the harness -------------------------------------------------------------------------------
+
+_WORKER_POLICIES: dict = {}
+
+
+def _policy(spec):
+    from ..policy.policies import Policy
+
+    return spec if isinstance(spec, Policy) else spec()
+
+
+def _open_episode(task: str, trial: int, seed: int, image_size: int, max_steps: int | None):
+    from ..sim.env import KitchenEnv
+
+    env = KitchenEnv(task, image_size=image_size, max_steps=max_steps)
+    try:
+        obs, info = env.reset(seed=seed, options={"trial": trial})
+    except BaseException:
+        env.close()
+        raise
+    return env, obs, info
+
+
+def _episode_row(policy, env, log, seed: int, trial: int, image_size: int, max_steps: int | None, record: bool) -> dict:
+    trial_obj, ep, t = env.trial, env.episode, env.task
+    plan = log.plan_text if policy.planning else None
+    row = {
+        "task": t.name,
+        "policy": policy.name,
+        "seed": seed,
+        "trial": trial,
+        "variant": trial_obj.variant,
+        "target": trial_obj.target,
+        "instruction": trial_obj.instruction,
+        "score": float(t.score(ep, plan)),
+        "success": bool(t.success(ep)),
+        "planning": bool(policy.planning),
+        "plan_text": plan,
+        "subtasks": list(log.subtasks),
+        "subtask_retries": log.subtask_retries,
+        "cycles": len(log.cycles),
+        "steps": int(ep.steps),
+        "retries": int(sum(c.retries for c in log.cycles)),
+        "fallbacks": int(sum(c.fallback for c in log.cycles)),
+        "constrained": bool(getattr(policy, "constrained", False)),
+        "cycle_log": [
+            {k: v for k, v in vars(c).items() if k != "actions"} | {"n_actions": len(c.actions)} for c in log.cycles
+        ],
+        "image_size": int(image_size),
+        "max_steps": max_steps,
+    }
+    if record:
+        row["frames"], row["overlays"] = log.frames, log.overlays
+    return row
+
+
+def run_episode(
+    policy, task: str, trial: int, seed: int, image_size: int = 64, record: bool = False, max_steps: int | None = None
+) -> dict:
+    """One episode of ``policy`` on ``task`` (episode ``trial``, seeded ``seed``): its row, and with
+    ``record`` the frames and overlays under ``'frames'`` / ``'overlays'``. ``max_steps`` overrides
+    the task's step budget (App. C.1's tasks: 50 to 150 steps)."""
+    env, obs, info = _open_episode(task, trial, seed, image_size, max_steps)
+    try:
+        log = policy.run_episode(env, obs, info, seed=seed, record=record)
+        return _episode_row(policy, env, log, seed, trial, image_size, max_steps, record)
+    finally:
+        env.close()
+
+
+def run_lockstep(
+    policy, jobs, image_size: int = 64, max_steps: int | None = None, record: bool = False, width: int | None = None
+):
+    """Episodes of one policy stepped together: ``jobs`` is a list of ``(task, trial, seed)``; at most
+    ``width`` run at once (None: all), and a finished episode's place goes to the next job. Each
+    round, every running episode's pending generation (``policy.Policy.episode``) is gathered, the
+    requests of one kind (``GenRequest.batch_key``: the same stage, grammar and temperature) are
+    generated in one batched call, and each episode is sent its text and runs on to its next request
+    (``policy.lockstep``). Yields each episode's row (as ``run_episode`` makes it) as it ends, in the
+    order they end.
+
+    Same prompts and per-episode seeds as ``run_episode``; under greedy decoding the rows are the
+    same, sampled ones are drawn from one stream per batch (``Generator.batch``). A policy that does
+    not generate (expert, random) runs its episodes one after another."""
+    from ..policy.policies import lockstep
+
+    envs: dict = {}
+
+    def episodes():
+        for k, (task, trial, seed) in enumerate(jobs):
+            env, obs, info = _open_episode(task, trial, seed, image_size, max_steps)
+            envs[k] = (env, trial, seed)
+            yield k, policy.episode(env, obs, info, seed=seed, record=record)
+
+    try:
+        for k, log in lockstep(getattr(policy, "generate", None), episodes(), width):
+            env, trial, seed = envs.pop(k)
+            try:
+                yield _episode_row(policy, env, log, seed, trial, image_size, max_steps, record)
+            finally:
+                env.close()
+    finally:
+        for env, *_ in envs.values():
+            env.close()
+
+
+def _worker_run(name, spec, task, trial, seed, image_size, max_steps):
+    import torch
+
+    torch.set_num_threads(1)
+    if name not in _WORKER_POLICIES:
+        _WORKER_POLICIES[name] = _policy(spec)
+    pol = _WORKER_POLICIES[name]
+    pol.name = name
+    return run_episode(pol, task, trial, seed, image_size, max_steps=max_steps)
+
+
+def policy_fingerprint(spec) -> str | None:
+    """A short hash of what a policy spec is, so that cached episode rows are reused only for the
+    same policy: for a ``make_policy`` factory, its arguments and its run folder's config, codec and
+    weights; for a ``Policy`` object, its ``fingerprint`` attribute (the model policies hash their settings
+    and weights; None, as for a policy without one: rows reused by name)."""
+    import hashlib
+
+    if not hasattr(spec, "func"):
+        return getattr(spec, "fingerprint", None)
+    kw = dict(spec.keywords or {})
+    run = kw.pop("run", None)
+    if kw.get("constrained"):  # the grammars' language is part of what the policy is
+        from ..policy.constrained import GRAMMAR_REVISION
+
+        kw["grammar_revision"] = GRAMMAR_REVISION
+    h = hashlib.sha256(
+        repr((getattr(spec.func, "__name__", ""), spec.args, sorted((k, repr(v)) for k, v in kw.items()))).encode()
+    )
+    if run is not None:
+        run = Path(run)
+        for name in ("config.json", "codec.json", "adapter/adapter_model.safetensors", "model/model.safetensors"):
+            if (run / name).exists():
+                h.update(name.encode())
+                h.update((run / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _check_rows(path: Path, rows: list[dict], image_size: int, max_steps: int | None) -> None:
+    """Refuse to reuse rows made with another camera resolution or step budget (``SettingsMismatch``).
+    Rows written before these settings were recorded carry neither and are reused as they are."""
+    for r in rows:
+        for key, value in (("image_size", image_size), ("max_steps", max_steps)):
+            if key in r and r[key] != value:
+                raise SettingsMismatch(
+                    f"{path} holds episodes run with {key}={r[key]!r} ({r['policy']}, {r['task']}, seed {r['seed']}); "
+                    f"this suite asks for {key}={value!r}; use the same settings, another out file, or delete it"
+                )
+
+
+def run_suite(
+    policies: dict,
+    tasks: Iterable[str] = TASK_NAMES,
+    trials: int = 30,
+    seed: int = 0,
+    workers: int = 1,
+    out: str | os.PathLike | None = None,
+    image_size: int = 64,
+    max_steps: int | None = None,
+    progress: bool = True,
+    batch_size: int = 1,
+):
+    """Every policy on every task; one row per episode (``pandas.DataFrame``).
+
+    Args:
+        policies: name -> a ``Policy`` or a zero-argument factory returning one (factories must be
+            picklable when ``workers > 1``: ``functools.partial(make_policy, ...)``).
+        tasks: task names (default: the paper's five).
+        trials: episodes per task (the multilingual task runs ``3 x trials``, one third per language).
+        seed: episode i of a task is seeded ``seed + i``.
+        workers: parallel processes (1: in this process). They are spawned, so a script that
+            calls ``run_suite`` with ``workers > 1`` must guard its entry point with
+            ``if __name__ == '__main__':`` (notebooks need nothing).
+        out: a ``.jsonl`` file the rows are appended to as they finish; rows already there are
+            reused, so an interrupted suite resumes (a row is reused only for the same policy:
+            ``policy_fingerprint``; rows of a retrained policy are run again).
+        image_size: camera resolution (the micro model's D_lan is rendered at 64 px).
+        max_steps: a step budget for every episode instead of each task's own (for quick runs).
+        batch_size: episodes of one policy stepped in lockstep, their generations batched
+            (``run_lockstep``: a finished episode's place goes to the next; 1: one episode at a time). Greedy policies give the same rows either
+            way; sampled ones the same rates within sampling noise. Not with ``workers > 1``.
+    Returns:
+        DataFrame columns: task, policy, seed, trial, variant, target, instruction, score, success,
+        planning, plan_text, subtasks, subtask_retries, cycles, steps, retries, fallbacks,
+        constrained, cycle_log, image_size, max_steps, fingerprint, batch_size (rows cached
+        before it was recorded lack it: they ran one at a time).
+    """
+    import pandas as pd
+    from tqdm.auto import tqdm
+
+    tasks = [get_task(t).name for t in tasks]
+    # trial-major order, so that a suite stopped early has covered every policy and task alike
+    most = max(trials_for(t, trials) for t in tasks)
+    jobs = [
+        (name, task, i, seed + i)
+        for i in range(most)
+        for task in tasks
+        if i < trials_for(task, trials)
+        for name in policies
+    ]
+    path = Path(out) if out is not None else None
+    fingerprints = {name: policy_fingerprint(spec) for name, spec in policies.items()}
+    done = {}
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rows = read_jsonl(path)
+        _check_rows(path, rows, image_size, max_steps)
+        # rows of another policy under the same name (retrained, other weights) are dropped and run again
+        rows = [r for r in rows if r["policy"] not in fingerprints or r.get("fingerprint") == fingerprints[r["policy"]]]
+        done = {(r["policy"], r["task"], r["seed"]): r for r in rows}
+        rewrite_jsonl(path, rows)  # without a last line cut short by a kill, nor stale rows
+    todo = [j for j in jobs if (j[0], j[1], j[3]) not in done]
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes", unit="ep", disable=not progress)
+
+    def keep(row):
+        row["fingerprint"] = fingerprints[row["policy"]]
+        row["batch_size"] = int(
+            batch_size
+        )  # episodes in lockstep: a cycle's time includes the others' share of each batch
+        done[row["policy"], row["task"], row["seed"]] = row
+        if path is not None:
+            append_jsonl(path, row)
+        bar.update(1)
+
+    if batch_size > 1 and workers > 1:
+        raise ValueError("batch_size > 1 steps episodes in lockstep in this process; use it with workers=1")
+    if batch_size > 1:
+        for name in policies:
+            mine = [(task, trial, s) for n, task, trial, s in todo if n == name]
+            if not mine:
+                continue
+            pol = _policy(policies[name])
+            pol.name = name
+            for row in run_lockstep(pol, mine, image_size, max_steps, width=batch_size):
+                keep(row)
+    elif workers <= 1:
+        built = {}
+        for name, task, trial, s in todo:
+            if name not in built:
+                built[name] = _policy(policies[name])
+                built[name].name = name
+            keep(run_episode(built[name], task, trial, s, image_size, max_steps=max_steps))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [
+                pool.submit(_worker_run, name, policies[name], task, trial, s, image_size, max_steps)
+                for name, task, trial, s in todo
+            ]
+            for f in as_completed(futures):
+                keep(f.result())
+    bar.close()
+    order = {name: k for k, name in enumerate(policies)}
+    jobs.sort(key=lambda j: (order[j[0]], tasks.index(j[1]), j[2]))  # rows grouped by policy, then task, then trial
+    return pd.DataFrame([done[j[0], j[1], j[3]] for j in jobs])
+
+
+# --- tables ------------------------------------------------------------------------------------
+
+
+def success_table(df):
+    """Per task and policy: n, successes, success rate with its 95% Wilson interval, mean partial credit."""
+    import pandas as pd
+
+    out = []
+    for (task, pol), g in df.groupby(["task", "policy"], sort=False):
+        k, n = int(g["success"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        out.append(
+            {
+                "task": task,
+                "policy": pol,
+                "n": n,
+                "successes": k,
+                "success_rate": k / n,
+                "ci_low": lo,
+                "ci_high": hi,
+                "mean_score": float(g["score"].mean()),
+            }
+        )
+    return pd.DataFrame(out)
+
+
+def layout_table(df):
+    """Per task, policy and start layout (App. C.1's variant; 'language/variant' for the multilingual
+    task): n, successes, success rate with its 95% Wilson interval."""
+    import pandas as pd
+
+    out = []
+    for (task, pol, var), g in df.groupby(["task", "policy", "variant"], sort=False):
+        k, n = int(g["success"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        out.append(
+            {
+                "task": task,
+                "policy": pol,
+                "variant": var,
+                "n": n,
+                "successes": k,
+                "success_rate": k / n,
+                "ci_low": lo,
+                "ci_high": hi,
+            }
+        )
+    return pd.DataFrame(out)
+
+
+def decomposition_rows(df):
+    """Fig. 7's data: one row per planning episode, with ``decomposed`` by App. C.3's rules."""
+    import pandas as pd
+
+    rows = [
+        {
+            "task": r.task,
+            "policy": r.policy,
+            "seed": r.seed,
+            "target": r.target,
+            "variant": r.variant,
+            "language": r.variant.split("/")[0] if r.task == "pick_up_carrot_multilingual" else "en",
+            "decomposed": decomposition_success(r.task, r.plan_text, r.target),
+            "plan_text": r.plan_text,
+        }
+        for r in df.itertuples()
+        if r.planning
+    ]
+    return pd.DataFrame(
+        rows, columns=["task", "policy", "seed", "target", "variant", "language", "decomposed", "plan_text"]
+    )
+
+
+def decomposition_table(df):
+    """Per task and planning policy: the share of episodes whose plan passes App. C.3, with a Wilson interval."""
+    import pandas as pd
+
+    rows = decomposition_rows(df)
+    out = []
+    for (task, pol), g in rows.groupby(["task", "policy"], sort=False):
+        k, n = int(g["decomposed"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        out.append({"task": task, "policy": pol, "n": n, "decomposed": k, "rate": k / n, "ci_low": lo, "ci_high": hi})
+    return pd.DataFrame(out)
+
+
+def counts_pivot(table, count: str = "successes", index: str = "policy", columns: str = "task"):
+    """A rate table (``success_table``, ``decomposition_table``, ``language_table``) as 'k/n' per
+    ``index`` and ``columns``, in the table's order: what a summary prints, so that no number in it is
+    typed by hand."""
+    cells = table.assign(_cell=table[count].astype(int).astype(str) + "/" + table["n"].astype(int).astype(str))
+    return cells.pivot_table(index=index, columns=columns, values="_cell", aggfunc="first", sort=False).fillna("")
+
+
+def language_table(df):
+    """The multilingual task's full success per policy and instruction language (es, zh, hi), with
+    95% Wilson intervals: the paper's claim needs every language above zero, not only the pool."""
+    import pandas as pd
+
+    ml = df[df.task == "pick_up_carrot_multilingual"]
+    out = []
+    for (pol, lang), g in ml.groupby([ml.policy, ml.variant.str.split("/").str[0]], sort=False):
+        k, n = int(g["success"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        out.append(
+            {
+                "policy": pol,
+                "language": lang,
+                "n": n,
+                "successes": k,
+                "success_rate": k / n,
+                "ci_low": lo,
+                "ci_high": hi,
+            }
+        )
+    return pd.DataFrame(out, columns=["policy", "language", "n", "successes", "success_rate", "ci_low", "ci_high"])
+
+
+def fisher_comparisons(
+    df,
+    reference: str,
+    others: Iterable[str],
+    tasks: Iterable[str] | None = None,
+    measure: str = "success",
+    alpha: float = 0.05,
+):
+    """Does ``reference`` beat each of ``others`` on each task? A one-sided Fisher exact test per
+    (task, other) on the 2x2 table of successes and failures (H1: the reference's rate is higher).
+
+    Args:
+        df: the suite's rows (``run_suite``).
+        tasks: default: the out-of-distribution tasks (Sec. 4.2's claim).
+        measure: 'success' (full success, Fig. 6) or 'decomposed' (App. C.3's rule on the subtask
+            list, Fig. 7; planning policies only).
+    Returns:
+        one row per (task, other): the counts of both, the one-sided p and ``beats`` (p < alpha).
+        A policy with no rows for a task is left out.
+    """
+    import pandas as pd
+    from scipy.stats import fisher_exact
+
+    if measure not in ("success", "decomposed"):
+        raise ValueError(f"measure must be 'success' or 'decomposed', got {measure!r}")
+    rows = decomposition_rows(df) if measure == "decomposed" else df
+    if reference not in set(rows.policy):
+        raise ValueError(f"no {measure} rows for the reference {reference!r}; have {sorted(set(rows.policy))}")
+    out = []
+    for task in OOD_TASKS if tasks is None else tasks:
+        mine = rows[(rows.task == task) & (rows.policy == reference)][measure]
+        for other in others:
+            theirs = rows[(rows.task == task) & (rows.policy == other)][measure]
+            if not len(mine) or not len(theirs):
+                continue
+            k, n, j, m = int(mine.sum()), len(mine), int(theirs.sum()), len(theirs)
+            _, p = fisher_exact([[k, n - k], [j, m - j]], alternative="greater")
+            out.append(
+                {
+                    "task": task,
+                    "measure": measure,
+                    "reference": reference,
+                    "other": other,
+                    "successes": k,
+                    "n": n,
+                    "other_successes": j,
+                    "other_n": m,
+                    "rate": k / n,
+                    "other_rate": j / m,
+                    "p_one_sided": float(p),
+                    "beats": bool(p < alpha),
+                }
+            )
+    return pd.DataFrame(
+        out,
+        columns=[
+            "task",
+            "measure",
+            "reference",
+            "other",
+            "successes",
+            "n",
+            "other_successes",
+            "other_n",
+            "rate",
+            "other_rate",
+            "p_one_sided",
+            "beats",
+        ],
+    )
+
+
+def latency_rows(df):
+    """One row per inference cycle of the model policies: policy, task, seed, cycle, cycle_s, motion_s, action_s, retries, constrained.
+    Episodes stepped in lockstep (``batch_size > 1``) are left out: their cycle times include the
+    other episodes' share of each batched call, not what one robot waits."""
+    import pandas as pd
+
+    rows = []
+    for r in df.itertuples():
+        batch = getattr(r, "batch_size", 1)
+        if batch == batch and batch is not None and batch > 1:  # NaN or None: a row from before lockstep, one at a time
+            continue
+        for i, c in enumerate(r.cycle_log):
+            rows.append(
+                {
+                    "policy": r.policy,
+                    "task": r.task,
+                    "seed": r.seed,
+                    "cycle": i,
+                    "cycle_s": c["cycle_s"],
+                    "motion_s": c["motion_s"],
+                    "action_s": c["action_s"],
+                    "retries": c["retries"],
+                    "fallback": c["fallback"],
+                    "constrained": r.constrained,
+                }
+            )
+    return pd.DataFrame(
+        rows,
+        columns=[
+            "policy",
+            "task",
+            "seed",
+            "cycle",
+            "cycle_s",
+            "motion_s",
+            "action_s",
+            "retries",
+            "fallback",
+            "constrained",
+        ],
+    )
+
+
+def latency_stats(lat):
+    """App. C.6's table per policy (and decoding): N, median, mean, standard deviation, IQR, min, max
+    of the cycle time in seconds, and the share of cycles that needed a retry."""
+    import pandas as pd
+
+    out = []
+    for (pol, con), g in lat.groupby(["policy", "constrained"], sort=False):
+        s = g["cycle_s"].to_numpy(float)
+        out.append(
+            {
+                "policy": pol,
+                "constrained": bool(con),
+                "N": len(s),
+                "median_s": np.median(s),
+                "mean_s": s.mean(),
+                "std_s": s.std(ddof=1) if len(s) > 1 else 0.0,
+                "iqr_low_s": np.percentile(s, 25),
+                "iqr_high_s": np.percentile(s, 75),
+                "min_s": s.min(),
+                "max_s": s.max(),
+                "retry_share": float((g["retries"] > 0).mean()),
+                "fallback_share": float(g["fallback"].mean()),
+            }
+        )
+    return pd.DataFrame(out)
+
+
+def verifier_agreement(df) -> dict:
+    """How often a policy's verifier agreed with the oracle (cycles where both gave a verdict)."""
+    out = {}
+    for pol, g in df.groupby("policy"):
+        pairs = [
+            (c["verified"], c["oracle"])
+            for log in g["cycle_log"]
+            for c in log
+            if c.get("verified") is not None and c.get("oracle") is not None
+        ]
+        if pairs:
+            out[pol] = {
+                "cycles": len(pairs),
+                "agreement": float(np.mean([a == b for a, b in pairs])),
+                "said_yes": float(np.mean([a for a, _ in pairs])),
+                "oracle_yes": float(np.mean([b for _, b in pairs])),
+            }
+    return out
+
+
+# --- the rollout viewer --------------------------------------------------------------------------
+
+
+def annotate_frames(frames, overlays, scale: int = 4) -> list[np.ndarray]:
+    """Frames enlarged ``scale`` times with the current subtask, plan and action written over them."""
+    from PIL import Image, ImageDraw
+
+    out = []
+    for frame, (subtask, plan, action) in zip(frames, overlays):
+        img = Image.fromarray(np.asarray(frame)).resize((frame.shape[1] * scale, frame.shape[0] * scale), Image.NEAREST)
+        canvas = Image.new("RGB", (img.width, img.height + 54), "white")
+        canvas.paste(img, (0, 0))
+        d = ImageDraw.Draw(canvas)
+        d.text((4, img.height + 2), (subtask or "")[:48], fill="black")
+        d.text((4, img.height + 18), (plan or "")[:48], fill=(60, 60, 60))
+        if action is not None:
+            d.text((4, img.height + 34), str(action), fill=(0, 0, 160))
+        out.append(np.asarray(canvas))
+    return out
+
+
+def rollout_table(row: dict):
+    """The data behind a rollout GIF: one row per frame with what ``annotate_frames`` writes on it
+    (subtask, motion plan, action), and the episode's task, policy, seed and score."""
+    import pandas as pd
+
+    if "overlays" not in row:
+        raise ValueError("this episode row was not recorded: run it with run_episode(..., record=True)")
+    table = pd.DataFrame(
+        [
+            (i, subtask, plan, None if action is None else [float(v) for v in action])
+            for i, (subtask, plan, action) in enumerate(row["overlays"])
+        ],
+        columns=["frame", "subtask", "plan", "action"],
+    )
+    for key in ("task", "policy", "seed", "score"):
+        if key in row:
+            table[key] = row[key]
+    return table
+
+
+def save_rollout_gif(frames, overlays, path: str | os.PathLike, fps: int = 8, scale: int = 4) -> Path:
+    """The rollout viewer as a GIF (``annotate_frames``), written atomically."""
+    from PIL import Image
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images = [Image.fromarray(f) for f in annotate_frames(frames, overlays, scale)]
+    with atomic_path(path) as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return path
+
+
+# --- retention against success -----------------------------------------------------------------
+
+#: The tasks of Fig. 6 that need no language or knowledge beyond the robot data (the long-horizon
+#: eggplant task is marked borderline in sim.tasks).
+ID_TASKS = ("pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish")
+#: What a deployed policy must keep of its base on MiniBench: overall, and in every category.
+RETENTION_BAR = {"overall": 0.85, "category": 0.70}
+
+
+def tradeoff_point(
+    name: str,
+    run: str | os.PathLike,
+    tasks=ID_TASKS,
+    trials: int = 30,
+    seed: int = 1000,
+    out_dir: str | os.PathLike | None = None,
+    benchmark=None,
+    progress: bool = True,
+) -> dict:
+    """One point of the retention-success trade-off for the run of one setting: its MiniBench
+    retention (overall and the lowest category) and its pooled closed-loop full success on
+    ``tasks`` (``trials`` episodes each from seed ``seed``, with a 95% Wilson interval), per task too.
+    With ``out_dir`` the episode rows are cached there (``<name>.jsonl``) and resumed."""
+    from .vqa import policy_retention
+
+    table, _ = policy_retention({name: run}, benchmark=benchmark)
+    factory = resolve_policy(str(run))[1]
+    out = Path(out_dir) / f"{name}.jsonl" if out_dir is not None else None
+    rows = run_suite({name: factory}, list(tasks), trials=trials, seed=seed, out=out, progress=progress)
+    k, n = int(rows["success"].sum()), len(rows)
+    lo, hi = wilson_interval(k, n)
+    point = {
+        "setting": name,
+        "retention": float(table.retention.loc[name, "overall"]),
+        "min_category_retention": float(table.retention.loc[name].drop("overall").min()),
+        "success": k / n,
+        "ci_low": lo,
+        "ci_high": hi,
+        "n": n,
+    }
+    for task, g in rows.groupby("task", sort=False):
+        point[f"success: {task}"] = float(g["success"].mean())
+    return point
+
+
+def merge_points(earlier, new):
+    """The trade-off table after new points: ``earlier``'s rows for other learning rates, then
+    ``new``, highest rate first (a rerun of one rate replaces its row)."""
+    import pandas as pd
+
+    if "lr" not in earlier.columns or "lr" not in new.columns:
+        raise ValueError(f"both tables need an 'lr' column, got {list(earlier.columns)} and {list(new.columns)}")
+    kept = earlier[~earlier["lr"].isin(new["lr"])]
+    return pd.concat([kept, new], ignore_index=True).sort_values("lr", ascending=False, ignore_index=True)
+
+
+def choose_setting(points, bar: dict = RETENTION_BAR) -> str:
+    """The stated rule for picking a fine-tuning setting (learning rate, rank): among the settings
+    that keep the base (``bar``: overall and every category), the one with the highest closed-loop
+    success; if none keeps it, the one that keeps the most (retention is the paper's claim; success
+    alone, like robot loss alone, would pick the setting that forgets). Ties go to the first row."""
+    kept = points[(points["retention"] >= bar["overall"]) & (points["min_category_retention"] >= bar["category"])]
+    if len(kept):
+        return str(kept.loc[kept["success"].idxmax(), "setting"])
+    return str(points.loc[points["retention"].idxmax(), "setting"])
+
+
+#: The out-of-distribution tasks of Fig. 6 (App. C.1).
+OOD_TASKS = ("pick_up_carrot_multilingual", "item_above_picture")
+
+
+def retention_success_points(retention_long, episodes, names: dict) -> "pd.DataFrame":  # noqa: F821
+    """One row per policy: its MiniBench retention (overall accuracy over the base's, from
+    ``vqa.policy_retention``'s long scores, the base named 'base') and its closed-loop full success pooled
+    over the in-distribution tasks and over the out-of-distribution ones (``episodes``: the suite's
+    rows), each with its 95% Wilson interval.
+
+    Args:
+        names: the policy's name in ``retention_long`` -> its name in ``episodes``.
+    Returns:
+        columns policy, retention, split ('in distribution' / 'out of distribution'), n, successes,
+        success, ci_low, ci_high.
+    """
+    import pandas as pd
+
+    overall = retention_long[retention_long.category == "overall"].set_index("model")["accuracy"]
+    if "base" not in overall:
+        raise ValueError("retention_long needs the base's rows, named 'base' (vqa.policy_retention's long scores)")
+    rows = []
+    for model, pol in names.items():
+        if model not in overall or pol not in set(episodes.policy):
+            continue
+        mine = episodes[episodes.policy == pol]
+        for split, tasks in (("in distribution", ID_TASKS), ("out of distribution", OOD_TASKS)):
+            ok = mine[mine.task.isin(tasks)]["success"]
+            k, n = int(ok.sum()), len(ok)
+            lo, hi = wilson_interval(k, n)
+            rows.append(
+                {
+                    "policy": pol,
+                    "retention": float(overall[model] / overall["base"]),
+                    "split": split,
+                    "n": n,
+                    "successes": k,
+                    "success": k / n if n else float("nan"),
+                    "ci_low": lo,
+                    "ci_high": hi,
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+# --- lockstep speed ----------------------------------------------------------------------------
+
+
+def lockstep_speed(
+    policy,
+    tasks: Iterable[str],
+    trials: int = 1,
+    seed: int = 2000,
+    batch_sizes=(1, 4, 8, 16),
+    name: str = "policy",
+    max_steps: int | None = None,
+    image_size: int = 64,
+):
+    """Episodes per second of ``policy`` (a ``Policy``) one at a time and in lockstep: the same tasks,
+    trials and seeds at every batch size (``run_suite(batch_size=...)``), timed after a warm-up
+    episode. Returns ``(table, suites)``: a ``pandas.DataFrame`` with policy, batch_size, episodes,
+    seconds, episodes_per_s, speedup (over the first batch size), success, mean_score; and the
+    suite's rows per batch size (to check that they agree)."""
+    import time
+
+    import pandas as pd
+
+    run_suite(
+        {name: policy},
+        [next(iter(tasks))],
+        trials=1,
+        seed=seed + 10_000,
+        batch_size=2,
+        progress=False,
+        max_steps=max_steps,
+        image_size=image_size,
+    )  # grammar masks and caches
+    rows, suites = [], {}
+    for b in batch_sizes:
+        t0 = time.perf_counter()
+        df = run_suite(
+            {name: policy},
+            tasks,
+            trials=trials,
+            seed=seed,
+            batch_size=b,
+            progress=False,
+            max_steps=max_steps,
+            image_size=image_size,
+        )
+        sec = time.perf_counter() - t0
+        suites[b] = df
+        rows.append(
+            {
+                "policy": name,
+                "batch_size": int(b),
+                "episodes": len(df),
+                "seconds": sec,
+                "episodes_per_s": len(df) / sec,
+                "success": float(df.success.mean()),
+                "mean_score": float(df.score.mean()),
+                "env_steps": int(df.steps.sum()),
+            }
+        )
+    table = pd.DataFrame(rows)
+    table["speedup"] = table["episodes_per_s"] / table["episodes_per_s"].iloc[0]
+    return table, suites

@@ -1,0 +1,721 @@
+"""Pretraining the micro VLM on the mini-internet (the paper's 'internet-scale pretraining', in miniature).
+
+``pretrain(config, seed)`` trains ``micro`` (or any Gemma-3-style VLM built by ``models.build_micro``)
+on question-answer items of ``world.corpus_items``: one user turn with the image and the question,
+the answer as the target (labels are -100 on the prompt and image tokens). The loop:
+
+- a progress bar, with loss and tokens/s;
+- periodic MiniBench evaluation on a fixed subset (``eval_items``) through ``minibench.answer_minibench``;
+- resumable checkpoints (model, optimiser, scheduler, step, RNG state) written atomically to the
+  run folder every ``checkpoint_every`` steps; an interrupted run resumes from the last one;
+- a run folder (``runs/pretrain/<name>_s<seed>/``) with ``config.json`` and ``metrics.jsonl``
+  (one JSON line per log or eval event), which the plots read.
+
+The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
+
+1. **Vision** (``vision_steps``): the SigLIP tower and the multimodal projector learn, with a linear
+   head, what every image token's cell shows: which objects, cards, containers or the hand, and which
+   colours (multi-hot targets from the simulator's segmentation rendering, ``world.token_targets``).
+   Options, off in the shipped base and on in the candidate ``PRESETS['localise']``: a sine-cosine
+   start for the patch positions (``vision_position_init``), targets that say where in the cell
+   each class is (``vision_sub_cells``), and stage 1's own scenes with objects anywhere on the
+   counter (``vision_scenes``, ``vision_jitter``); docs/policy_diagnostic.md has what each bought.
+2. **Language with a frozen tower** (``freeze_vision_steps``): the projector and the language model
+   learn the question-answer items, on a curriculum (``phases``): first only the English presence
+   questions ('Is there a X?'), then every question family that names what to look for
+   (``CONDITIONED``) with the translation items, then everything, those families and the weakest
+   ones (``UPWEIGHTED``) up-weighted (``family_weights``). Beside the scene items the corpus holds
+   ``text_items`` extra text-only questions (``pretraining_items``), MiniBench's number questions
+   left out.
+
+Why: trained end to end from scratch the model learns the text-only prior and never uses the image
+(the previous base did exactly that: 0.555 on MiniBench, the same with a blank image). The
+diagnostic ladder (``vlm2vla_lab.models.ladder``; English presence questions, 600 steps) shows where the
+time goes: a fresh language model binds a question word to the objects within 200-400 steps when
+they are listed in text (1.00) or given as clean oracle tokens (0.82), but stays near chance with
+the frozen stage-1 tower's tokens (0.51-0.56; in the full run the loss starts to fall after about
+1,000 steps) and at chance from pixels (0.51). So the binding is learnable, its speed depends on how
+cleanly the image tokens carry the objects, and it is learned alone before the other families
+compete for the same steps (a probe here found a two-family mixture delays it past 800 steps).
+Images are rendered at the model's input size and normalised exactly as ``Gemma3ImageProcessorPil``
+does (tested), so batches are built from cached uint8 scenes without calling the processor per step.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import lookup
+from ..core.storage import append_jsonl, atomic_dir, atomic_path, check_settings, read_jsonl, rewrite_jsonl
+
+
+@dataclass
+class PretrainConfig:
+    """Hyper-parameters of a pretraining run. Presets: ``PRESETS['quick' | 'teach' | 'paper']``."""
+
+    name: str = "micro_base"
+    n_scenes: int = 4000  # pretraining scenes (seeds 0..n_scenes-1, never MiniBench's)
+    steps: int = 3000
+    batch_size: int = 32
+    lr: float = 1e-3
+    vision_lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    freeze_vision_steps: int = 0
+    # stage 3: after ``steps`` (the cosine horizon), this many more steps at the final learning rate
+    # (10% of lr and vision_lr) with every parameter training, the tower included (0: none)
+    tune_steps: int = 0
+    # stage 1: the vision tower and projector on dense per-token targets (0: skip)
+    vision_steps: int = 0
+    # how a fresh tower's patch positions start: "random" (SigLIP's default normal init) or "sincos2d"
+    # (a fixed 2-D sine-cosine table, still trained afterwards; see ``sincos2d_positions``)
+    vision_position_init: str = "random"
+    # stage 1's fine targets: each token also says in which of its sub x sub sub-cells each class is (1: none)
+    vision_sub_cells: int = 1
+    # stage 1's own scenes (0: the question scenes): this many, from seed VISION_SEED_OFFSET, each
+    # object, card and container up to vision_jitter (m) from its cell's centre (0.05: anywhere on the counter)
+    vision_scenes: int = 0
+    vision_jitter: float = 0.012
+    vision_batch_size: int = 64
+    vision_stage_lr: float = 1e-3
+    # curriculum: ((until_step, families), ...): before until_step only those question families
+    # ('presence', or 'category/family' such as 'perception/presence' for the English ones) are
+    # sampled; after the last phase, every item (weighted by family_weights, default 1)
+    phases: tuple = ()
+    family_weights: dict = field(default_factory=dict)
+    # extra image-independent text questions (world.text_items) beside the scene items: the plain-text
+    # share of the mini-internet, where copying and comparing numbers is learned (0: none)
+    text_items: int = 0
+    # web texts (world.web_texts: Python lists, headlines, physics and everyday prose) read as
+    # 'Continue the text' items (world.continuation_items): the words of the paper's prompts that the
+    # scene questions never use (0: none, as in the shipped base)
+    web_items: int = 0
+    eval_every: int = 500
+    eval_items: int = 280  # MiniBench items (every k-th, so all categories) scored at each evaluation
+    checkpoint_every: int = 500
+    log_every: int = 25
+    threads: int | None = None  # torch threads (None: torch's default)
+    out_root: str = "runs/pretrain"
+    micro: dict = field(default_factory=dict)  # MicroConfig overrides for a fresh model
+
+
+#: Question families that name what to look for (an object, a colour, a card): the answer depends
+#: on binding a word of the question to a place in the image.
+PRESENCE = ("perception/presence",)  # English first: the other languages' names are learned later
+CONDITIONED = ("presence", "colour", "which_colour", "left_of", "above")
+TRANSLATION = ("name", "instruction")  # text items that teach the other languages' object names
+#: Families the 10,000-step run left weakest (nearest 0.47, forward 0.61, larger 4/13, magnitude 0/11):
+#: weighted like the conditioned ones in the last phase
+UPWEIGHTED = ("nearest", "forward", "larger", "magnitude")
+
+#: The staged recipe (see the module docstring): stage 1 dense vision targets, then the language
+#: model learns with the tower frozen, on a curriculum that starts with the presence questions.
+STAGED = dict(
+    lr=3e-4,
+    warmup_steps=200,
+    vision_stage_lr=1e-3,
+    vision_batch_size=64,
+    family_weights={f: 2.0 for f in CONDITIONED + UPWEIGHTED},
+)
+
+PRESETS = {
+    "quick": PretrainConfig(
+        name="quick",
+        n_scenes=60,
+        steps=30,
+        batch_size=8,
+        eval_every=30,
+        eval_items=28,
+        checkpoint_every=15,
+        log_every=5,
+        warmup_steps=5,
+    ),
+    "teach": PretrainConfig(
+        name="teach",
+        n_scenes=1500,
+        steps=1500,
+        batch_size=32,
+        eval_every=250,
+        checkpoint_every=250,
+        **{**STAGED, "warmup_steps": 100},
+        vision_steps=500,
+        freeze_vision_steps=1500,
+        phases=((500, PRESENCE),),
+    ),
+    "paper": PretrainConfig(
+        name="micro_base",
+        n_scenes=6000,
+        steps=12000,
+        batch_size=32,
+        eval_every=500,
+        checkpoint_every=500,
+        **STAGED,
+        vision_steps=3000,
+        freeze_vision_steps=12000,
+        text_items=16000,
+        phases=((1500, PRESENCE), (3500, CONDITIONED + TRANSLATION)),
+    ),
+}
+#: The candidate next base (not run or shipped yet): the shipped recipe with the tower that did best in
+#: single perception-probe runs (docs/policy_diagnostic.md): 4 px patches (256 patches, pooled to 16 tokens), sine-cosine
+#: patch positions, and a stage 1 with sub-cell targets on its own continuous scenes.
+PRESETS["localise"] = replace(
+    PRESETS["paper"],
+    name="micro_base_localise",
+    micro={"patch_size": 4},
+    vision_position_init="sincos2d",
+    vision_sub_cells=4,
+    vision_scenes=24000,
+    vision_jitter=0.05,
+)
+
+
+# --- data --------------------------------------------------------------------------------------
+
+
+def normalise_images(images: np.ndarray):
+    """(B, H, W, 3) uint8 -> (B, 3, H, W) float32 in [-1, 1], as the micro processor does (mean = std = 0.5)."""
+    import torch
+
+    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
+    return (x - 0.5) / 0.5
+
+
+class QADataset:
+    """Tokenised question-answer items over cached scene images.
+
+    Each example: ``input_ids`` (prompt + answer + end of turn), the position where the answer
+    starts, and the index of its scene image.
+    """
+
+    def __init__(self, items: list[dict], processor):
+        from .loader import chat_prompt
+
+        tok = processor.tokenizer
+        images, index = [], {}
+        self.ids, self.starts, self.image_of, self.category, self.family = [], [], [], [], []
+        end = tok.convert_tokens_to_ids("<end_of_turn>")
+        prompts = {}
+        for it in items:
+            key = it["scene_seed"]
+            if key not in index:
+                index[key] = len(images)
+                images.append(it["image"])
+            q = it["question"]
+            if q not in prompts:
+                # the expanded prompt (image placeholder -> 16 image tokens) tokenised once per question text
+                text = chat_prompt(processor, q, 1).replace(processor.boi_token, processor.full_image_sequence)
+                prompts[q] = tok(text, add_special_tokens=False)["input_ids"]
+            p = prompts[q]
+            a = tok(it["answer"], add_special_tokens=False)["input_ids"]
+            self.ids.append(p + a + [end])
+            self.starts.append(len(p))
+            self.image_of.append(index[key])
+            self.category.append(it["category"])
+            self.family.append(it.get("family", ""))
+        self.images = np.stack(images)
+        self.pad = tok.pad_token_id
+        self.image_token = tok.convert_tokens_to_ids("<image_soft_token>")
+
+    def __len__(self):
+        return len(self.ids)
+
+    def batch(self, idx):
+        """A padded batch (right padding): input_ids, attention_mask, token_type_ids, labels, pixel_values."""
+        import torch
+
+        n = max(len(self.ids[i]) for i in idx)
+        ids = torch.full((len(idx), n), self.pad, dtype=torch.long)
+        labels = torch.full((len(idx), n), -100, dtype=torch.long)
+        mask = torch.zeros((len(idx), n), dtype=torch.long)
+        for r, i in enumerate(idx):
+            seq = torch.tensor(self.ids[i])
+            ids[r, : len(seq)] = seq
+            mask[r, : len(seq)] = 1
+            labels[r, self.starts[i] : len(seq)] = seq[self.starts[i] :]  # only the answer is a target
+        token_type = (ids == self.image_token).long()
+        return {
+            "input_ids": ids,
+            "attention_mask": mask,
+            "token_type_ids": token_type,
+            "labels": labels,
+            "pixel_values": normalise_images(self.images[[self.image_of[i] for i in idx]]),
+        }
+
+
+# --- stage 1: the vision tower on dense targets -----------------------------------------------
+
+
+def sincos2d_positions(n_side: int, dim: int, temperature: float = 10000.0) -> np.ndarray:
+    """(n_side * n_side, dim) 2-D sine-cosine position table (row-major patches, as SigLIP flattens
+    them): a quarter of the dimensions each for sin(x), cos(x), sin(y), cos(y) over geometric
+    frequencies (the ``sincos2d`` position embedding of ViT codebases such as big_vision and MAE)."""
+    if dim % 4:
+        raise ValueError(f"a 2-D sine-cosine table needs a width divisible by 4, got {dim}")
+    rows, cols = np.meshgrid(np.arange(n_side), np.arange(n_side), indexing="ij")
+    quarter = dim // 4
+    omega = 1.0 / temperature ** (np.arange(quarter) / quarter)
+    x, y = cols.reshape(-1, 1) * omega, rows.reshape(-1, 1) * omega
+    return np.concatenate([np.sin(x), np.cos(x), np.sin(y), np.cos(y)], axis=1).astype(np.float32)
+
+
+def init_vision_positions(model, kind: str = "sincos2d") -> None:
+    """Start the vision tower's (learned) patch-position embeddings from ``kind``: "sincos2d" or "random"
+    (leave SigLIP's initialisation). In one run on the perception probe's states, a fresh tower trained
+    end to end for 6 epochs located the carrot relative to the gripper to 6.7 cm from a sine-cosine
+    start and to 11.6 cm from the random one. Single fresh-tower runs are fragile
+    (docs/policy_diagnostic.md)."""
+    import torch
+
+    if kind == "random":
+        return
+    if kind != "sincos2d":
+        raise ValueError(f"unknown vision_position_init {kind!r}; use 'random' or 'sincos2d'")
+    emb = model.model.vision_tower.embeddings.position_embedding
+    n_side = int(round(emb.weight.shape[0] ** 0.5))
+    if n_side * n_side != emb.weight.shape[0]:
+        raise ValueError(f"the tower has {emb.weight.shape[0]} patch positions, not a square grid")
+    with torch.no_grad():
+        emb.weight.copy_(torch.from_numpy(sincos2d_positions(n_side, emb.weight.shape[1])))
+
+
+class VisionTargets:
+    """Cached images and per-token multi-hot targets for vision pretraining: what each image token's
+    cell shows (``world.token_targets``) and, with ``sub`` > 1, where in the cell (``world.fine_token_targets``,
+    appended after them; ``n_coarse`` says where they start)."""
+
+    def __init__(self, scenes, side: int, sub: int = 1):
+        from .world import fine_token_targets, token_targets
+
+        self.images = np.stack([sc.image for sc in scenes])
+        self.targets = np.stack([token_targets(sc, side) for sc in scenes])
+        self.n_coarse = self.targets.shape[2]
+        if sub > 1:
+            self.targets = np.concatenate(
+                [self.targets, np.stack([fine_token_targets(sc, side, sub) for sc in scenes])], axis=2
+            )
+
+    def __len__(self):
+        return len(self.images)
+
+
+def vision_head(model, n_targets: int | None = None):
+    """The linear probe that stage 1 trains beside the tower (image-token features -> targets);
+    ``n_targets`` defaults to the coarse targets' width (classes and colours)."""
+    import torch
+
+    from ..sim.env import SEGMENT_CLASSES
+    from ..sim.scene import COLOUR_RGBA
+
+    return torch.nn.Linear(
+        model.config.text_config.hidden_size, n_targets or len(SEGMENT_CLASSES) - 1 + len(COLOUR_RGBA)
+    )
+
+
+def vision_loss(logits, targets, n_coarse: int):
+    """Stage 1's loss: binary cross-entropy on the coarse targets, plus the same on the fine ones when
+    there are any (each averaged over its own entries, so adding the fine targets does not dilute the coarse)."""
+    import torch
+
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    loss = bce(logits[..., :n_coarse], targets[..., :n_coarse])
+    if targets.shape[-1] > n_coarse:
+        loss = loss + bce(logits[..., n_coarse:], targets[..., n_coarse:])
+    return loss
+
+
+def vision_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> dict:
+    """Held-out quality of the image-token features: binary cross-entropy per target, per-token F1
+    of the multi-hot targets, and per-image accuracy of 'which objects are in the image' (a class is present when any token says so)."""
+    import torch
+
+    from ..sim.env import SEGMENT_CLASSES
+    from ..sim.scene import OBJECTS
+
+    obj = [SEGMENT_CLASSES.index(o) - 1 for o in OBJECTS]
+    tp = fp = fn = 0
+    exact, bce = [], []
+    with torch.no_grad():
+        for i in range(0, len(data), batch_size):
+            x = normalise_images(data.images[i : i + batch_size])
+            logits = head(model.model.get_image_features(x).pooler_output)[..., : data.n_coarse]
+            coarse = data.targets[i : i + batch_size, :, : data.n_coarse]
+            bce.append(
+                float(
+                    torch.nn.functional.binary_cross_entropy_with_logits(
+                        logits, torch.from_numpy(coarse), reduction="sum"
+                    )
+                )
+            )
+            pred = (logits > 0).numpy()
+            y = coarse > 0.5
+            tp += int((pred & y).sum())
+            fp += int((pred & ~y).sum())
+            fn += int((~pred & y).sum())
+            exact += list((pred[:, :, obj].any(1) == y[:, :, obj].any(1)).all(1))
+    return {
+        "loss": sum(bce) / data.targets[..., : data.n_coarse].size,
+        "token_f1": 2 * tp / max(1, 2 * tp + fp + fn),
+        "objects_exact": float(np.mean(exact)),
+    }
+
+
+def pretrain_vision(
+    model,
+    train: VisionTargets,
+    steps: int,
+    batch_size: int = 64,
+    lr: float = 1e-3,
+    seed: int = 0,
+    heldout: VisionTargets | None = None,
+    eval_every: int = 250,
+    log=None,
+    progress: bool = True,
+    head=None,
+):
+    """Stage 1: train the SigLIP tower and the multimodal projector (with a linear head) to say,
+    for every image token, what its cell shows (classes and colours; binary cross-entropy), and, when
+    ``train`` holds fine targets, where in the cell (``vision_loss``). Returns the head; ``log(record)`` receives train and eval records."""
+    import torch
+    from tqdm.auto import tqdm
+
+    head = head if head is not None else vision_head(model, train.targets.shape[2])
+    params = (
+        list(model.model.vision_tower.parameters())
+        + list(model.model.multi_modal_projector.parameters())
+        + list(head.parameters())
+    )
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 50) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(1.0, s / max(1, steps)))))
+    )
+    rng = np.random.default_rng(seed)
+    model.train()
+    losses = []
+    for step in tqdm(range(1, steps + 1), desc="stage 1: vision", disable=not progress):
+        idx = rng.integers(len(train), size=batch_size)
+        logits = head(model.model.get_image_features(normalise_images(train.images[idx])).pooler_output)
+        loss = vision_loss(logits, torch.from_numpy(train.targets[idx]), train.n_coarse)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+        if log and step % 25 == 0:
+            log({"event": "vision_train", "step": step, "loss": float(np.mean(losses[-25:]))})
+        if heldout is not None and (step % eval_every == 0 or step == steps):
+            model.eval()
+            rec = {"event": "vision_eval", "step": step, **vision_metrics(model, head, heldout)}
+            model.train()
+            if log:
+                log(rec)
+            if progress:
+                tqdm.write(str(rec))
+    return head
+
+
+# --- the loop ----------------------------------------------------------------------------------
+
+
+def phase_pools(cfg: PretrainConfig, data: QADataset) -> list:
+    """[(until_step, (item indices, sampling probabilities))] for the curriculum: one entry per
+    phase, then the weighted whole (``(None, None)``: uniform over every item, no weights)."""
+    family = np.array(data.family)
+    qualified = np.array([f"{c}/{f}" for c, f in zip(data.category, data.family)])
+    pools = []
+    for until, families in cfg.phases:
+        idx = np.nonzero(np.isin(family, list(families)) | np.isin(qualified, list(families)))[0]
+        if not len(idx):
+            raise ValueError(f"no pretraining items of the families {families}; known: {sorted(set(data.family))}")
+        pools.append((until, (idx, None)))
+    if cfg.family_weights:
+        w = np.array([cfg.family_weights.get(f, 1.0) for f in data.family], float)
+        pools.append((float("inf"), (np.arange(len(data)), w / w.sum())))
+    else:
+        pools.append((float("inf"), (None, None)))
+    return pools
+
+
+def pretraining_items(cfg: PretrainConfig, scenes, image_size: int) -> list[dict]:
+    """The corpus of a run: the scene items of ``world.corpus_items``, ``cfg.web_items`` continuations of
+    ``world.web_texts`` and ``cfg.text_items`` extra text questions. With extra text, MiniBench's number-comparison questions (``world.SKILL_FAMILIES``;
+    the question alone fixes the answer) are dropped from both, so the benchmark tests the skill."""
+    from .minibench import load_benchmark
+    from .world import SKILL_FAMILIES, corpus_items, text_items
+
+    items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, scenes=scenes)
+    if cfg.web_items:
+        from .world import continuation_items, web_texts
+
+        items += continuation_items(web_texts(max(1, cfg.web_items // 4), seed=2), cfg.web_items, scenes, seed=3)
+    if not cfg.text_items:
+        return items
+    bench = load_benchmark().select_columns(["question", "family"])
+    held_out = {q for q, f in zip(bench["question"], bench["family"]) if f in SKILL_FAMILIES}
+    items = [it for it in items if not (it.get("family") in SKILL_FAMILIES and it["question"] in held_out)]
+    return items + text_items(cfg.text_items, scenes, seed=1, exclude=held_out)
+
+
+def run_dir(config: PretrainConfig, seed: int) -> Path:
+    return Path(config.out_root) / f"{config.name}_s{seed}"
+
+
+def _atomic_torch_save(obj, path: Path):
+    import torch
+
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def _log(path: Path, record: dict):
+    append_jsonl(path, record)
+
+
+def pretrain_config(config: PretrainConfig | str) -> PretrainConfig:
+    """The ``PretrainConfig`` of a preset name (``UnknownName`` listing them otherwise), or ``config`` itself."""
+    return config if isinstance(config, PretrainConfig) else lookup(PRESETS, config, "preset")
+
+
+def eval_subset(n: int):
+    """Every k-th MiniBench item, so that a small subset covers every category."""
+    from .minibench import load_benchmark
+
+    bench = load_benchmark()
+    step = max(1, len(bench) // n)
+    return bench.select(range(0, len(bench), step)[:n])
+
+
+def pretrain(
+    config: PretrainConfig | str = "teach",
+    seed: int = 0,
+    out_dir: str | os.PathLike | None = None,
+    model=None,
+    processor=None,
+    progress: bool = True,
+    stop_at: int | None = None,
+    extra_items=None,
+) -> Path:
+    """Pretrain on the mini-internet; returns the run folder (resumes if it holds a checkpoint).
+
+    ``stop_at`` ends this call after that many steps in total (checkpointed), to continue later:
+    a run done in pieces is identical to one done at once. ``extra_items`` (question-answer items with
+    ``image`` and ``scene_seed``, e.g. ``world.continuation_items``) join the corpus; pass the same ones
+    when resuming. With ``model`` (e.g. a loaded base) the run continues that model's training. When all ``steps + tune_steps`` are done the
+    model and processor are saved to ``<run>/final`` (loadable with ``models.load``).
+    """
+    import torch
+    from tqdm.auto import tqdm
+
+    from .loader import load
+    from .micro import MicroConfig, build_micro, save_micro
+    from .minibench import answer_minibench
+    from .world import BENCH_SEED_OFFSET, VISION_SEED_OFFSET, render_scenes
+
+    cfg = pretrain_config(config)
+    out = Path(out_dir).expanduser() if out_dir else run_dir(cfg, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    check_settings(
+        out, {**asdict(cfg), "seed": seed}, name="config.json", what="a pretraining run", extendable=("tune_steps",)
+    )
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(seed)
+    if model is None:
+        if cfg.micro:
+            _, base_proc = load("micro-untrained")
+            model, processor = build_micro(base_proc.tokenizer, MicroConfig(**cfg.micro), seed)
+        else:
+            model, processor = load("micro-untrained")
+    image_size = model.config.vision_config.image_size
+    ckpt, vision_ckpt, metrics = out / "checkpoint.pt", out / "vision_stage.pt", out / "metrics.jsonl"
+    run_stage1 = bool(cfg.vision_steps) and not ckpt.exists() and not vision_ckpt.exists()
+    scenes = render_scenes(range(cfg.n_scenes), image_size, progress, labels=run_stage1 and not cfg.vision_scenes)
+    data = QADataset(pretraining_items(cfg, scenes, image_size) + list(extra_items or ()), processor)
+    bench = eval_subset(cfg.eval_items)
+    pools = phase_pools(cfg, data)
+
+    vision = [p for n, p in model.named_parameters() if "vision_tower" in n]
+    other = [p for n, p in model.named_parameters() if "vision_tower" not in n]
+    opt = torch.optim.AdamW(
+        [{"params": other, "lr": cfg.lr}, {"params": vision, "lr": cfg.vision_lr}], weight_decay=cfg.weight_decay
+    )
+
+    def lr_factor(step):  # linear warm-up, then cosine decay to 10%
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+        return 0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(1.0, t)))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+    rng = np.random.default_rng(seed)
+    step = 0
+    if ckpt.exists():
+        state = torch.load(ckpt, weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        step = state["step"]
+        # what was logged after this checkpoint is logged again as the run goes on: keep one copy
+        rewrite_jsonl(
+            metrics, [r for r in read_jsonl(metrics) if r["event"].startswith("vision_") or r.get("step", 0) <= step]
+        )
+    else:
+        keep_stage1 = bool(cfg.vision_steps) and not run_stage1  # stage 1 finished before an interruption
+        if metrics.exists():  # a run that never checkpointed starts over (from stage 1's result if that finished)
+            rewrite_jsonl(metrics, [r for r in read_jsonl(metrics) if keep_stage1 and r["event"].startswith("vision_")])
+        if cfg.vision_steps:
+            if keep_stage1:
+                model.load_state_dict(torch.load(vision_ckpt, weights_only=False)["model"])
+            else:
+                init_vision_positions(model, cfg.vision_position_init)
+                side = int(round(model.config.mm_tokens_per_image**0.5))
+                sub = cfg.vision_sub_cells
+                heldout = VisionTargets(
+                    render_scenes(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 200), image_size, labels=True), side, sub
+                )
+                if cfg.vision_scenes:
+                    seeds = range(VISION_SEED_OFFSET, VISION_SEED_OFFSET + cfg.vision_scenes)
+                    vision_scenes = render_scenes(seeds, image_size, progress, labels=True, jitter=cfg.vision_jitter)
+                else:
+                    vision_scenes = scenes
+                head = pretrain_vision(
+                    model,
+                    VisionTargets(vision_scenes, side, sub),
+                    cfg.vision_steps,
+                    cfg.vision_batch_size,
+                    cfg.vision_stage_lr,
+                    seed,
+                    heldout,
+                    eval_every=max(1, cfg.vision_steps // 4),
+                    log=lambda r: _log(metrics, r),
+                    progress=progress,
+                )
+                _atomic_torch_save({"model": model.state_dict(), "head": head.state_dict()}, vision_ckpt)
+                del vision_scenes
+            torch.manual_seed(seed)
+        del scenes
+
+    def evaluate():
+        model.eval()
+        res = answer_minibench(model, processor, bench, progress=False)
+        model.train()
+        fam = {}
+        for c, f, row in zip(bench["category"], bench["family"], res["predictions"]):
+            fam.setdefault(f"{c}/{f}", []).append(row["correct"])
+        rec = {
+            "event": "eval",
+            "step": step,
+            "accuracy": res["overall"]["accuracy"],
+            **{f"acc/{k}": v["accuracy"] for k, v in res["categories"].items()},
+            **{f"family/{k}": float(np.mean(v)) for k, v in sorted(fam.items())},
+        }
+        _log(metrics, rec)
+        return rec
+
+    model.train()
+    total = cfg.steps + cfg.tune_steps
+    bar = tqdm(total=total, initial=step, desc=f"pretrain {cfg.name}", unit="step", disable=not progress)
+    tokens, t0, losses = 0, time.perf_counter(), []
+    if step == 0:
+        evaluate()
+    end = total if stop_at is None else min(total, stop_at)
+    while step < end:
+        frozen = step < min(cfg.freeze_vision_steps, cfg.steps)
+        for p in vision:
+            p.requires_grad_(not frozen)
+        pool, probs = next((pl for until, pl in pools if step < until), (None, None))
+        if pool is None:
+            idx = rng.integers(len(data), size=cfg.batch_size)
+        else:
+            idx = pool[rng.choice(len(pool), size=cfg.batch_size, p=probs)]
+        batch = data.batch(idx)
+        loss = model(**batch).loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        step += 1
+        tokens += int(batch["attention_mask"].sum())
+        losses.append(float(loss.detach()))
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == total:
+            dt = time.perf_counter() - t0
+            rec = {
+                "event": "train",
+                "step": step,
+                "loss": float(np.mean(losses)),
+                "lr": sched.get_last_lr()[0],
+                "tokens_per_s": tokens / dt,
+                "vision_frozen": frozen,
+            }
+            _log(metrics, rec)
+            bar.set_postfix(loss=f"{rec['loss']:.3f}", tok_s=f"{rec['tokens_per_s']:.0f}")
+            tokens, t0, losses = 0, time.perf_counter(), []
+        if step % cfg.eval_every == 0 or step in (cfg.steps, total):
+            rec = evaluate()
+            bar.set_postfix(acc=f"{rec['accuracy']:.3f}")
+        if step % cfg.checkpoint_every == 0 or step == end:
+            _atomic_torch_save(
+                {
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(),
+                    "step": step,
+                    "rng": rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(),
+                },
+                ckpt,
+            )
+    bar.close()
+    if step < total:
+        return out
+    model.eval()
+    with atomic_dir(out / "final") as final:  # a kill mid-save leaves no half model for ship_base to copy
+        save_micro(model, processor, final)
+    print(f"done: {out} (plot with vlm2vla_lab.models.pretrain.read_metrics('{out}'))")
+    return out
+
+
+def read_metrics(run: str | os.PathLike):
+    """(train, eval) DataFrames from a run folder's metrics.jsonl (or from a metrics file itself)."""
+    import pandas as pd
+
+    path = Path(run)
+    path = path if path.is_file() else path / "metrics.jsonl"
+    df = pd.DataFrame(read_jsonl(path))
+    return df[df.event == "train"].dropna(axis=1, how="all"), df[df.event == "eval"].dropna(axis=1, how="all")
+
+
+def ship_base(run: str | os.PathLike, out: str | os.PathLike | None = None, report: bool = True) -> Path:
+    """Copy a finished run's model to ``data_samples/micro_base`` (weights, tokenizer, processor,
+    config, the run's config.json and metrics.jsonl, and its MiniBench report beside the baselines)."""
+    import shutil
+
+    from .micro import REPO_ROOT
+
+    run = Path(run)
+    if not (run / "final" / "config.json").exists():
+        raise FileNotFoundError(f"{run} has no final model yet; finish the run first (pretrain resumes it)")
+    out = Path(out) if out else REPO_ROOT / "data_samples" / "micro_base"
+    with atomic_dir(out) as tmp:
+        shutil.copytree(run / "final", tmp, dirs_exist_ok=True)
+        for f in ("config.json", "metrics.jsonl"):
+            shutil.copy(run / f, tmp / ("pretrain_" + f))
+    if report:
+        from .minibench import minibench_report
+
+        saved = os.environ.get("VLM2VLA_MICRO")
+        os.environ["VLM2VLA_MICRO"] = str(out)
+        try:
+            minibench_report("micro", progress=False).to_csv(out / "minibench_report.csv")
+        finally:
+            os.environ.pop("VLM2VLA_MICRO") if saved is None else os.environ.__setitem__("VLM2VLA_MICRO", saved)
+    return out

@@ -1,0 +1,34 @@
+"""Acting with a fine-tuned VLM (Sec. 3.3, App. C.4): batched generation, grammars that keep its
+output well formed, verifiers, and the hierarchical, reactive, expert and random policies.
+Imports ``core`` through ``training``.
+"""
+
+from .policies import (
+    GREEDY,
+    PAPER_SAMPLING,
+    ExpertPolicy,
+    GenRequest,
+    HierarchicalPolicy,
+    ModelVerifier,
+    OracleVerifier,
+    Policy,
+    PolicyOutputError,
+    RandomPolicy,
+    ReactivePolicy,
+    Sampling,
+)
+
+__all__ = [
+    "GREEDY",
+    "PAPER_SAMPLING",
+    "ExpertPolicy",
+    "GenRequest",
+    "HierarchicalPolicy",
+    "ModelVerifier",
+    "OracleVerifier",
+    "Policy",
+    "PolicyOutputError",
+    "RandomPolicy",
+    "ReactivePolicy",
+    "Sampling",
+]

@@ -1,0 +1,1012 @@
+"""Policies for the mini-kitchen: VLM2VLA's hierarchical policy (paper Eq. 1, Sec. 3.1 'Inference-Time
+Procedure', App. C.4, C.5) and the baselines it is compared with (Sec. 4.2).
+
+``HierarchicalPolicy`` runs an episode as the paper does: from the first observation o_0 and the
+instruction L it predicts the list of subtasks once (App. C.4's subtask prompt) and keeps it fixed;
+then, for the current subtask, an *inference cycle* predicts a motion plan (App. C.4's
+motion-planning prompt) and an action chunk (App. C.4's action prompt, conditioned on the plan),
+executes the chunk, and asks the verifier whether to advance to the next subtask or retry this one.
+The episode ends when every subtask is done, when the task succeeds, or when its step budget ends.
+
+Robustness, measured rather than assumed:
+
+- output that does not parse (an action chunk, or the subtask list) is resampled up to
+  ``max_retries`` times; every retry is counted in the cycle's record; after the last one the
+  policy does something safe (a zero action that keeps the gripper as it is; a subtask list of the
+  instruction alone) and the rollout goes on;
+- ``constrained=True`` decodes under a grammar (``constrained.py``), so a chunk or a list always
+  parses;
+- ``reuse_prefix=True`` encodes the shared prefix of the motion-planning and action prompts (the
+  chat header and the image tokens) once per cycle and generates both answers from a copy of its
+  key/value cache.
+
+An episode is also a generator (``Policy.episode``) that yields each generation it needs as a
+``GenRequest`` and is sent the text back: ``drive`` runs one alone, ``lockstep`` runs many together
+and generates the requests of one kind in one batched call (``Generator.batch``);
+``evaluate.run_suite(batch_size=...)`` evaluates that way.
+
+Baselines in the same harness: ``ReactivePolicy`` (instruction and image straight to an action chunk,
+trained with full fine-tuning like OpenVLA), ``HierarchicalPolicy(representation='tokens')``
+(VLM2VLA-AT), ``ExpertPolicy`` (the scripted expert, an upper bound) and ``RandomPolicy`` (a lower
+bound). Verifiers: ``OracleVerifier`` (the simulator's ground truth), ``LLMVerifier`` (App. C.5's
+prompt and JSON answer, any backend) and ``ModelVerifier`` (the fine-tuned model answering the
+subtask-completion question it was trained on, App. A.2).
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import itertools
+import json
+import re
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..core.actions import ActionParseError, TokenActionCodec, literal_list, parse_actions, quote_text
+from ..core.prompts import (
+    ACTION_GENERATION_PROMPT,
+    MOTION_PLANNING_PROMPT,
+    REACTIVE_PROMPT,
+    SUBTASK_COMPLETION_PROMPT,
+    SUBTASK_PROMPT,
+    VERIFIER_INSTRUCTIONS,
+    VERIFIER_OUTPUT_EXAMPLE,
+)
+
+
+@dataclass(frozen=True)
+class Sampling:
+    """Decoding temperatures per stage, nucleus ``top_p``; a temperature of 0 is greedy."""
+
+    subtask_in: float = 0.5  # subtasks of an in-distribution task
+    subtask_out: float = 1.0  # subtasks of an out-of-distribution task
+    motion: float = 0.1
+    action: float = 0.5
+    top_p: float = 0.95
+    retry_temperature: float = 0.7  # a greedy stage resamples at this temperature when it retries
+
+
+#: Sec. 3.1 / App. C.4: top-p 0.95; temperature 0.5 (1.0 out of distribution) for subtasks, 0.1 for
+#: motion plans, 0.5 for actions.
+PAPER_SAMPLING = Sampling()
+#: Greedy decoding everywhere (for tests and deterministic demos).
+GREEDY = Sampling(0.0, 0.0, 0.0, 0.0, 1.0)
+
+MAX_NEW_TOKENS = {"subtasks": 160, "motion": 96, "actions": 200, "verifier": 4}
+
+
+class PolicyOutputError(ValueError):
+    """Model output that cannot be used (an unparseable subtask list or verifier answer)."""
+
+
+class VerifierParseError(PolicyOutputError):
+    """A verifier's answer that is not App. C.5's JSON."""
+
+
+# --- parsing -----------------------------------------------------------------------------------
+
+
+def parse_subtasks(text: str) -> list[str]:
+    """A subtask list as the subtask examples write it (``['Move to the Carrot', 'Grasp the Carrot']``).
+
+    Raises:
+        PolicyOutputError: saying what is wrong, quoting the text.
+    """
+    text = text or ""
+    value = literal_list(text.strip(), text, "a subtask list", "a Python list of strings", PolicyOutputError)
+    if not isinstance(value, list) or not value:
+        raise PolicyOutputError(f"expected a non-empty list of subtask names, got {quote_text(text)}")
+    if not all(isinstance(v, str) and v.strip() for v in value):
+        raise PolicyOutputError(f"every subtask must be a non-empty string: {quote_text(text)}")
+    return [v.strip() for v in value]
+
+
+def parse_verifier_json(text: str) -> dict:
+    """App. C.5's verifier answer (``{"success": true, "confidence": "High", "reasoning": "..."}``),
+    also inside a Markdown fence or surrounding prose.
+
+    Raises:
+        VerifierParseError: no JSON object, invalid JSON, or ``success`` missing or not a boolean.
+    """
+    text = text if isinstance(text, str) else ""
+    quoted = text[:200]
+    first, last = text.find("{"), text.rfind("}")  # the outermost braces (linear, unlike a greedy regex)
+    if first < 0 or last < first:
+        raise VerifierParseError(f"the verifier's answer holds no JSON object: {quoted!r}")
+    try:
+        value = json.loads(text[first : last + 1])
+    except json.JSONDecodeError as exc:
+        raise VerifierParseError(
+            f"the verifier's JSON is invalid ({exc.msg} at character {exc.pos}): {quoted!r}"
+        ) from None
+    except RecursionError:
+        raise VerifierParseError(f"the verifier's JSON is nested too deeply: {quoted!r}") from None
+    if not isinstance(value, dict) or "success" not in value:
+        raise VerifierParseError(f"the verifier's JSON has no 'success' field: {quoted!r}")
+    if not isinstance(value["success"], bool):
+        raise VerifierParseError(f"'success' must be true or false, got {value['success']!r}: {quoted!r}")
+    return {"success": value["success"], "confidence": value.get("confidence"), "reasoning": value.get("reasoning")}
+
+
+def expand_chunk(chunk, max_delta: float = 0.03) -> list[list[float]]:
+    """Environment steps for a chunk of merged actions: an action larger than ``max_delta`` on an
+    axis (merged actions reach 5 cm, App. A.2; the kitchen moves at most 3 cm a step) is split into
+    equal steps that add up to it."""
+    steps = []
+    for row in chunk:
+        xyz = np.asarray(row[:3], float)
+        n = max(1, int(np.ceil(np.abs(xyz).max() / max_delta - 1e-9)))
+        steps += [[*(xyz / n).tolist(), float(row[3])] for _ in range(n)]
+    return steps
+
+
+# --- generation ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GenRequest:
+    """One generation a policy's episode asks for: what ``Generator.__call__`` takes. An episode
+    (``Policy.episode``) yields these and is sent back the generated text, so that one episode can be
+    driven alone (``drive``) or many in lockstep, one batched call per round (``evaluate.run_suite``'s
+    ``batch_size``). ``share_prefix``: the request may reuse the key/value cache of its images'
+    prefix computed for an earlier request on the same images (the motion and action prompts of one
+    cycle, ``reuse_prefix=True``); batched generation ignores it."""
+
+    text: str
+    images: tuple
+    temperature: float
+    top_p: float
+    seed: int
+    max_new_tokens: int
+    grammar: str | None = None
+    codec: TokenActionCodec | None = None
+    share_prefix: bool = False
+
+    def batch_key(self) -> tuple:
+        """Requests with the same key can be generated in one batched call."""
+        return (
+            self.grammar,
+            self.codec.to_json() if self.codec is not None else None,
+            self.temperature,
+            self.top_p,
+            self.max_new_tokens,
+            len(self.images),
+        )
+
+
+class Generator:
+    """One model's text generation for the policy: a prompt with images, optionally from a cached
+    prefix and under a grammar; each call seeded."""
+
+    def __init__(self, model, processor):
+        self.model, self.processor = model, processor
+        self._grammars: dict = {}  # (kind, codec) -> GrammarLogitsProcessor, whose per-state masks carry over between calls
+
+    def inputs(self, text: str, images: Sequence) -> dict:
+        from PIL import Image
+
+        from ..models.loader import chat_prompt, encode, is_multimodal
+
+        imgs = (
+            [Image.fromarray(np.asarray(im)) if not hasattr(im, "convert") else im for im in images]
+            if is_multimodal(self.processor)
+            else []
+        )
+        prompt = chat_prompt(self.processor, text, len(imgs))
+        return encode(self.processor, [prompt], [imgs] if imgs else None).to(self.model.device)
+
+    def prefix_length(self, inputs) -> int:
+        """Tokens up to and including the last image token block (0: no image)."""
+        from ..models.loader import tokenizer_of
+
+        tok = tokenizer_of(self.processor)
+        ids = inputs["input_ids"][0].tolist()
+        for marker in ("<end_of_image>", "<image>", "<image_soft_token>"):
+            tid = tok.convert_tokens_to_ids(marker)
+            if isinstance(tid, int) and tid != tok.unk_token_id and tid in ids:
+                return len(ids) - ids[::-1].index(tid)
+        return 0
+
+    def prefix_cache(self, inputs, n: int):
+        """The key/value cache of the first ``n`` tokens (image included)."""
+        import torch
+        from transformers import DynamicCache
+
+        sliced = {
+            k: (v[:, :n] if k in ("input_ids", "attention_mask", "token_type_ids") else v) for k, v in inputs.items()
+        }
+        cache = DynamicCache(config=self.model.config)
+        with torch.no_grad():
+            self.model(**sliced, cache=cache, use_cache=True)  # fills ``cache`` in place
+        return cache
+
+    def __call__(
+        self,
+        text: str,
+        images: Sequence,
+        temperature: float,
+        top_p: float,
+        seed: int,
+        max_new_tokens: int,
+        grammar: str | None = None,
+        codec: TokenActionCodec | None = None,
+        prefix=None,
+    ) -> str:
+        import torch
+
+        from ..models.loader import stop_token_ids, tokenizer_of
+
+        tok = tokenizer_of(self.processor)
+        inputs = self.inputs(text, images)
+        gen = dict(max_new_tokens=max_new_tokens, pad_token_id=tok.pad_token_id, eos_token_id=stop_token_ids(tok))
+        if grammar is not None:
+            self._processor_for(grammar, codec, max_new_tokens, gen)
+        if temperature > 0:
+            gen.update(do_sample=True, temperature=temperature, top_p=top_p)
+        else:
+            gen.update(do_sample=False)
+        if prefix is not None:
+            n, cache, ids = prefix
+            if inputs["input_ids"][0, :n].tolist() != ids:
+                raise RuntimeError("the prompt does not start with the cached prefix")
+            gen["cache"] = copy.deepcopy(cache)
+            inputs = {
+                k: v for k, v in inputs.items() if k not in ("pixel_values", "token_type_ids", "pixel_attention_mask")
+            }
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            out = self.model.generate(**inputs, **gen)
+        return self._decode(out[0, inputs["input_ids"].shape[1] :], codec)
+
+    def request(self, req: GenRequest, prefix=None) -> str:
+        """``req``'s text, one call."""
+        return self(
+            req.text,
+            list(req.images),
+            req.temperature,
+            req.top_p,
+            req.seed,
+            req.max_new_tokens,
+            grammar=req.grammar,
+            codec=req.codec,
+            prefix=prefix,
+        )
+
+    def _processor_for(self, grammar, codec, max_new_tokens, gen: dict) -> None:
+        from .constrained import grammar_processor
+
+        key = (grammar, codec.to_json() if codec is not None else None)
+        if key not in self._grammars:
+            self._grammars[key] = grammar_processor(self.processor, grammar, codec)
+        proc = self._grammars[key]
+        proc.reset()
+        gen["logits_processor"] = [proc]
+        gen["max_new_tokens"] = max(max_new_tokens, proc.grammar.max_length + 1)
+
+    def _decode(self, new, codec) -> str:
+        from ..models.loader import stop_token_ids, tokenizer_of
+
+        tok = tokenizer_of(self.processor)
+        keep_special = codec is not None  # a codec's tokens may be special tokens of the tokenizer
+        text_out = tok.decode(new, skip_special_tokens=not keep_special)
+        if keep_special:
+            for t in stop_token_ids(tok) + [tok.pad_token_id]:
+                s = tok.convert_ids_to_tokens(t) if t is not None else None
+                if s:
+                    text_out = text_out.replace(s, "")
+        return text_out.strip()
+
+    def batch(self, requests: Sequence[GenRequest]) -> list[str]:
+        """The texts for several requests of one ``GenRequest.batch_key`` in one batched ``generate``
+        call (left-padded prompts). Greedy requests give what one call each gives; sampled ones are
+        drawn from one stream seeded with the first request's seed, so they differ from one-at-a-time
+        draws in the way two seeds do."""
+        import torch
+        from PIL import Image
+
+        from ..models.loader import chat_prompt, encode, is_multimodal, stop_token_ids, tokenizer_of
+
+        if not requests:
+            return []
+        keys = {r.batch_key() for r in requests}
+        if len(keys) > 1:
+            raise ValueError(
+                f"a batch needs requests of one kind (grammar, codec, temperature, top_p, max_new_tokens, images); got {len(keys)}"
+            )
+        first = requests[0]
+        tok = tokenizer_of(self.processor)
+        multimodal = is_multimodal(self.processor)
+        imgs = [
+            [Image.fromarray(np.asarray(im)) if not hasattr(im, "convert") else im for im in r.images]
+            if multimodal
+            else []
+            for r in requests
+        ]
+        prompts = [chat_prompt(self.processor, r.text, len(i)) for r, i in zip(requests, imgs)]
+        side, tok.padding_side = tok.padding_side, "left"  # generation continues every row from its last token
+        try:
+            inputs = encode(self.processor, prompts, imgs if any(imgs) else None).to(self.model.device)
+        finally:
+            tok.padding_side = side
+        gen = dict(max_new_tokens=first.max_new_tokens, pad_token_id=tok.pad_token_id, eos_token_id=stop_token_ids(tok))
+        if first.grammar is not None:
+            self._processor_for(first.grammar, first.codec, first.max_new_tokens, gen)
+        if first.temperature > 0:
+            gen.update(do_sample=True, temperature=first.temperature, top_p=first.top_p)
+        else:
+            gen.update(do_sample=False)
+        torch.manual_seed(first.seed)
+        with torch.no_grad():
+            out = self.model.generate(**inputs, **gen)
+        n = inputs["input_ids"].shape[1]
+        return [self._decode(out[k, n:], first.codec) for k in range(len(requests))]
+
+    def answer_logprobs(self, text: str, images: Sequence, answer: str) -> list[float]:
+        """Teacher-forced log-probability of each token of ``answer`` after the prompt (how sure the
+        model is of a given output, not what it samples)."""
+        import torch
+        from PIL import Image
+
+        from ..models.loader import chat_prompt, encode, is_multimodal, tokenizer_of
+
+        imgs = (
+            [Image.fromarray(np.asarray(im)) if not hasattr(im, "convert") else im for im in images]
+            if is_multimodal(self.processor)
+            else []
+        )
+        prompt = chat_prompt(self.processor, text, len(imgs))
+        prompt_ids = encode(self.processor, [prompt], [imgs] if imgs else None)["input_ids"][0].tolist()
+        n = len(prompt_ids)
+        full = encode(self.processor, [prompt + answer], [imgs] if imgs else None).to(self.model.device)
+        with torch.no_grad():
+            logp = self.model(**full).logits[0].float().log_softmax(-1)
+        ids = full["input_ids"][0]
+        if ids[:n].tolist() != prompt_ids:
+            raise RuntimeError(f"the answer changes the prompt's tokens ({tokenizer_of(self.processor).name_or_path})")
+        return [float(logp[t - 1, ids[t]]) for t in range(n, len(ids))]
+
+    def shared_prefix(self, images) -> tuple:
+        """``(n, cache, ids)`` for the chat header and the images (what the motion and action prompts share)."""
+        inputs = self.inputs(" ", images)
+        n = self.prefix_length(inputs)
+        if n == 0:
+            return None
+        return n, self.prefix_cache(inputs, n), inputs["input_ids"][0, :n].tolist()
+
+
+_START = object()
+
+
+def lockstep(generate: Generator, steps, width: int | None = None):
+    """Drive several generators of ``GenRequest``s together (episodes, or one stage of many): each
+    round, every pending request is gathered, those of one ``GenRequest.batch_key`` are generated in
+    one ``generate.batch`` call, and each generator is sent its text. Yields ``(key, result)`` as
+    each generator returns.
+
+    ``steps``: a dict ``key -> generator`` or an iterable of ``(key, generator)`` pairs, taken
+    lazily; with ``width``, at most that many run at once and a finished one's place goes to the next
+    (so a long episode holds up no batch: continuous batching)."""
+    source = iter(steps.items() if isinstance(steps, dict) else steps)
+    live: dict = {}
+
+    def take():
+        new = []
+        while width is None or len(live) < width:
+            try:
+                k, gen = next(source)
+            except StopIteration:
+                break
+            live[k] = gen
+            new.append((k, _START))
+        return new
+
+    queue = take()
+    while queue:
+        pending = {}
+        while queue:
+            k, text = queue.pop(0)
+            try:
+                req = next(live[k]) if text is _START else live[k].send(text)
+            except StopIteration as stop:
+                del live[k]
+                yield k, stop.value
+                queue += take()
+                continue
+            pending[k] = req
+        groups: dict = {}
+        for k, req in pending.items():
+            groups.setdefault(req.batch_key(), []).append(k)
+        for keys in groups.values():
+            queue += list(zip(keys, generate.batch([pending[k] for k in keys])))
+
+
+# --- records -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Cycle:
+    """One inference cycle: the motion plan and action chunk for a subtask, and what came of them."""
+
+    subtask: str
+    plan: str
+    actions: list
+    cycle_s: float  # wall-clock seconds of motion plan + action chunk (App. C.6's cycle)
+    motion_s: float
+    action_s: float
+    retries: int  # resamples of the action chunk because it did not parse
+    fallback: bool  # every try failed: a zero action was executed
+    steps: int = 0  # environment steps it took
+    verified: bool | None = None  # the verifier's verdict (None: no verifier)
+    oracle: bool | None = None  # the oracle's verdict, kept beside any other verifier's (None: not judgeable)
+    error: str | None = None  # the last parse error when it retried
+
+
+@dataclass
+class EpisodeLog:
+    """What a policy did in one episode (the harness adds the score)."""
+
+    plan_text: str | None = None  # the planning text scored by App. C.1 / C.3 (None: not a planning policy)
+    subtasks: list = field(default_factory=list)
+    subtask_retries: int = 0
+    cycles: list = field(default_factory=list)
+    frames: list | None = None
+    overlays: list | None = None  # per frame: (subtask, plan, action) shown by the rollout viewer
+
+
+class Rollout:
+    """Steps an environment for a policy, keeping frames and their captions when asked."""
+
+    def __init__(self, env, obs, info, record: bool = False):
+        self.env, self.obs, self.info = env, obs, info
+        self.done = False
+        self.record = record
+        self.frames = [obs["image"]] if record else None
+        self.overlays = [("", "", None)] if record else None
+
+    def step(self, action, caption=("", "")) -> bool:
+        """One environment step; False once the episode is over."""
+        if self.done:
+            return False
+        self.obs, _, terminated, truncated, self.info = self.env.step(np.asarray(action, float))
+        self.done = bool(terminated or truncated)
+        if self.record:
+            self.frames.append(self.obs["image"])
+            self.overlays.append((caption[0], caption[1], [round(float(v), 3) for v in action]))
+        return not self.done
+
+
+# --- verifiers -----------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=1)
+def _names():
+    from ..sim.scene import CONTAINERS, OBJECTS
+
+    return sorted(OBJECTS, key=len, reverse=True), sorted(CONTAINERS, key=len, reverse=True)
+
+
+def subtask_targets(subtask: str) -> tuple[str | None, str | None]:
+    """The object and the container a subtask names (``'Move the Carrot to the Yellow Plate'`` ->
+    ``('carrot', 'yellow plate')``), each None when absent."""
+    s = subtask.lower()
+    objects, containers = _names()
+    hits = [(s.find(o), o) for o in objects if re.search(rf"\b{re.escape(o)}\b", s)]
+    obj = min(hits)[1] if hits else None
+    cont = next((c for c in containers if re.search(rf"\b{re.escape(c)}\b", s)), None)
+    return obj, cont
+
+
+@dataclass
+class OracleVerifier:
+    """Ground truth from the simulator's ``info``: 'move above X' succeeds when the fingers are
+    centred above X within ``xy_tol``; 'move to' / 'move down to X' when they also reach X's grasp
+    height within ``z_tol``; 'grasp X' when X is held; 'lift X' when X is held and lifted; 'move X to
+    Y' when X is above Y; 'lower X onto Y' when X is above Y and near its surface; 'release X' when
+    nothing is held; 'retract' always. A subtask that names no object of the scene cannot be judged:
+    the verdict is None (the policy moves on, and agreement statistics leave it out)."""
+
+    xy_tol: float = 0.015
+    z_tol: float = 0.015
+    name: str = "oracle"
+
+    def __call__(self, subtask: str, next_subtask: str | None, before: dict, after: dict, info: dict) -> bool | None:
+        from ..sim.expert import grasp_height
+        from ..sim.scene import CONTAINERS, OBJECTS
+
+        s = subtask.lower()
+        obj, cont = subtask_targets(subtask)
+        ee = np.asarray(after["ee_pos"], float)
+        held = info.get("grasped")
+        if "retract" in s:
+            return True
+        if obj is None or obj not in info["objects"]:
+            return None
+        p = np.asarray(info["objects"][obj], float)
+        if "release" in s:
+            return held is None
+        if "grasp" in s:
+            return held == obj
+        if "lift" in s:
+            return held == obj and obj in info["episode"].lifted
+        if cont is not None and cont in info["containers"]:
+            c = np.asarray(info["containers"][cont], float)
+            above = held == obj and np.hypot(*(p[:2] - c)) <= CONTAINERS[cont].radius
+            if "lower" in s:
+                return above and p[2] <= OBJECTS[obj].rest_z + CONTAINERS[cont].height + 0.05
+            return above
+        aligned = np.hypot(*(ee[:2] - p[:2])) <= self.xy_tol
+        if "above" in s:
+            return bool(aligned)
+        return bool(aligned and abs(ee[2] - grasp_height(obj, p[2])) <= self.z_tol)
+
+
+class LLMVerifier:
+    """App. C.5's verifier: ``backend(prompt, [before, after]) -> text`` (e.g.
+    ``relabel.GoogleGenAIBackend('gemini-2.5-pro')``), answered in the paper's JSON format.
+    An answer that does not parse raises ``VerifierParseError`` (the policy counts it and retries the subtask)."""
+
+    name = "llm"
+
+    def __init__(self, backend: Callable):
+        self.backend = backend
+
+    @staticmethod
+    def prompt(subtask: str, next_subtask: str | None) -> str:
+        text = VERIFIER_INSTRUCTIONS.format(
+            before="image 1, before",
+            after="image 2, after",
+            current=subtask,
+            next=next_subtask or "none: this is the last subtask",
+        )
+        return f"{text}\n\nExpected Model Output (JSON):\n{VERIFIER_OUTPUT_EXAMPLE}"
+
+    def __call__(self, subtask, next_subtask, before, after, info) -> bool:
+        answer = self.backend(self.prompt(subtask, next_subtask), [before["image"], after["image"]])
+        return parse_verifier_json(answer)["success"]
+
+
+class ModelVerifier:
+    """The fine-tuned model answering the subtask-completion question of its training data (App. A.2:
+    the frames before and after, 'yes' or 'no'). Anything but yes/no raises ``VerifierParseError``."""
+
+    name = "model"
+
+    def __init__(self, model, processor, seed: int = 0):
+        self.generate = Generator(model, processor)
+        self.seed = seed
+
+    def __call__(self, subtask, next_subtask, before, after, info) -> bool:
+        answer = (
+            self.generate(
+                SUBTASK_COMPLETION_PROMPT.format(subtask=subtask),
+                [before["image"], after["image"]],
+                0.0,
+                1.0,
+                self.seed,
+                MAX_NEW_TOKENS["verifier"],
+            )
+            .strip()
+            .lower()
+            .rstrip(".")
+        )
+        if answer not in ("yes", "no"):
+            raise VerifierParseError(f"expected 'yes' or 'no' from the model verifier, got {answer!r}")
+        return answer == "yes"
+
+
+# --- policies ------------------------------------------------------------------------------------
+
+
+class Policy:
+    """The harness's interface: ``run_episode(env, obs, info, seed)`` returns an ``EpisodeLog``.
+
+    A policy that generates text also offers ``episode(...)``: the same episode as a generator that
+    yields each ``GenRequest`` and is sent back its text, so that ``evaluate.run_suite`` can step many
+    episodes in lockstep and generate for all of them in one batched call per round. The default
+    ``episode`` asks for nothing and runs ``run_episode``."""
+
+    name = "policy"
+    planning = False  # scored with its plan text (App. C.1)
+    constrained = False
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
+        raise NotImplementedError
+
+    def episode(self, env, obs, info, seed: int = 0, record: bool = False):
+        return self.run_episode(env, obs, info, seed=seed, record=record)
+        yield  # a generator that asks for no generation
+
+
+def seed_stream(seed: int) -> Callable[[], int]:
+    """The seeds of one episode's generation calls: ``seed * 100_003 + k`` for the k-th call (k = 1, 2, ...)."""
+    calls = itertools.count(1)
+    return lambda: seed * 100_003 + next(calls)
+
+
+class _ModelPolicy(Policy):
+    def __init__(
+        self,
+        model,
+        processor,
+        representation="language",
+        codec=None,
+        sampling: Sampling = PAPER_SAMPLING,
+        constrained: bool = False,
+        max_retries: int = 2,
+        reuse_prefix: bool = True,
+        name: str | None = None,
+        max_new_tokens: dict | None = None,
+    ):
+        if representation not in ("language", "tokens"):
+            raise ValueError(f"representation must be 'language' or 'tokens', got {representation!r}")
+        if representation == "tokens" and codec is None:
+            raise ValueError("representation='tokens' needs the run's codec (train.load_run returns it)")
+        self.generate = Generator(model, processor)
+        self.representation, self.codec = representation, codec if representation == "tokens" else None
+        self.sampling, self.constrained, self.max_retries, self.reuse_prefix = (
+            sampling,
+            constrained,
+            int(max_retries),
+            reuse_prefix,
+        )
+        self.max_new_tokens = {**MAX_NEW_TOKENS, **(max_new_tokens or {})}
+        if name:
+            self.name = name
+        self._calls = 0
+
+    @functools.cached_property
+    def fingerprint(self) -> str:
+        """A short hash of what this policy is: its class, settings, codec, verifier and oracles (by
+        type) and the model's weights. ``evaluate.run_suite`` reuses a cached episode row only under the
+        same one, so rows of another model under the same policy name are run again. Computed on first use."""
+        import hashlib
+
+        import torch
+
+        def describe(value):
+            if value is None or isinstance(
+                value, (bool, int, float, str, dict, tuple, list, Sampling, TokenActionCodec)
+            ):
+                return repr(value)
+            return getattr(value, "__qualname__", type(value).__qualname__)  # a verifier or an oracle: what it is
+
+        settings = sorted(
+            (k, describe(v)) for k, v in vars(self).items() if k not in ("generate", "_oracle", "_calls", "fingerprint")
+        )
+        if self.constrained:
+            from .constrained import GRAMMAR_REVISION
+
+            settings.append(("grammar_revision", repr(GRAMMAR_REVISION)))
+        h = hashlib.sha256(repr((type(self).__name__, settings)).encode())
+        for key, tensor in sorted(self.generate.model.state_dict().items()):
+            h.update(key.encode())
+            h.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+        return h.hexdigest()[:16]
+
+    def _temperature(self, first: float, attempt: int) -> float:
+        """A greedy stage resamples its retries at ``retry_temperature`` (greedy would repeat itself)."""
+        return first if (attempt == 0 or first > 0) else self.sampling.retry_temperature
+
+    def _seed(self, seed):
+        self._calls += 1
+        return seed * 100_003 + self._calls
+
+    def drive(self, steps):
+        """Run a generator of ``GenRequest``s (an ``episode``, a cycle) to its end, one generation at a
+        time; requests marked ``share_prefix`` reuse the prefix cache of the images they share."""
+        cache = None
+        try:
+            req = next(steps)
+            while True:
+                prefix = None
+                if req.share_prefix and req.images:
+                    if cache is None or cache[0] is not req.images[0]:
+                        cache = (req.images[0], self.generate.shared_prefix(list(req.images)))
+                    prefix = cache[1]
+                req = steps.send(self.generate.request(req, prefix))
+        except StopIteration as stop:
+            return stop.value
+
+    def _once(self, steps, prefix=None):
+        """``drive`` with a given prefix cache (the public one-stage calls)."""
+        try:
+            req = next(steps)
+            while True:
+                req = steps.send(self.generate.request(req, prefix if req.share_prefix else None))
+        except StopIteration as stop:
+            return stop.value
+
+    def _chunk_steps(self, text_prompt, image, next_seed, gripper, share_prefix=False):
+        """(actions, retries, fallback, last error, raw text) for one action prompt."""
+        s = self.sampling
+        error, raw = None, ""
+        for attempt in range(self.max_retries + 1):
+            raw = yield GenRequest(
+                text_prompt,
+                (image,),
+                self._temperature(s.action, attempt),
+                s.top_p,
+                next_seed(),
+                self.max_new_tokens["actions"],
+                "actions" if self.constrained else None,
+                self.codec,
+                share_prefix,
+            )
+            text = self.codec.decode(raw) if self.codec is not None else raw
+            try:
+                return parse_actions(text), attempt, False, error, raw
+            except ActionParseError as exc:
+                error = str(exc)
+        return [[0.0, 0.0, 0.0, gripper]], self.max_retries, True, error, raw
+
+
+class HierarchicalPolicy(_ModelPolicy):
+    """VLM2VLA at test time (Sec. 3.1): subtasks once from o_0, then motion plan -> action chunk ->
+    verifier per cycle. ``representation='tokens'`` with the run's codec is VLM2VLA-AT.
+
+    Args:
+        model, processor: the fine-tuned VLM (``train.load_run``).
+        sampling: ``PAPER_SAMPLING`` (default) or ``GREEDY``; every call seeded from the episode seed.
+        verifier: called after every chunk; None advances after every chunk (open loop).
+        constrained: grammar-constrained decoding of the subtask list and the action chunks.
+        max_retries: resamples of an unparseable output before the safe fallback.
+        max_attempts: cycles spent on one subtask before moving on even if the verifier says no.
+        reuse_prefix: share the image prefix's key/value cache between the motion and action prompts.
+        in_distribution: picks the subtask temperature; None asks the task (``Task.in_distribution``).
+        shadow_oracle: also record the oracle's verdict, to measure a verifier's agreement with it.
+        subtask_oracle: ``f(env) -> list of subtasks`` used instead of the model's list (the policy
+            diagnostic's 'oracle subtasks', ``diagnose.OracleSubtasks``).
+        plan_oracle: ``f(subtask, obs, info, subtasks, gripper) -> motion plan`` used instead of the
+            model's plan in every cycle (``diagnose.OraclePlanner``).
+        chunk_oracle: ``f(subtask, obs, info, gripper) -> action chunk`` used instead of the model's
+            chunk (``diagnose.subtask_goal``: with both oracles above, the harness's own ceiling).
+    """
+
+    name = "VLM2VLA"
+    planning = True
+
+    def __init__(
+        self,
+        model,
+        processor,
+        representation: str = "language",
+        codec: TokenActionCodec | None = None,
+        sampling: Sampling = PAPER_SAMPLING,
+        verifier=None,
+        constrained: bool = False,
+        max_retries: int = 2,
+        max_attempts: int = 3,
+        reuse_prefix: bool = True,
+        shadow_oracle: bool = True,
+        name: str | None = None,
+        max_new_tokens: dict | None = None,
+        subtask_oracle: Callable | None = None,
+        plan_oracle: Callable | None = None,
+        chunk_oracle: Callable | None = None,
+    ):
+        super().__init__(
+            model,
+            processor,
+            representation,
+            codec,
+            sampling,
+            constrained,
+            max_retries,
+            reuse_prefix,
+            name,
+            max_new_tokens,
+        )
+        self.verifier, self.max_attempts, self.shadow_oracle = verifier, int(max_attempts), shadow_oracle
+        self.subtask_oracle, self.plan_oracle, self.chunk_oracle = subtask_oracle, plan_oracle, chunk_oracle
+        self._oracle = OracleVerifier()
+
+    def _subtask_steps(self, image, instruction: str, next_seed, in_distribution: bool = True):
+        s = self.sampling
+        t0 = s.subtask_in if in_distribution else s.subtask_out
+        raw = ""
+        for attempt in range(self.max_retries + 1):
+            raw = yield GenRequest(
+                SUBTASK_PROMPT.format(task=instruction),
+                (image,),
+                self._temperature(t0, attempt),
+                s.top_p,
+                next_seed(),
+                self.max_new_tokens["subtasks"],
+                "subtasks" if self.constrained else None,
+            )
+            try:
+                return parse_subtasks(raw), attempt, raw
+            except PolicyOutputError:
+                continue
+        return [instruction], self.max_retries, raw
+
+    def predict_subtasks(
+        self, image, instruction: str, seed: int, in_distribution: bool = True
+    ) -> tuple[list[str], int, str]:
+        """(subtasks, retries, raw text); the instruction alone when no try parses."""
+        return self._once(self._subtask_steps(image, instruction, functools.partial(self._seed, seed), in_distribution))
+
+    def _plan_steps(self, image, subtask: str, next_seed, share_prefix: bool = False):
+        return (
+            yield GenRequest(
+                MOTION_PLANNING_PROMPT.format(subtask=subtask),
+                (image,),
+                self.sampling.motion,
+                self.sampling.top_p,
+                next_seed(),
+                self.max_new_tokens["motion"],
+                share_prefix=share_prefix,
+            )
+        )
+
+    def predict_plan(self, image, subtask: str, seed: int, prefix=None) -> str:
+        """The motion plan m_i for ``subtask`` from ``image`` (App. C.4's motion-planning prompt)."""
+        return self._once(
+            self._plan_steps(image, subtask, functools.partial(self._seed, seed), prefix is not None), prefix
+        )
+
+    def predict_chunk(
+        self, image, subtask: str, plan: str, seed: int, gripper: float = 1.0, prefix=None
+    ) -> tuple[list, int, bool, str | None, str]:
+        """(actions, retries, fallback, last parse error, raw text) of App. C.4's action prompt given ``plan``."""
+        steps = self._chunk_steps(
+            ACTION_GENERATION_PROMPT.format(subtask=subtask, reasoning=plan),
+            image,
+            functools.partial(self._seed, seed),
+            gripper,
+            prefix is not None,
+        )
+        return self._once(steps, prefix)
+
+    def _cycle_steps(
+        self, image, subtask: str, next_seed, gripper: float = 1.0, plan: str | None = None, chunk: list | None = None
+    ):
+        t0 = time.perf_counter()
+        share = self.reuse_prefix and (plan is None or chunk is None)
+        if plan is None:
+            plan = yield from self._plan_steps(image, subtask, next_seed, share)
+        t1 = time.perf_counter()
+        if chunk is None:
+            actions, retries, fallback, error, _ = yield from self._chunk_steps(
+                ACTION_GENERATION_PROMPT.format(subtask=subtask, reasoning=plan), image, next_seed, gripper, share
+            )
+        else:
+            actions, retries, fallback, error = [list(map(float, r)) for r in chunk], 0, False, None
+        t2 = time.perf_counter()
+        return Cycle(subtask, plan, actions, t2 - t0, t1 - t0, t2 - t1, retries, fallback, error=error)
+
+    def cycle(
+        self, image, subtask: str, seed: int, gripper: float = 1.0, plan: str | None = None, chunk: list | None = None
+    ) -> Cycle:
+        """One inference cycle: the motion plan (``plan`` given: that one, not the model's), then the
+        action chunk conditioned on it (``chunk`` given: that one)."""
+        return self.drive(self._cycle_steps(image, subtask, functools.partial(self._seed, seed), gripper, plan, chunk))
+
+    def episode(self, env, obs, info, seed: int = 0, record: bool = False, in_distribution: bool | None = None):
+        """The episode as a generator of ``GenRequest``s (see ``Policy``); returns its ``EpisodeLog``.
+        In lockstep the cycle times (``Cycle.cycle_s``) include the other episodes' share of each batch."""
+        next_seed = seed_stream(seed)
+        if in_distribution is None:
+            in_distribution = env.task.in_distribution
+        if self.subtask_oracle is not None:
+            subtasks = list(self.subtask_oracle(env))
+            sub_retries, raw = 0, repr(subtasks)
+        else:
+            subtasks, sub_retries, raw = yield from self._subtask_steps(
+                obs["image"], info["instruction"], next_seed, in_distribution
+            )
+        log = EpisodeLog(plan_text=raw, subtasks=subtasks, subtask_retries=sub_retries)
+        roll = Rollout(env, obs, info, record)
+        i, attempts, gripper = 0, 0, 1.0
+        while i < len(subtasks) and not roll.done:
+            before = roll.obs
+            plan = (
+                self.plan_oracle(subtasks[i], before, roll.info, subtasks, gripper)
+                if self.plan_oracle is not None
+                else None
+            )
+            chunk = (
+                self.chunk_oracle(subtasks[i], before, roll.info, gripper) if self.chunk_oracle is not None else None
+            )
+            cyc = yield from self._cycle_steps(before["image"], subtasks[i], next_seed, gripper, plan=plan, chunk=chunk)
+            for a in expand_chunk(cyc.actions):
+                cyc.steps += 1
+                gripper = float(a[3] >= 0.5)
+                if not roll.step(a, (subtasks[i], cyc.plan)):
+                    break
+            nxt = subtasks[i + 1] if i + 1 < len(subtasks) else None
+            judge = (subtasks[i], nxt, before, roll.obs, roll.info)
+            if isinstance(self.verifier, OracleVerifier):
+                cyc.verified = cyc.oracle = self.verifier(*judge)
+                ok = cyc.verified is not False  # None: the subtask cannot be judged, so move on
+            else:
+                cyc.oracle = self._oracle(*judge) if self.shadow_oracle else None
+                ok = True  # no verifier: advance after every chunk
+                if self.verifier is not None:
+                    try:
+                        cyc.verified = ok = bool(self.verifier(*judge))
+                    except VerifierParseError as exc:
+                        cyc.verified, ok, cyc.error = None, False, f"verifier: {exc}"
+            log.cycles.append(cyc)
+            attempts += 1
+            if ok or attempts >= self.max_attempts:
+                i, attempts = i + 1, 0
+        log.frames, log.overlays = roll.frames, roll.overlays
+        return log
+
+    def run_episode(
+        self, env, obs, info, seed: int = 0, record: bool = False, in_distribution: bool | None = None
+    ) -> EpisodeLog:
+        return self.drive(self.episode(env, obs, info, seed, record, in_distribution))
+
+
+class ReactivePolicy(_ModelPolicy):
+    """No planning: the instruction and the image straight to an action chunk (``REACTIVE_PROMPT``),
+    repeated until the episode ends; the OpenVLA-style baseline when the model was fully fine-tuned
+    on ``sft.build_examples(kinds=('reactive',))`` with actions as tokens (``train.POLICY_RECIPES``)."""
+
+    name = "reactive"
+    planning = False
+
+    def episode(self, env, obs, info, seed: int = 0, record: bool = False):
+        next_seed = seed_stream(seed)
+        log = EpisodeLog(plan_text=None)
+        roll = Rollout(env, obs, info, record)
+        gripper = 1.0
+        prompt = REACTIVE_PROMPT.format(instruction=info["instruction"])
+        while not roll.done:
+            t0 = time.perf_counter()
+            actions, retries, fallback, error, _ = yield from self._chunk_steps(
+                prompt, roll.obs["image"], next_seed, gripper
+            )
+            dt = time.perf_counter() - t0
+            cyc = Cycle(info["instruction"], "", actions, dt, 0.0, dt, retries, fallback, error=error)
+            for a in expand_chunk(actions):
+                cyc.steps += 1
+                gripper = float(a[3] >= 0.5)
+                if not roll.step(a, (info["instruction"], "")):
+                    break
+            log.cycles.append(cyc)
+        log.frames, log.overlays = roll.frames, roll.overlays
+        return log
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
+        return self.drive(self.episode(env, obs, info, seed, record))
+
+
+class ExpertPolicy(Policy):
+    """The scripted expert (``sim.expert.ScriptedExpert``) reading the true state: the upper bound."""
+
+    name = "expert"
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
+        from ..sim.expert import ScriptedExpert
+
+        expert = ScriptedExpert(seed=seed)
+        expert.run(env, obs, info)
+        log = EpisodeLog(plan_text=None, subtasks=[p for p in dict.fromkeys(expert.phases) if p])
+        if record:
+            log.frames = expert.frames + [expert._obs["image"]]
+            log.overlays = [("", "", None)] + [
+                (p or "", "", [round(float(v), 3) for v in a]) for p, a in zip(expert.phases, expert.actions)
+            ]
+        return log
+
+
+class RandomPolicy(Policy):
+    """Uniform random displacements (up to 3 cm per axis) and a random gripper command each step: the lower bound."""
+
+    name = "random"
+
+    def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
+        rng = np.random.default_rng(seed)
+        roll = Rollout(env, obs, info, record)
+        while roll.step([*rng.uniform(-0.03, 0.03, 3), float(rng.random() < 0.5)]):
+            pass
+        log = EpisodeLog(plan_text=None)
+        log.frames, log.overlays = roll.frames, roll.overlays
+        return log

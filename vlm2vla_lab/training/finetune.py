@@ -1,0 +1,1063 @@
+"""Fine-tuning a VLM into a VLA on D_lan (Sec. 3.2, App. E): LoRA or full, actions as language or tokens.
+
+``finetune(base, data, method, representation, preset, seed)`` builds the SFT rows of Eq. (1) from
+D_lan (``sft.build_examples``), trains with TRL's ``SFTTrainer`` (PEFT's LoRA for ``method='lora'``)
+and writes a run folder:
+
+- ``config.json`` (everything that defines the run), ``codec.json`` (for ``representation='tokens'``);
+- ``metrics.jsonl``: one JSON line per trainer log (loss, learning rate, epoch, step) and per
+  action-quality evaluation (``event: 'actions'``: format-valid rate and displacement error of the
+  generated chunks on held-out trajectories);
+- ``adapter/`` (LoRA, standard PEFT format: ``PeftModel.from_pretrained(base, run/'adapter')``) or
+  ``model/`` (full fine-tuning), each with the processor;
+- ``trainer/checkpoint-*``: the trainer's checkpoints; an interrupted run resumes from the last one.
+
+Presets (``PRESETS``): ``paper`` is App. E verbatim (r=16, alpha=32, q/k/v/o/up/down/gate of the
+language model only, AdamW 5e-5, linear decay, 1 epoch, effective batch 8, max length 1024; bf16 on
+a GPU). ``teach`` and ``quick`` fit a tiny model on a CPU: the learning rate comes from the same
+small sweep for every variant (``sweep_lr``), because a tiny model at the paper's 5e-5 barely moves
+in a few hundred steps, and an unfair comparison (LoRA and full at the same rate) is easy to make.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..core.actions import ActionParseError, TokenActionCodec, chunk_displacement, parse_actions
+from ..core.errors import SettingsMismatch, UnknownName, UserInputError, lookup
+from ..core.storage import append_jsonl, atomic_dir, atomic_write_text, read_jsonl, rewrite_jsonl
+
+#: App. E: LoRA on the language model's attention and MLP projections only (SigLIP has q/k/v too).
+LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "up_proj", "down_proj", "gate_proj")
+METHODS = ("lora", "full")
+REPRESENTATIONS = ("language", "tokens")
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters of one fine-tuning run. Presets: ``PRESETS['quick' | 'teach' | 'paper']``."""
+
+    name: str = "teach"
+    lr: float | None = None  # None: ``default_lr[method]``
+    default_lr: dict = field(default_factory=lambda: {"lora": 5e-5, "full": 5e-5})
+    epochs: float = 1.0
+    max_steps: int = -1  # > 0 overrides epochs
+    batch_size: int = 8  # per device
+    grad_accum: int = 1
+    effective_batch: int | None = None  # if set, grad_accum = effective_batch / (batch_size x devices)
+    max_length: int = 1024
+    lora_r: int = 16
+    lora_alpha: int = 32
+    lora_dropout: float = 0.0
+    scheduler: str = "linear"
+    warmup_steps: int = 0
+    weight_decay: float = 0.0
+    kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
+    # rows of these kinds appear this many times per epoch (e.g. {"action": 3}): the policy's own
+    # stages can get more steps than App. A.2's augmentations (completion, direction) without more epochs
+    kind_repeats: dict = field(default_factory=dict)
+    action_prompt: str = "inference"
+    val_fraction: float = 0.1  # trajectories held out for the validation loss and action quality
+    eval_actions: int = 32  # held-out action rows generated at each action evaluation
+    eval_every: int = 0  # steps between action evaluations (0: at the end only)
+    save_steps: int = 0  # checkpoint every N steps (0: at the end only)
+    logging_steps: int = 10
+    # TRL's fused, chunked LM-head loss (with entropy and token-accuracy metrics): saves memory for a
+    # 262k vocabulary on a GPU; on this CPU with a small vocabulary the model's own loss was 1.2x faster
+    fused_loss: bool = False
+    gradient_checkpointing: bool = False  # TRL's default is on: it recomputes the forward in backward (memory for time)
+    sweep_lrs: dict = field(default_factory=lambda: {"lora": (3e-4, 1e-3, 3e-3), "full": (1e-4, 3e-4, 1e-3)})
+    sweep_steps: int = 60
+    threads: int | None = None
+    # LoRA only: also train the embedding rows (tied to the LM head) of the tokens that the robot rows
+    # use and the base never saw in pretraining (PEFT's trainable_token_indices; ``new_token_ids``)
+    new_token_rows: bool = False
+    # batches of rows of similar length (transformers' LengthGroupedSampler: megabatches of 50
+    # batches, shuffled, each sorted by length). D_lan's rows run from a short subtask answer to a
+    # chunk of hundreds of tokens, so a shuffled batch is more than half padding; grouping skips most
+    # of it (the rows and their number of steps are the same, their order is not): an epoch 2.8x
+    # sooner here (benchmarks/bench_train.py). Off by default: each batch then holds mostly one kind
+    # of row, and in notebook 03's teach runs the 40-step sweeps picked other rates and full
+    # fine-tuning ended at validation loss 1.81 instead of 0.68 (LoRA + language 2.51 instead of 2.31)
+    group_by_length: bool = False
+
+
+PRESETS = {
+    "paper": TrainConfig(
+        name="paper",
+        default_lr={"lora": 5e-5, "full": 5e-5},
+        epochs=1.0,
+        batch_size=1,
+        effective_batch=8,
+        max_length=1024,
+        eval_actions=256,
+        save_steps=500,
+        logging_steps=10,
+        fused_loss=True,
+        gradient_checkpointing=True,
+        sweep_lrs={"lora": (5e-5,), "full": (5e-5,)},
+    ),
+    "teach": TrainConfig(
+        name="teach",
+        default_lr={"lora": 1e-3, "full": 3e-4},
+        epochs=1.0,
+        batch_size=8,
+        max_length=512,
+        eval_actions=48,
+        save_steps=50,
+        logging_steps=10,
+        sweep_steps=40,
+        sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)},
+    ),
+    "quick": TrainConfig(
+        name="quick",
+        default_lr={"lora": 1e-3, "full": 3e-4},
+        max_steps=6,
+        batch_size=2,
+        max_length=384,
+        eval_actions=2,
+        save_steps=3,
+        logging_steps=1,
+        sweep_lrs={"lora": (1e-3, 3e-3), "full": (3e-4, 1e-3)},
+        sweep_steps=2,
+    ),
+}
+
+
+def train_config(preset: str | TrainConfig) -> TrainConfig:
+    """The ``TrainConfig`` of a preset name (``UnknownName`` listing them otherwise), or ``preset`` itself."""
+    return preset if isinstance(preset, TrainConfig) else lookup(PRESETS, preset, "preset")
+
+
+# --- data --------------------------------------------------------------------------------------
+
+
+def _as_dlan(data):
+    from ..data.relabel import load_dlan
+
+    if isinstance(data, (str, os.PathLike)):
+        return load_dlan(data)
+    data = list(data)
+    if not data:
+        raise UserInputError("no D_lan trajectories to train on")
+    if not hasattr(data[0], "steps"):
+        raise TypeError(
+            f"data must be D_lan (AnnotatedTrajectory objects or a folder written by relabel), got {type(data[0]).__name__}"
+        )
+    return data
+
+
+def split_dlan(dlan, val_fraction: float = 0.1, seed: int = 0):
+    """Train and validation trajectories (whole trajectories held out, chosen by ``seed``)."""
+    dlan = _as_dlan(dlan)
+    n_val = int(round(len(dlan) * val_fraction)) if len(dlan) > 1 else 0
+    n_val = min(max(n_val, 1 if val_fraction > 0 and len(dlan) > 1 else 0), len(dlan) - 1)
+    order = np.random.default_rng(seed).permutation(len(dlan))
+    val = set(order[:n_val].tolist())
+    return [t for i, t in enumerate(dlan) if i not in val], [t for i, t in enumerate(dlan) if i in val]
+
+
+def default_codec(model, processor) -> TokenActionCodec:
+    """The paper's table for a Gemma-3 vocabulary, else the model's own ten least likely tokens."""
+    from ..models.loader import tokenizer_of
+    from ..models.logprobs import least_likely_tokens
+
+    tok = tokenizer_of(processor)
+    gemma = TokenActionCodec.gemma3()
+    if len(tok) > max(gemma.token_ids) and tok.convert_ids_to_tokens(list(gemma.token_ids)) == list(gemma.tokens):
+        return gemma
+    return least_likely_tokens(model, tok)[1]
+
+
+def lora_target_regex(model) -> str:
+    """PEFT ``target_modules`` (a full-match regex): the projections of the language model only."""
+    names = [n for n, _ in model.named_modules()]
+    inner = "|".join(LORA_TARGETS)
+    for part in ("language_model", "text_model"):  # Gemma-3, PaliGemma, Qwen2.5-VL / Idefics3 (SmolVLM)
+        if any(f".{part}." in f".{n}." for n in names):
+            return rf".*\b{part}\..*\.({inner})"
+    if getattr(model.config, "vision_config", None) is not None:
+        raise ValueError(
+            f"cannot tell the language model apart in {type(model).__name__}; pass LoRA target_modules yourself"
+        )
+    return rf".*\.({inner})"  # a text-only language model
+
+
+def new_token_ids(processor, rows, n_scenes: int = 2000) -> list[int]:
+    """The token ids that the SFT ``rows`` use (prompt and completion text) and the mini-internet
+    never does (``world.mini_internet_text``): for the micro base, rows its pretraining never trained
+    as inputs, and only ever pushed down as outputs. A web-scale VLM has trained every English token;
+    our mini-internet is small, so the title-case step names, brackets and plan phrases of D_lan are
+    new to the micro base, and LoRA alone (frozen embeddings) must steer hidden states onto random
+    rows. Training just those rows (``TrainConfig.new_token_rows``) leaves every row MiniBench
+    uses as the base had it."""
+    from ..data.sft import completion_text, prompt_text
+    from ..models.loader import tokenizer_of
+    from ..models.world import mini_internet_text
+
+    tok = tokenizer_of(processor)
+    seen = {i for text in mini_internet_text(n_scenes) for i in tok(text, add_special_tokens=False)["input_ids"]}
+    used = {
+        i
+        for r in rows
+        for text in (prompt_text(r), completion_text(r))
+        for i in tok(text, add_special_tokens=False)["input_ids"]
+    }
+    return sorted(used - seen - set(tok.all_special_ids))
+
+
+# --- action quality ------------------------------------------------------------------------------
+
+
+def score_chunks(outputs, targets, codec: TokenActionCodec | None = None) -> dict:
+    """Generated action texts against the demonstrations' chunk texts (both decoded with ``codec``
+    for the token representation): ``valid`` (fraction that parse as a chunk), ``mae`` (mean absolute
+    error of the chunk's total [dx, dy, dz] displacement in metres, over the valid ones), ``gripper``
+    (fraction of valid chunks whose final gripper value is right), ``n``."""
+    errors, grip, valid = [], [], 0
+    for out, target_text in zip(outputs, targets, strict=True):
+        if codec is not None:
+            out, target_text = codec.decode(out), codec.decode(target_text)
+        target = parse_actions(target_text)
+        try:
+            pred = parse_actions(out)
+        except ActionParseError:
+            continue
+        valid += 1
+        errors.append(float(np.abs(np.subtract(chunk_displacement(pred), chunk_displacement(target))).mean()))
+        grip.append(float(round(pred[-1][3]) == round(target[-1][3])))
+    n = len(targets)
+    return {
+        "valid": valid / n if n else float("nan"),
+        "mae": float(np.mean(errors)) if errors else float("nan"),
+        "gripper": float(np.mean(grip)) if grip else float("nan"),
+        "n": n,
+    }
+
+
+def action_quality(
+    model, processor, rows, codec: TokenActionCodec | None = None, max_new_tokens: int = 320, batch_size: int = 8
+) -> dict:
+    """Generate (greedy) the action chunk of each held-out ``action`` row and ``score_chunks`` it."""
+    from ..data.sft import completion_text, prompt_text
+    from ..models.loader import generate
+
+    rows = [r for r in rows if r["kind"] in ("action", "reactive")]
+    texts = [prompt_text(r) for r in rows]
+    images = [r["images"] for r in rows]
+    outs = []
+    for s in range(0, len(rows), batch_size):
+        outs += generate(
+            model, processor, texts[s : s + batch_size], images[s : s + batch_size], max_new_tokens=max_new_tokens
+        )
+    return score_chunks(outs, [completion_text(r) for r in rows], codec)
+
+
+# --- training ----------------------------------------------------------------------------------
+
+#: Written into a trainer checkpoint folder once the trainer has saved all of it (``on_save``); a
+#: folder without it was cut short by a kill and is removed before resuming.
+CHECKPOINT_COMPLETE = "COMPLETE"
+
+
+def complete_checkpoint(run_trainer_dir: Path) -> tuple[int, Path] | None:
+    """The last whole trainer checkpoint of a run, ``(step, folder)``; removes the ones a kill cut short."""
+    import shutil
+
+    best = None
+    first_process = int(os.environ.get("RANK", "0")) == 0  # under accelerate / torchrun, one process tidies
+    for p in sorted(Path(run_trainer_dir).glob("checkpoint-*")):
+        step = p.name.split("-", 1)[1]
+        if not p.is_dir() or not step.isdigit():
+            continue
+        if not (p / CHECKPOINT_COMPLETE).exists():
+            if first_process:
+                shutil.rmtree(p, ignore_errors=True)
+            continue
+        if best is None or int(step) > best[0]:
+            best = (int(step), p)
+    return best
+
+
+def _resumed_metrics(metrics: Path, step: int, total: int) -> None:
+    """Keep what a run had logged up to its checkpoint at ``step``: the per-step logs and the
+    in-training action evaluations. Everything after it (logged again when training resumes) and
+    the end-of-run records are dropped, so no row appears twice."""
+    keep = []
+    for r in read_jsonl(metrics):
+        if r.get("event") == "log" and r.get("step", 0) <= step and "loss" in r:  # the per-step training logs
+            keep.append(r)
+        elif r.get("event") == "actions" and r.get("step", 0) <= step and r.get("step", 0) < total:
+            keep.append(r)
+    rewrite_jsonl(metrics, keep)
+
+
+def repeat_kinds(rows: list[dict], repeats: dict) -> list[dict]:
+    """``rows`` with each row of kind k repeated ``repeats[k]`` times (default 1), in place of one; the
+    trainer shuffles them. A repeat of 0 drops the kind."""
+    for kind, n in repeats.items():
+        if not isinstance(n, int) or n < 0:
+            raise UserInputError(f"kind_repeats[{kind!r}] must be a whole number >= 0, got {n!r}")
+    return [r for r in rows for _ in range(repeats.get(r["kind"], 1))]
+
+
+def main_process() -> bool:
+    """True in the one process that writes a run's files: always on one device; rank 0 under
+    ``accelerate launch`` or torchrun (every process trains; only this one records and saves)."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def run_dir(
+    base: str, method: str, representation: str, cfg: TrainConfig, seed: int, root: str | os.PathLike = "runs/finetune"
+) -> Path:
+    tag = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(str(base)).name)
+    return Path(root) / f"{tag}_{method}_{representation}_{cfg.name}_s{seed}"
+
+
+def _trainer_class(model_loss: bool = True, length_column: str | None = None):
+    """TRL's ``SFTTrainer`` (its data preparation, vision collator, completion-only labels, PEFT),
+    with, if ``model_loss``, the model's own cross-entropy as the loss (``transformers.Trainer.
+    compute_loss``), normalised by the same number of completion tokens, instead of TRL's chunked LM
+    head and its extra metrics; and with ``length_column`` kept for the length-grouped sampler
+    (TRL keeps only a vision dataset's message and image columns)."""
+    from transformers import Trainer
+    from trl import SFTTrainer
+
+    class VLM2VLASFTTrainer(SFTTrainer):
+        if model_loss:
+
+            def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+                inputs["use_cache"] = False
+                return Trainer.compute_loss(
+                    self, model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
+                )
+
+        def _set_signature_columns_if_needed(self):
+            super()._set_signature_columns_if_needed()
+            if length_column and length_column not in self._signature_columns:
+                self._signature_columns = [*self._signature_columns, length_column]
+
+    return VLM2VLASFTTrainer
+
+
+def build_trainer(
+    base="micro",
+    data=None,
+    method: str = "lora",
+    representation: str = "language",
+    preset: str | TrainConfig = "teach",
+    seed: int = 0,
+    out_dir: str | os.PathLike | None = None,
+    lr: float | None = None,
+    codec: TokenActionCodec | None = None,
+    progress: bool = True,
+    eval_every: int | None = None,
+    stop_at: int | None = None,
+) -> dict:
+    """Set up a fine-tuning run (``finetune`` runs it): the run folder, the rows, TRL's ``SFTTrainer``.
+
+    Args:
+        base: a model name or folder for ``models.load`` (``micro``, ``smollm2-135m``, a Gemma-3 folder).
+        data: D_lan: ``AnnotatedTrajectory`` objects or a folder written by ``relabel``.
+        method: 'lora' (PEFT, language model projections) or 'full' (every parameter).
+        representation: 'language' (actions as text) or 'tokens' (digits -> ``codec``; default the
+            paper's table for Gemma-3, else the base model's ten least likely tokens).
+        preset: a ``PRESETS`` name or a ``TrainConfig``.
+        lr: overrides the preset's learning rate (e.g. the one ``sweep_lr`` picked).
+        stop_at: end this call after that many optimiser steps (checkpointed), to continue later.
+    """
+    import torch
+    from transformers import TrainerCallback
+    from trl import SFTConfig
+
+    from ..data.sft import build_examples
+    from ..models.loader import load
+
+    if method not in METHODS:
+        raise UnknownName(f"method must be one of {METHODS}, got {method!r}")
+    if representation not in REPRESENTATIONS:
+        raise UnknownName(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
+    if data is None:
+        raise UserInputError("finetune needs D_lan data (AnnotatedTrajectory objects or a relabel folder)")
+    cfg = train_config(preset)
+    if eval_every is not None:
+        cfg = replace(cfg, eval_every=eval_every)
+    lr = lr if lr is not None else (cfg.lr if cfg.lr is not None else cfg.default_lr[method])
+    out = Path(out_dir) if out_dir is not None else run_dir(base, method, representation, cfg, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    base_name = str(base) if isinstance(base, (str, os.PathLike)) else getattr(base[0].config, "_name_or_path", "model")
+    identity = {
+        **asdict(cfg),
+        "base": base_name,
+        "method": method,
+        "representation": representation,
+        "lr": lr,
+        "seed": seed,
+    }
+    old = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
+    if old is not None:
+        changed = sorted(
+            k for k in identity if k in old and json.loads(json.dumps(identity[k], default=list)) != old[k]
+        )
+        if changed:
+            raise SettingsMismatch(
+                f"{out} holds a run with other settings ({', '.join(changed)}); pass another out_dir or delete it"
+            )
+        if (out / "DONE").exists():
+            return {"done": True, "out": out}  # finished: nothing to do
+    model, processor = load(base) if isinstance(base, (str, os.PathLike)) else base
+    train_dlan, val_dlan = split_dlan(data, cfg.val_fraction, seed)
+    writer = main_process()
+    if representation == "tokens":
+        saved = out / "codec.json"
+        codec = codec or (
+            TokenActionCodec.from_json(saved.read_text()) if saved.exists() else default_codec(model, processor)
+        )
+        if writer:
+            atomic_write_text(saved, codec.to_json())
+    else:
+        codec = None
+    kw = dict(representation=representation, codec=codec, kinds=cfg.kinds, action_prompt=cfg.action_prompt, seed=seed)
+    train_rows = repeat_kinds(build_examples(train_dlan, **kw), cfg.kind_repeats)
+    val_rows = build_examples(val_dlan, **kw)
+    eval_rows = [r for r in val_rows if r["kind"] in ("action", "reactive")][: cfg.eval_actions]
+    record = {
+        **identity,
+        "n_train_rows": len(train_rows),
+        "n_val_rows": len(val_rows),
+        "processes": int(os.environ.get("WORLD_SIZE", "1")),
+        "train_trajectories": [t.trajectory_id for t in train_dlan],
+        "val_trajectories": [t.trajectory_id for t in val_dlan],
+    }
+    if old is not None and old.get("train_trajectories", record["train_trajectories"]) != record["train_trajectories"]:
+        raise SettingsMismatch(f"{out} holds a run on other D_lan trajectories; pass another out_dir or delete it")
+    if writer:
+        atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
+    metrics = out / "metrics.jsonl"
+    trainer_dir = out / "trainer"
+
+    peft_config = None
+    if method == "lora":
+        from peft import LoraConfig
+
+        extra = {}
+        if cfg.new_token_rows:
+            extra["trainable_token_indices"] = record["new_token_ids"] = new_token_ids(processor, train_rows + val_rows)
+            if writer:
+                atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
+        peft_config = LoraConfig(
+            r=cfg.lora_r,
+            lora_alpha=cfg.lora_alpha,
+            lora_dropout=cfg.lora_dropout,
+            target_modules=lora_target_regex(model),
+            task_type="CAUSAL_LM",
+            bias="none",
+            **extra,
+        )
+    elif cfg.new_token_rows:
+        raise UserInputError("new_token_rows applies to LoRA; full fine-tuning trains every embedding row already")
+    cuda = torch.cuda.is_available()
+    world = int(os.environ.get("WORLD_SIZE", "1"))  # set by accelerate launch / torchrun
+    accum = cfg.grad_accum
+    if cfg.effective_batch:
+        if cfg.effective_batch % (cfg.batch_size * world):
+            raise ValueError(
+                f"effective batch {cfg.effective_batch} is not a multiple of {cfg.batch_size} per device x {world} devices"
+            )
+        accum = cfg.effective_batch // (cfg.batch_size * world)
+    steps_per_epoch = max(1, int(np.ceil(len(train_rows) / (cfg.batch_size * accum * world))))
+    total = cfg.max_steps if cfg.max_steps > 0 else int(np.ceil(cfg.epochs * steps_per_epoch))
+    checkpoint = complete_checkpoint(trainer_dir)
+    if checkpoint is None:
+        metrics.unlink(missing_ok=True)
+    else:
+        _resumed_metrics(metrics, checkpoint[0], total)
+    args = SFTConfig(
+        output_dir=str(trainer_dir),
+        per_device_train_batch_size=cfg.batch_size,
+        per_device_eval_batch_size=cfg.batch_size,
+        gradient_accumulation_steps=accum,
+        learning_rate=lr,
+        lr_scheduler_type=cfg.scheduler,
+        warmup_steps=cfg.warmup_steps,
+        weight_decay=cfg.weight_decay,
+        num_train_epochs=cfg.epochs,
+        max_steps=total,
+        max_length=cfg.max_length,
+        logging_steps=cfg.logging_steps,
+        save_strategy="steps",
+        save_steps=cfg.save_steps or total,
+        save_total_limit=None,
+        seed=seed,
+        data_seed=seed,
+        report_to=[],
+        use_cpu=not cuda,
+        bf16=cuda,
+        dataloader_num_workers=0,
+        disable_tqdm=not progress,
+        completion_only_loss=True,
+        activation_checkpointing=cfg.gradient_checkpointing,
+        eval_strategy="no",
+        save_only_model=False,
+        train_sampling_strategy="group_by_length" if cfg.group_by_length else "random",
+    )
+    quality_every = cfg.eval_every
+
+    class Record(TrainerCallback):
+        def on_log(self, a, state, control, logs=None, **k):
+            if (
+                logs and "train_runtime" not in logs and state.is_world_process_zero
+            ):  # the summary is the train_output record
+                append_jsonl(
+                    metrics,
+                    {
+                        "event": "log",
+                        "step": state.global_step,
+                        **{k2: v for k2, v in logs.items() if isinstance(v, (int, float))},
+                    },
+                )
+
+        def on_save(self, a, state, control, **k):  # the trainer has written the whole checkpoint
+            folder = trainer_dir / f"checkpoint-{state.global_step}"
+            if folder.is_dir() and state.is_world_process_zero:
+                atomic_write_text(folder / CHECKPOINT_COMPLETE, json.dumps({"step": state.global_step}))
+
+        def on_step_end(self, a, state, control, **k):
+            if stop_at is not None and state.global_step >= stop_at:
+                control.should_save = True
+                control.should_training_stop = True
+            if quality_every and state.global_step % quality_every == 0 and state.global_step < total:
+                _quality(state.global_step)
+
+    trainer_cls = _trainer_class(
+        model_loss=not cfg.fused_loss, length_column=args.length_column_name if cfg.group_by_length else None
+    )
+    trainer = trainer_cls(
+        model=model,
+        args=args,
+        train_dataset=_dataset(train_rows, processor, cfg.group_by_length),
+        processing_class=processor,
+        peft_config=peft_config,
+        callbacks=[Record()],
+    )
+    if not progress:  # quiet: no printed log dicts either (metrics.jsonl has them)
+        from transformers.trainer_callback import PrinterCallback
+
+        trainer.remove_callback(PrinterCallback)
+
+    def _quality(step):
+        if not writer:  # generation is local to a process: the writer's sample is the record
+            return
+        m = trainer.model
+        was = m.training
+        m.eval()
+        q = action_quality(m, processor, eval_rows, codec)
+        m.train(was)
+        append_jsonl(metrics, {"event": "actions", "step": step, **q})
+
+    return {
+        "done": False,
+        "out": out,
+        "trainer": trainer,
+        "processor": processor,
+        "codec": codec,
+        "total": total,
+        "checkpoint": checkpoint,
+        "val_rows": val_rows,
+        "quality": _quality,
+        "metrics": metrics,
+        "method": method,
+    }
+
+
+def row_lengths(rows, processor) -> list[int]:
+    """Each SFT row's text length in tokens (prompt and completion, images not counted: every row
+    of one D_lan has the same image tokens), for length-grouped batches."""
+    from ..data.sft import completion_text, prompt_text
+
+    tok = getattr(processor, "tokenizer", processor)
+    return [len(tok(prompt_text(r) + completion_text(r), add_special_tokens=False)["input_ids"]) for r in rows]
+
+
+def _dataset(rows, processor, grouped: bool):
+    """The trainer's dataset of SFT rows; with ``grouped``, a ``length`` column for the length-grouped
+    samplers (transformers groups the evaluation batches by length too)."""
+    from ..data.sft import examples_to_dataset
+
+    data = examples_to_dataset(rows)
+    return data.add_column("length", row_lengths(rows, processor)) if grouped else data
+
+
+def finetune(
+    base="micro",
+    data=None,
+    method: str = "lora",
+    representation: str = "language",
+    preset: str | TrainConfig = "teach",
+    seed: int = 0,
+    out_dir: str | os.PathLike | None = None,
+    lr: float | None = None,
+    codec: TokenActionCodec | None = None,
+    progress: bool = True,
+    eval_every: int | None = None,
+    stop_at: int | None = None,
+) -> Path:
+    """Fine-tune ``base`` on D_lan ``data``; returns the run folder (resumes if it holds a checkpoint;
+    returns at once if the run finished). Arguments as ``build_trainer``."""
+    job = build_trainer(
+        base, data, method, representation, preset, seed, out_dir, lr, codec, progress, eval_every, stop_at
+    )
+    out = job["out"]
+    if job["done"]:
+        return out
+    trainer, metrics, processor = job["trainer"], job["metrics"], job["processor"]
+    checkpoint = job["checkpoint"]
+    if checkpoint is not None and checkpoint[0] >= job["total"]:
+        # killed after the last checkpoint: training is done. (Trainer.train resumed from a checkpoint
+        # at max_steps trains one step more, so the weights are restored without it.)
+        from transformers import TrainerState
+
+        trainer._load_from_checkpoint(str(checkpoint[1]))
+        trainer.state = TrainerState.load_from_json(str(checkpoint[1] / "trainer_state.json"))
+        losses = [r["loss"] for r in read_jsonl(metrics) if r.get("event") == "log" and "loss" in r]
+        train_metrics = {"train_loss": float(np.mean(losses)) if losses else float("nan"), "epoch": trainer.state.epoch}
+    else:
+        train_metrics = trainer.train(resume_from_checkpoint=str(checkpoint[1]) if checkpoint else None).metrics
+    writer = main_process()
+    if writer:
+        append_jsonl(
+            metrics,
+            {
+                "event": "train_output",
+                "step": trainer.state.global_step,
+                **{k: v for k, v in train_metrics.items() if isinstance(v, (int, float))},
+            },
+        )
+    if trainer.state.global_step < job["total"]:
+        return out  # stopped early (stop_at): resume with the same call
+    val_rows = job["val_rows"]
+    grouped = trainer.args.train_sampling_strategy == "group_by_length"
+    # every process evaluates (the loss is gathered across them); one records and saves
+    val_loss = trainer.evaluate(_dataset(val_rows, processor, grouped))["eval_loss"] if val_rows else float("nan")
+    if not writer:
+        return out
+    append_jsonl(metrics, {"event": "val", "step": trainer.state.global_step, "val_loss": val_loss})
+    job["quality"](trainer.state.global_step)
+    with atomic_dir(
+        out / ("adapter" if method == "lora" else "model")
+    ) as final:  # a kill mid-save leaves no half model
+        trainer.model.save_pretrained(str(final))
+        processor.save_pretrained(str(final))
+    if method == "lora":
+        append_jsonl(
+            metrics,
+            {"event": "adapter", "bytes": adapter_bytes(out), "trainable_params": trainable_parameters(trainer.model)},
+        )
+    atomic_write_text(out / "DONE", json.dumps({"steps": trainer.state.global_step, "val_loss": val_loss}))
+    return out
+
+
+def trainable_parameters(model) -> int:
+    return int(sum(p.numel() for p in model.parameters() if p.requires_grad))
+
+
+def adapter_bytes(run: str | os.PathLike) -> int:
+    """Size of the saved LoRA weights (``adapter/adapter_model.safetensors``)."""
+    path = Path(run) / "adapter" / "adapter_model.safetensors"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: not a finished LoRA run")
+    return path.stat().st_size
+
+
+def load_run(run: str | os.PathLike, merge: bool = False):
+    """``(model, processor, codec)`` of a finished run (LoRA: base + adapter, merged if ``merge``)."""
+    from ..models.loader import load
+
+    run = Path(run)
+    cfg = json.loads((run / "config.json").read_text())
+    codec = TokenActionCodec.from_json((run / "codec.json").read_text()) if (run / "codec.json").exists() else None
+    if (run / "adapter").exists():
+        model, processor = load(cfg["base"], adapter=run / "adapter")
+        if merge:
+            model = model.merge_and_unload()
+    elif (run / "model").exists():
+        model, processor = load(str(run / "model"))
+    else:
+        raise FileNotFoundError(f"{run} holds neither adapter/ nor model/: the run has not finished")
+    return model, processor, codec
+
+
+def merge_and_export(run: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """Merge a LoRA run's adapter into its base and save a plain model folder (loadable by ``models.load``)."""
+    model, processor, codec = load_run(run, merge=True)
+    out = Path(out)
+    model.save_pretrained(str(out))
+    processor.save_pretrained(str(out))
+    if codec is not None:
+        (out / "codec.json").write_text(codec.to_json())
+    return out
+
+
+def read_run_metrics(run: str | os.PathLike):
+    """``(logs, actions)`` DataFrames of a run's ``metrics.jsonl``."""
+    import pandas as pd
+
+    rows = read_jsonl(Path(run) / "metrics.jsonl")
+    logs = pd.DataFrame([r for r in rows if r["event"] == "log" and "loss" in r])
+    actions = pd.DataFrame([r for r in rows if r["event"] == "actions"])
+    return logs, actions
+
+
+def sweep_lr(
+    base,
+    data,
+    method: str,
+    representation: str,
+    preset: str | TrainConfig = "teach",
+    seed: int = 0,
+    lrs=None,
+    out_root: str | os.PathLike = "runs/sweep",
+    progress: bool = False,
+):
+    """The same small sweep for every variant: ``sweep_steps`` steps at each learning rate, scored by
+    the validation loss. Returns ``(best_lr, DataFrame[lr, val_loss, train_loss])``; finished points are reused."""
+    import pandas as pd
+
+    cfg = train_config(preset)
+    lrs = tuple(lrs or cfg.sweep_lrs[method])
+    short = replace(
+        cfg, max_steps=cfg.sweep_steps, save_steps=0, eval_every=0, eval_actions=0, name=f"{cfg.name}-sweep"
+    )
+    rows = []
+    for lr in lrs:
+        out = (
+            Path(out_root)
+            / f"{run_dir(base if isinstance(base, (str, os.PathLike)) else 'model', method, representation, short, seed).name}_lr{lr:g}"
+        )
+        done = out / "DONE"
+        if not done.exists():
+            finetune(base, data, method, representation, short, seed, out_dir=out, lr=lr, progress=progress)
+        logs, _ = read_run_metrics(out)
+        rows.append(
+            {
+                "lr": lr,
+                "val_loss": json.loads(done.read_text())["val_loss"],
+                "train_loss": float(logs["loss"].iloc[-1]) if len(logs) else float("nan"),
+            }
+        )
+    table = pd.DataFrame(rows)
+    return float(table.loc[table["val_loss"].idxmin(), "lr"]), table
+
+
+def launch_command(
+    dlan_dir: str | os.PathLike,
+    base: str = "google/gemma-3-12b-it",
+    method: str = "lora",
+    representation: str = "language",
+    preset: str = "paper",
+    num_gpus: int = 8,
+    out_dir: str | os.PathLike | None = None,
+    config_file: str = "configs/accelerate_zero2.yaml",
+) -> list[str]:
+    """The multi-GPU command (accelerate + DeepSpeed ZeRO-2, ``configs/``) for ``finetune``, as argv.
+    With the paper preset the effective batch stays 8: 1 per GPU, gradient accumulation 8 / num_gpus."""
+    if method not in METHODS or representation not in REPRESENTATIONS or preset not in PRESETS:
+        raise ValueError(f"method in {METHODS}, representation in {REPRESENTATIONS}, preset in {tuple(PRESETS)}")
+    cmd = [
+        "accelerate",
+        "launch",
+        "--config_file",
+        config_file,
+        "--num_processes",
+        str(num_gpus),
+        "-m",
+        "vlm2vla_lab.cli",
+        "finetune",
+        str(dlan_dir),
+        "--base",
+        base,
+        "--method",
+        method,
+        "--representation",
+        representation,
+        "--preset",
+        preset,
+    ]
+    return cmd + (["--out-dir", str(out_dir)] if out_dir is not None else [])
+
+
+# --- the paper's comparison ------------------------------------------------------------------------
+
+#: The four variants of the paper's comparison and their names in tables and plots.
+VARIANTS = {
+    ("lora", "language"): "VLM2VLA (LoRA + language)",
+    ("lora", "tokens"): "VLM2VLA-AT (LoRA + tokens)",
+    ("full", "language"): "full + language",
+    ("full", "tokens"): "full + tokens (OpenVLA-style)",
+}
+
+
+def simulated_dlan(
+    n_demos: int, seed: int = 0, out_dir: str | os.PathLike | None = None, image_size: int = 64, annotator=None
+):
+    """D_lan from ``n_demos`` expert demonstrations of the training tasks (episode seeds from
+    100,000 + ``seed``, never an evaluation seed), relabeled by ``annotator`` (default: rules).
+    With ``out_dir`` the demonstrations are cached as parquet shards and reused."""
+    from ..data.relabel import RuleAnnotator, annotate_trajectory
+    from ..data.trajectories import load_trajectories
+    from ..sim import generate_demonstrations
+
+    got = generate_demonstrations(
+        ["training"], n=n_demos, seed=100_000 + seed, out_dir=out_dir, image_size=image_size, progress=False
+    )
+    trajectories = [t for p in got for t in load_trajectories(p)] if out_dir is not None else got
+    annotator = annotator or RuleAnnotator()
+    return [annotate_trajectory(t, annotator) for t in trajectories]
+
+
+def _variant(
+    base, dlan, method: str, rep: str, preset, seed: int, root: Path, progress: bool, threads: int | None = None
+):
+    """One variant of ``compare_variants``: its sweep, then its run at the best rate."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    cfg = train_config(preset)
+    lr, table = sweep_lr(base, dlan, method, rep, preset, seed, out_root=root / "sweep")
+    run = finetune(
+        base,
+        dlan,
+        method,
+        rep,
+        cfg,
+        seed,
+        lr=lr,
+        progress=progress,
+        out_dir=run_dir(base, method, rep, cfg, seed, root=root / "finetune"),
+    )
+    return lr, table, run
+
+
+def compare_variants(
+    base,
+    dlan,
+    preset: str = "teach",
+    seed: int = 0,
+    root: str | os.PathLike = "runs",
+    variants=tuple(VARIANTS),
+    progress: bool = True,
+    workers: int = 1,
+):
+    """Sweep, then train, each variant on the same D_lan (finished sweeps and runs are reused).
+
+    ``workers > 1`` trains that many variants at once in spawned processes, the cores shared among
+    them (``os.cpu_count() // workers`` threads each): a micro model's small matrices keep two
+    threads only partly busy, so on 2 cores two one-thread runs finish about 1.2 times sooner than
+    one after the other. A run's numbers depend on its thread count only through float rounding.
+    Returns ``(runs {(method, representation): run folder}, best learning rates, sweep table)``."""
+    import pandas as pd
+
+    root = Path(root)
+    variants = list(variants)
+    results = {}
+    if workers <= 1 or len(variants) <= 1:
+        for method, rep in variants:
+            results[method, rep] = _variant(base, dlan, method, rep, preset, seed, root, progress)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        from tqdm.auto import tqdm
+
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with ProcessPoolExecutor(min(workers, len(variants)), mp_context=mp.get_context("spawn")) as pool:
+            futures = {
+                pool.submit(_variant, base, dlan, *key, preset, seed, root, False, threads): key for key in variants
+            }
+            with tqdm(total=len(futures), desc=f"variants ({workers} at once)", disable=not progress) as bar:
+                for future in as_completed(futures):
+                    results[futures[future]] = future.result()
+                    bar.update(1)
+    runs, best, sweeps = {}, {}, []
+    for method, rep in variants:
+        lr, table, run = results[method, rep]
+        best[method, rep], runs[method, rep] = lr, run
+        sweeps.append(table.assign(method=method, representation=rep, variant=VARIANTS[method, rep]))
+    return runs, best, pd.concat(sweeps, ignore_index=True)
+
+
+def train_reactive(
+    base,
+    dlan,
+    preset: str | TrainConfig = "teach",
+    seed: int = 0,
+    lr: float | None = None,
+    root: str | os.PathLike = "runs",
+    progress: bool = True,
+    representation: str = "language",
+) -> Path:
+    """The reactive baseline (``policy.ReactivePolicy``): full fine-tuning on the ``reactive`` rows of
+    the same D_lan (o_i and the instruction -> the step's action chunk, no subtasks or plans), one
+    epoch as the preset says, at ``lr`` or, if None, the rate the same small sweep picks on these
+    rows (``sweep_lr``). ``representation='tokens'`` writes the actions as least-likely tokens: the
+    OpenVLA-style baseline. Returns the run folder (reused when finished)."""
+    cfg = train_config(preset)
+    cfg = replace(cfg, kinds=("reactive",), name=f"{cfg.name}-reactive")
+    if lr is None:
+        lr, _ = sweep_lr(base, dlan, "full", representation, cfg, seed, out_root=Path(root) / "sweep")
+    return finetune(
+        base,
+        dlan,
+        "full",
+        representation,
+        cfg,
+        seed,
+        lr=lr,
+        progress=progress,
+        out_dir=run_dir(base, "full", representation, cfg, seed, root=Path(root) / "finetune"),
+    )
+
+
+def checkpoints(run: str | os.PathLike) -> list[tuple[int, Path]]:
+    """The trainer checkpoints of a run, ``[(step, folder)]`` in step order."""
+    found = [
+        (int(p.name.split("-")[1]), p)
+        for p in (Path(run) / "trainer").glob("checkpoint-*")
+        if p.name.split("-")[1].isdigit()
+    ]
+    return sorted(found)
+
+
+def load_checkpoint(run: str | os.PathLike, checkpoint: str | os.PathLike, merge: bool = False):
+    """``(model, processor)`` at a trainer checkpoint of a run (LoRA: the base plus that step's
+    adapter, folded into the base if ``merge``)."""
+    from ..models.loader import load
+
+    run, checkpoint = Path(run), Path(checkpoint)
+    cfg = json.loads((run / "config.json").read_text())
+    if (checkpoint / "adapter_config.json").exists():
+        model, processor = load(cfg["base"], adapter=checkpoint)
+        return (model.merge_and_unload(), processor) if merge else (model, processor)
+    return load(str(checkpoint))  # a full run's checkpoint holds the weights and the processor
+
+
+# --- the shipped policies ------------------------------------------------------------------------
+
+#: The rows a policy's own stages are trained on (the rest of ``sft.KINDS`` are augmentations).
+STAGE_KINDS = ("subtask", "motion", "action", "reactive")
+
+
+@dataclass(frozen=True)
+class PolicyRecipe:
+    """How one shipped policy is trained from nothing (``train_policy``): robot data, then fine-tuning."""
+
+    method: str
+    representation: str
+    n_demos: int = 512  # training-family demonstrations (continuous layouts, teleoperation style)
+    epochs: float = 1.0
+    # picked by evaluate.choose_setting over 3e-3 and 3e-4 (figures/data/04_tradeoff.csv); with 1e-4
+    # added the rule picks 1e-4 (no rate keeps the text category), not reshipped yet
+    lr: float = 3e-4
+    seed: int = 0
+    image_size: int = 64
+    kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
+    new_token_rows: bool = True  # train the rows of the tokens the micro base never saw (``new_token_ids``)
+    # the policy's own stages (subtask, motion and action rows; the reactive rows) this many times per
+    # epoch, App. A.2's augmentations (completion, direction) once (``TrainConfig.kind_repeats``)
+    stage_repeats: int = 1
+    # the shipped policies were trained on shuffled batches; True trains faster and differently
+    # (TrainConfig.group_by_length; a new recipe: its run folder's name says so)
+    group_by_length: bool = False
+
+    def config(self) -> TrainConfig:
+        repeats = {k: self.stage_repeats for k in STAGE_KINDS if k in self.kinds} if self.stage_repeats != 1 else {}
+        return replace(
+            PRESETS["teach"],
+            name=f"policy-n{self.n_demos}-e{self.epochs:g}",
+            epochs=self.epochs,
+            eval_actions=20,
+            kinds=self.kinds,
+            new_token_rows=self.new_token_rows,
+            kind_repeats=repeats,
+            group_by_length=self.group_by_length,
+        )
+
+
+#: The policies notebook 05 evaluates, as ``make policies`` trains them (names as in its tables).
+POLICY_RECIPES = {
+    "vlm2vla": PolicyRecipe("lora", "language"),
+    "vlm2vla-at": PolicyRecipe("lora", "tokens"),
+    # the reactive baseline (policy.ReactivePolicy): full fine-tuning on the same demonstrations'
+    # reactive rows (o_i, instruction -> chunk); it trains every embedding row anyway
+    "reactive": PolicyRecipe("full", "language", lr=3e-4, kinds=("reactive",), new_token_rows=False),
+    # the paper's baselines (Sec. 4.2), on the same demonstrations: OpenVLA (full fine-tuning, actions
+    # as least-likely tokens, reactive) and ECoT (full fine-tuning, the reasoning in language, then
+    # token actions); both decode greedily (``evaluate.POLICY_SAMPLING``)
+    "openvla-style": PolicyRecipe("full", "tokens", lr=3e-4, kinds=("reactive",), new_token_rows=False),
+    "ecot-style": PolicyRecipe("full", "tokens", lr=3e-4, new_token_rows=False),
+}
+#: The command that retrains every shipped policy from nothing.
+POLICIES_COMMAND = "make policies"
+
+
+def train_policy(name: str, root: str | os.PathLike = "runs/policies", progress: bool = True, **changes) -> Path:
+    """Train the shipped policy ``name`` (``POLICY_RECIPES``) from nothing, resumably: its
+    demonstrations are recorded under ``root/demos_n<N>`` and its run folder is
+    ``root/<name>``. ``changes`` override recipe fields (e.g. ``lr=1e-3``; then the run folder is
+    ``root/<name>-lr0.001``). Returns the run folder."""
+    recipe = lookup(POLICY_RECIPES, name, "policy")
+    changes = {k: v for k, v in changes.items() if getattr(recipe, k) != v}  # the recipe's own values name no variant
+    if changes:
+        recipe = replace(recipe, **changes)
+        name = name + "".join(f"-{k}{v:g}" if isinstance(v, float) else f"-{k}{v}" for k, v in sorted(changes.items()))
+    root = Path(root)
+    dlan = simulated_dlan(
+        recipe.n_demos,
+        recipe.seed,
+        out_dir=root / f"demos_n{recipe.n_demos}_s{recipe.seed}",
+        image_size=recipe.image_size,
+    )
+    return finetune(
+        "micro",
+        dlan,
+        recipe.method,
+        recipe.representation,
+        recipe.config(),
+        recipe.seed,
+        out_dir=root / name,
+        lr=recipe.lr,
+        progress=progress,
+    )
+
+
+def ship_run(run: str | os.PathLike, out: str | os.PathLike, command: str = POLICIES_COMMAND) -> Path:
+    """Copy a finished run's config, metrics, codec and adapter (or model) to ``out`` (written whole
+    or not at all), with no machine-specific path left in it and the command that remakes it."""
+    import shutil
+
+    run, out = Path(run), Path(out)
+    if not (run / "DONE").exists():
+        raise UserInputError(f"{run} has not finished training (no DONE); run it to the end first")
+    with atomic_dir(out) as tmp:
+        for name in ("config.json", "metrics.jsonl", "codec.json", "DONE"):
+            if (run / name).exists():
+                shutil.copy2(run / name, tmp / name)
+        for sub in ("adapter", "model"):
+            if (run / sub).is_dir():
+                shutil.copytree(run / sub, tmp / sub, ignore=shutil.ignore_patterns("README.md"))
+        conf = tmp / "adapter" / "adapter_config.json"
+        if conf.exists():  # PEFT records the base's absolute path; the run's config names it ('micro')
+            data = json.loads(conf.read_text())
+            data["base_model_name_or_path"] = json.loads((run / "config.json").read_text())["base"]
+            conf.write_text(json.dumps(data, indent=2))
+        (tmp / "COMMAND").write_text(f"{command}\n")
+    return out
