@@ -20,7 +20,8 @@ from pathlib import Path
 import pandas as pd
 
 from vlm2vla_lab.evaluation import closed_loop
-from vlm2vla_lab.policy.policies import GREEDY, OracleVerifier
+from vlm2vla_lab.policy.generation import GREEDY
+from vlm2vla_lab.policy.verifiers import OracleVerifier
 
 ROOT = Path(__file__).resolve().parent.parent
 TASKS = ("pick_up_carrot", "carrot_on_plate", "pick_up_carrot_multilingual", "item_above_picture")

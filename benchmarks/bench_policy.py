@@ -56,7 +56,9 @@ def main():
     from vlm2vla_lab.evaluation.closed_loop import make_policy, run_suite
     from vlm2vla_lab.models.loader import load
     from vlm2vla_lab.models.micro import MicroConfig, build_micro
-    from vlm2vla_lab.policy.policies import GREEDY, PAPER_SAMPLING, HierarchicalPolicy, OracleVerifier
+    from vlm2vla_lab.policy.generation import GREEDY, PAPER_SAMPLING
+    from vlm2vla_lab.policy.policies import HierarchicalPolicy
+    from vlm2vla_lab.policy.verifiers import OracleVerifier
     from vlm2vla_lab.training.finetune import load_run
 
     if (Path(a.run) / "DONE").exists():

@@ -19,7 +19,8 @@ import tempfile
 import time
 
 from vlm2vla_lab.core.actions import merge_chunk
-from vlm2vla_lab.data.relabel import RuleAnnotator, annotate_trajectory, relabel
+from vlm2vla_lab.data.annotators import RuleAnnotator
+from vlm2vla_lab.data.relabel import annotate_trajectory, relabel
 from vlm2vla_lab.data.sft import build_examples
 from vlm2vla_lab.data.synthetic import SyntheticConfig, synthetic_trajectories
 

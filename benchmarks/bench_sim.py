@@ -20,7 +20,7 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from vlm2vla_lab.data.relabel import RuleAnnotator, boundary_f1, name_accuracy  # noqa: E402
+from vlm2vla_lab.data.annotators import RuleAnnotator, boundary_f1, name_accuracy
 from vlm2vla_lab.sim import TASKS, KitchenEnv, run_expert  # noqa: E402
 from vlm2vla_lab.sim.env import CONTROL_SUBSTEPS  # noqa: E402
 

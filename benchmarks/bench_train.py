@@ -78,11 +78,11 @@ def main():
     ap.add_argument("--epoch-only", action="store_true", help="only the shuffled vs length-grouped epoch")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    from vlm2vla_lab.training import finetune
+    from vlm2vla_lab.training import config, finetune, recipes
 
-    dlan = finetune.simulated_dlan(a.demos, seed=0)
+    dlan = recipes.simulated_dlan(a.demos, seed=0)
     cfg = dataclasses.replace(
-        finetune.PRESETS["teach"],
+        config.PRESETS["teach"],
         max_steps=a.steps,
         save_steps=10**6,
         eval_actions=0,

@@ -101,7 +101,8 @@ def main():
     from vlm2vla_lab.models import pretrain as P
     from vlm2vla_lab.models.loader import load
     from vlm2vla_lab.models.world import continuation_items, render_scenes
-    from vlm2vla_lab.training.finetune import POLICY_RECIPES, finetune, simulated_dlan
+    from vlm2vla_lab.training.finetune import finetune
+    from vlm2vla_lab.training.recipes import POLICY_RECIPES, simulated_dlan
 
     root = Path(args.root + ("_smoke" if args.smoke else ""))
     cfg = replace(

@@ -65,7 +65,8 @@ def probe_parsers():
 
     from vlm2vla_lab.core.actions import ActionParseError, parse_actions
     from vlm2vla_lab.data.annotation import AnnotationError, parse_annotation
-    from vlm2vla_lab.policy.policies import PolicyOutputError, parse_subtasks, parse_verifier_json
+    from vlm2vla_lab.policy.generation import PolicyOutputError, parse_subtasks
+    from vlm2vla_lab.policy.verifiers import parse_verifier_json
 
     print("## 2. Parsers on 1 MB adversarial strings (seconds)\n")
     parsers = [

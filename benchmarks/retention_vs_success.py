@@ -19,8 +19,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from vlm2vla_lab.evaluation import closed_loop
-from vlm2vla_lab.policy.policies import GREEDY, OracleVerifier
+from vlm2vla_lab.evaluation import closed_loop, tables, tradeoff
+from vlm2vla_lab.policy.generation import GREEDY
+from vlm2vla_lab.policy.verifiers import OracleVerifier
 from vlm2vla_lab.teaching import plotting
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -53,16 +54,16 @@ def main(argv=None):
     episodes = closed_loop.run_suite(
         policies, closed_loop.TASK_NAMES, trials=args.trials, seed=0, out=out, batch_size=args.batch_size
     )
-    table = closed_loop.success_table(episodes)
+    table = tables.success_table(episodes)
     with pd.option_context("display.width", 200, "display.precision", 2):
         print(table.pivot_table(index="policy", columns="task", values="successes", sort=False).to_string())
         print(
-            closed_loop.decomposition_table(episodes)
+            tables.decomposition_table(episodes)
             .pivot_table(index="policy", columns="task", values="decomposed", sort=False)
             .to_string()
         )
     retention = pd.read_csv(ROOT / "figures" / "data" / "04_deployed_retention.csv")
-    points = closed_loop.retention_success_points(retention, episodes, {k: v[0] for k, v in DEPLOYED.items()})
+    points = tradeoff.retention_success_points(retention, episodes, {k: v[0] for k, v in DEPLOYED.items()})
     print(points.to_string(index=False))
     if args.figure:
         plotting.save_figure(plotting.plot_retention_success(points), "05_retention_vs_success", points, out.parent)

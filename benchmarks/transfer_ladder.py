@@ -19,7 +19,7 @@ from pathlib import Path
 import pandas as pd
 
 from vlm2vla_lab.evaluation import closed_loop, transfer
-from vlm2vla_lab.policy.policies import GREEDY
+from vlm2vla_lab.policy.generation import GREEDY
 from vlm2vla_lab.teaching import plotting
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -77,7 +77,8 @@ def make_fixtures(d: Path) -> None:
     """The files the cases need: a trajectory table, a D_lan folder, a demos folder, a run, junk."""
     import numpy as np
 
-    from vlm2vla_lab.data.relabel import RuleAnnotator, relabel
+    from vlm2vla_lab.data.annotators import RuleAnnotator
+    from vlm2vla_lab.data.relabel import relabel
     from vlm2vla_lab.data.synthetic import SyntheticConfig, synthetic_trajectories
     from vlm2vla_lab.data.trajectories import save_trajectories
     from vlm2vla_lab.sim import generate_demonstrations

@@ -34,7 +34,7 @@ class FailingRule:
     name = "rule"
 
     def __init__(self):
-        from vlm2vla_lab.data.relabel import RuleAnnotator
+        from vlm2vla_lab.data.annotators import RuleAnnotator
 
         self.inner = RuleAnnotator()
 
@@ -82,8 +82,9 @@ def _tiny_base(folder: Path) -> str:
 
 
 def finetune(folder, base_dir=None):
-    from vlm2vla_lab.data.relabel import RuleAnnotator, annotate_trajectory
-    from vlm2vla_lab.training.finetune import PRESETS
+    from vlm2vla_lab.data.annotators import RuleAnnotator
+    from vlm2vla_lab.data.relabel import annotate_trajectory
+    from vlm2vla_lab.training.config import PRESETS
     from vlm2vla_lab.training.finetune import finetune as run
 
     folder = Path(folder)

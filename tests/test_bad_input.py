@@ -20,7 +20,8 @@ from vlm2vla_lab.data.trajectories import (
     read_bridge_trajectory,
     write_bridge_trajectory,
 )
-from vlm2vla_lab.policy.policies import PolicyOutputError, parse_subtasks, parse_verifier_json
+from vlm2vla_lab.policy.generation import PolicyOutputError, parse_subtasks
+from vlm2vla_lab.policy.verifiers import parse_verifier_json
 
 # --- parsers never hang, and raise only their own error ---------------------------------------------
 

@@ -5,9 +5,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from vlm2vla_lab.data.relabel import RuleAnnotator, annotate_trajectory
+from vlm2vla_lab.data.annotators import RuleAnnotator
+from vlm2vla_lab.data.relabel import annotate_trajectory
 from vlm2vla_lab.evaluation import diagnose
-from vlm2vla_lab.policy.policies import HierarchicalPolicy, OracleVerifier
+from vlm2vla_lab.policy.policies import HierarchicalPolicy
+from vlm2vla_lab.policy.verifiers import OracleVerifier
 from vlm2vla_lab.sim import KitchenEnv, run_expert
 from vlm2vla_lab.sim.tasks import TASKS
 
@@ -113,7 +115,7 @@ def test_oracle_plan_describes_the_way_to_the_goal():
 
 def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
     from vlm2vla_lab.models import loader
-    from vlm2vla_lab.policy.policies import GREEDY
+    from vlm2vla_lab.policy.generation import GREEDY
 
     model, processor = loader.load("micro")[:2]
 

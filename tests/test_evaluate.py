@@ -7,7 +7,9 @@ import pandas as pd
 import pytest
 
 from vlm2vla_lab.core.errors import SettingsMismatch
-from vlm2vla_lab.evaluation.closed_loop import (
+from vlm2vla_lab.evaluation.closed_loop import run_episode, run_suite, trials_for
+from vlm2vla_lab.evaluation.rollouts import save_rollout_gif
+from vlm2vla_lab.evaluation.tables import (
     counts_pivot,
     decomposition_success,
     decomposition_table,
@@ -15,11 +17,7 @@ from vlm2vla_lab.evaluation.closed_loop import (
     language_table,
     latency_rows,
     latency_stats,
-    run_episode,
-    run_suite,
-    save_rollout_gif,
     success_table,
-    trials_for,
     verifier_agreement,
     wilson_interval,
 )
@@ -224,7 +222,7 @@ def test_rollout_gif(tmp_path):
 
 
 def test_rollout_table_holds_what_each_gif_frame_shows():
-    from vlm2vla_lab.evaluation.closed_loop import rollout_table
+    from vlm2vla_lab.evaluation.rollouts import rollout_table
     from vlm2vla_lab.policy.policies import ExpertPolicy
 
     row = run_episode(ExpertPolicy(), "pick_up_carrot", 0, 0, record=True)
@@ -266,7 +264,7 @@ def test_evaluate_command_scores_a_policy_on_seeds_of_ones_own(tmp_path, capsys)
     assert [r["seed"] for r in rows] == [1000, 1001, 1002, 1003] and all(r["success"] for r in rows)
     assert "pick_up_carrot" in printed and "by start layout" in printed
     assert {"below", "front", "front_left", "front_right"} <= set(printed.split())
-    from vlm2vla_lab.evaluation.closed_loop import layout_table
+    from vlm2vla_lab.evaluation.tables import layout_table
 
     table = layout_table(pd.DataFrame(rows))
     assert list(table.n) == [1, 1, 1, 1] and (table.success_rate == 1.0).all() and (table.ci_low > 0.2).all()
@@ -309,7 +307,7 @@ def test_cached_rows_are_reused_only_for_the_same_policy(tmp_path):
 
 
 def test_choose_setting_keeps_the_base_first_then_acts():
-    from vlm2vla_lab.evaluation.closed_loop import choose_setting
+    from vlm2vla_lab.evaluation.tradeoff import choose_setting
 
     points = pd.DataFrame(
         [
@@ -325,7 +323,7 @@ def test_choose_setting_keeps_the_base_first_then_acts():
 
 
 def test_a_new_rate_adds_a_tradeoff_point_and_a_rerun_replaces_its_own():
-    from vlm2vla_lab.evaluation.closed_loop import merge_points
+    from vlm2vla_lab.evaluation.tradeoff import merge_points
 
     earlier = pd.DataFrame([{"lr": 3e-3, "setting": "a", "success": 0.1}, {"lr": 3e-4, "setting": "b", "success": 0.0}])
     added = merge_points(earlier, pd.DataFrame([{"lr": 1e-4, "setting": "c", "success": 0.2}]))
@@ -356,7 +354,8 @@ def test_tradeoff_figure_puts_each_setting_where_its_data_says():
 
 def test_tradeoff_point_measures_retention_and_success_of_one_run(tmp_path):
     from vlm2vla_lab.evaluation import vqa
-    from vlm2vla_lab.evaluation.closed_loop import shipped_policies, tradeoff_point
+    from vlm2vla_lab.evaluation.closed_loop import shipped_policies
+    from vlm2vla_lab.evaluation.tradeoff import tradeoff_point
 
     run = shipped_policies()["vlm2vla"]
     small = vqa.load_benchmark().select(range(0, 1423, 71))  # 21 items, every category
@@ -377,7 +376,8 @@ def test_tradeoff_point_measures_retention_and_success_of_one_run(tmp_path):
 
 def test_the_command_lines_in_distribution_tasks_are_the_evaluations():
     from vlm2vla_lab import cli
-    from vlm2vla_lab.evaluation.closed_loop import ID_TASKS, TASK_NAMES
+    from vlm2vla_lab.evaluation.closed_loop import TASK_NAMES
+    from vlm2vla_lab.sim.tasks import ID_TASKS
 
     assert cli.ID_TASKS == ID_TASKS and set(ID_TASKS) <= set(TASK_NAMES)
     assert not set(ID_TASKS) & {

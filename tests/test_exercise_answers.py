@@ -332,7 +332,7 @@ def wilson_quadratic(k, n, z=1.96):
 
 
 def test_wilson_and_decomposition_rule_accept_correct_answers_and_reject_wrong_ones():
-    from vlm2vla_lab.evaluation.closed_loop import wilson_interval
+    from vlm2vla_lab.evaluation.tables import wilson_interval
 
     passes(exercises.check_wilson(wilson_quadratic))
     passes(

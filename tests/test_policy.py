@@ -9,20 +9,13 @@ from vlm2vla_lab.core.actions import TokenActionCodec, format_actions, parse_act
 from vlm2vla_lab.models.loader import load
 from vlm2vla_lab.models.micro import MicroConfig, build_micro
 from vlm2vla_lab.policy.constrained import ActionChunkGrammar, SubtaskListGrammar, sample_sentence, token_texts
-from vlm2vla_lab.policy.policies import (
-    GREEDY,
-    PAPER_SAMPLING,
-    ExpertPolicy,
-    HierarchicalPolicy,
+from vlm2vla_lab.policy.generation import GREEDY, PAPER_SAMPLING, PolicyOutputError, parse_subtasks
+from vlm2vla_lab.policy.policies import ExpertPolicy, HierarchicalPolicy, RandomPolicy, ReactivePolicy, expand_chunk
+from vlm2vla_lab.policy.verifiers import (
     LLMVerifier,
     ModelVerifier,
     OracleVerifier,
-    PolicyOutputError,
-    RandomPolicy,
-    ReactivePolicy,
     VerifierParseError,
-    expand_chunk,
-    parse_subtasks,
     parse_verifier_json,
     subtask_targets,
 )
@@ -93,7 +86,7 @@ def test_subtask_grammar_accepts_only_well_formed_step_lists():
     """The default grammar allows the rule annotator's step names only: fragments (the 'ld' that free
     decoding once produced), the bare instruction and unknown verbs cannot be decoded; every sentence
     it can produce parses and names steps the annotator knows."""
-    from vlm2vla_lab.data.relabel import RuleAnnotator
+    from vlm2vla_lab.data.annotators import RuleAnnotator
     from vlm2vla_lab.policy.constrained import step_names
 
     g = SubtaskListGrammar()
@@ -476,7 +469,7 @@ def test_lockstep_sampled_episodes_are_complete_and_seeded(tiny):
 
 def test_lockstep_runs_policies_that_do_not_generate_and_refuses_workers(tiny):
     from vlm2vla_lab.evaluation.closed_loop import run_suite
-    from vlm2vla_lab.policy.policies import GenRequest
+    from vlm2vla_lab.policy.generation import GenRequest
 
     one = run_suite(
         {"expert": ExpertPolicy(), "random": RandomPolicy()}, ["pick_up_carrot"], trials=3, seed=0, progress=False
@@ -505,7 +498,7 @@ def test_batched_generation_of_a_smolvlm_is_its_one_at_a_time_generation(tiny_sm
     """The real checkpoints' path: a tiny random SmolVLM (Idefics3), whose tokenizer pads on the right
     by default, generates greedily in one left-padded batch what it generates one prompt at a time."""
     from vlm2vla_lab.models.loader import load, tokenizer_of
-    from vlm2vla_lab.policy.policies import Generator, GenRequest
+    from vlm2vla_lab.policy.generation import Generator, GenRequest
 
     model, processor = load(str(tiny_smolvlm_dir))
     tokenizer_of(processor).padding_side = "right"

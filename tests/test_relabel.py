@@ -7,18 +7,15 @@ from vlm2vla_lab.core.errors import UserInputError
 from vlm2vla_lab.core.paper_examples import OPEN_POT_ANNOTATION, OPEN_POT_INSTRUCTION
 from vlm2vla_lab.core.prompts import ANNOTATOR_PROMPT
 from vlm2vla_lab.data.annotation import AnnotationError, AnnotationMismatch, parse_annotation, validate_annotation
-from vlm2vla_lab.data.relabel import (
+from vlm2vla_lab.data.annotators import (
     GoogleGenAIBackend,
     LLMAnnotator,
     RuleAnnotator,
-    annotate_trajectory,
     annotator_prompt,
-    annotator_settings,
     boundary_f1,
-    load_dlan,
     parse_instruction,
-    relabel,
 )
+from vlm2vla_lab.data.relabel import annotate_trajectory, annotator_settings, load_dlan, relabel
 from vlm2vla_lab.data.synthetic import synthetic_trajectories, trajectory_from_steps
 
 

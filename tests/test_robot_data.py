@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vlm2vla_lab.data.relabel import RuleAnnotator, boundary_f1
+from vlm2vla_lab.data.annotators import RuleAnnotator, boundary_f1
 from vlm2vla_lab.sim import KitchenEnv, generate_demonstrations, run_expert
 from vlm2vla_lab.sim.scene import CARDS
 from vlm2vla_lab.sim.tasks import MULTILINGUAL_INSTRUCTIONS, TASKS, TRAINING_REGION, TrainingTask
@@ -69,7 +69,7 @@ _OOD_WORDS = [*MULTILINGUAL_INSTRUCTIONS.values(), "zanahoria", "recoger", *CARD
 
 @pytest.fixture(scope="module")
 def dlan24(tmp_path_factory):
-    from vlm2vla_lab.training.finetune import simulated_dlan
+    from vlm2vla_lab.training.recipes import simulated_dlan
 
     return simulated_dlan(24, seed=0, out_dir=tmp_path_factory.mktemp("dlan") / "demos", image_size=16)
 

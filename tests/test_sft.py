@@ -18,7 +18,8 @@ from vlm2vla_lab.core.prompts import (
     TRAINING_ACTION_PROMPT,
 )
 from vlm2vla_lab.data.annotation import AnnotatedTrajectory, parse_annotation, validate_annotation
-from vlm2vla_lab.data.relabel import RuleAnnotator, annotate_trajectory
+from vlm2vla_lab.data.annotators import RuleAnnotator
+from vlm2vla_lab.data.relabel import annotate_trajectory
 from vlm2vla_lab.data.sft import KINDS, build_examples, examples_to_dataset
 from vlm2vla_lab.data.synthetic import trajectory_from_steps
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from vlm2vla_lab.core.errors import SettingsMismatch
-from vlm2vla_lab.data.relabel import RuleAnnotator, boundary_f1, name_accuracy
+from vlm2vla_lab.data.annotators import RuleAnnotator, boundary_f1, name_accuracy
 from vlm2vla_lab.sim import (
     TASKS,
     Episode,

@@ -9,15 +9,15 @@ import torch
 import yaml
 
 from vlm2vla_lab.core.actions import TokenActionCodec
-from vlm2vla_lab.data.relabel import RuleAnnotator, annotate_trajectory
+from vlm2vla_lab.data.annotators import RuleAnnotator
+from vlm2vla_lab.data.relabel import annotate_trajectory
 from vlm2vla_lab.models.loader import load
 from vlm2vla_lab.models.micro import MicroConfig, build_micro, save_micro
+from vlm2vla_lab.training.config import PRESETS
 from vlm2vla_lab.training.finetune import (
-    PRESETS,
     adapter_bytes,
     build_trainer,
     checkpoints,
-    compare_variants,
     finetune,
     launch_command,
     load_checkpoint,
@@ -26,10 +26,10 @@ from vlm2vla_lab.training.finetune import (
     merge_and_export,
     read_run_metrics,
     score_chunks,
-    ship_run,
     split_dlan,
     sweep_lr,
 )
+from vlm2vla_lab.training.recipes import compare_variants, ship_run
 
 TINY = MicroConfig(
     hidden_size=64,
@@ -346,7 +346,8 @@ def test_kind_repeats_give_the_policy_stages_more_rows_and_are_part_of_the_run(t
 
     from vlm2vla_lab.core.errors import SettingsMismatch, UserInputError
     from vlm2vla_lab.data.sft import build_examples
-    from vlm2vla_lab.training.finetune import POLICY_RECIPES, repeat_kinds
+    from vlm2vla_lab.training.finetune import repeat_kinds
+    from vlm2vla_lab.training.recipes import POLICY_RECIPES
 
     rows = build_examples(dlan, pil=False)
     count = {k: sum(r["kind"] == k for r in rows) for k in ("subtask", "action", "direction")}

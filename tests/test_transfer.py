@@ -6,7 +6,8 @@ import pandas as pd
 import pytest
 
 from vlm2vla_lab.evaluation import transfer
-from vlm2vla_lab.evaluation.closed_loop import retention_success_points, shipped_policies
+from vlm2vla_lab.evaluation.closed_loop import shipped_policies
+from vlm2vla_lab.evaluation.tradeoff import retention_success_points
 from vlm2vla_lab.sim.tasks import MULTILINGUAL_INSTRUCTIONS
 from vlm2vla_lab.teaching import plotting
 
@@ -165,7 +166,7 @@ def test_own_answer_decompositions_plan_from_the_policys_own_translation():
     # the shipped policy keeps the translations (docs/transfer.md: 90/90), so it plans for 'pick up the carrot'
     assert set(ml.rewritten) == {"pick up the carrot"} and table.iloc[0].kept == 1.0
     assert all(r.rewritten == transfer.own_answer_instruction(r.task, r.answer) for r in trials.itertuples())
-    from vlm2vla_lab.evaluation.closed_loop import decomposition_success
+    from vlm2vla_lab.evaluation.tables import decomposition_success
 
     assert list(trials.decomposed) == [
         decomposition_success(r.task, r.plan_text, "carrot") for r in trials.itertuples()

@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 
 from vlm2vla_lab.core.paper_examples import PEPPER_RAW
-from vlm2vla_lab.data.relabel import RuleAnnotator
+from vlm2vla_lab.data.annotators import RuleAnnotator
 from vlm2vla_lab.teaching import plotting
 from vlm2vla_lab.teaching.widgets import frame_slider
 

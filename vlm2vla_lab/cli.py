@@ -385,7 +385,7 @@ def policies(
 ):
     """Train every policy notebook 05 evaluates from nothing (demonstrations, relabeling, fine-tuning;
     hours on a CPU, resumable), then ship each to data_samples/policies/<name>."""
-    from .training.finetune import POLICY_RECIPES, ship_run, train_policy
+    from .training.recipes import POLICY_RECIPES, ship_run, train_policy
 
     names = list(name or POLICY_RECIPES)
     for n in names:
@@ -419,8 +419,8 @@ def tradeoff(
     are kept, so `--lr R` adds one point without retraining the others."""
     import pandas as pd
 
-    from .evaluation.closed_loop import RETENTION_BAR, choose_setting, tradeoff_point
-    from .training.finetune import train_policy
+    from .evaluation.tradeoff import RETENTION_BAR, choose_setting, tradeoff_point
+    from .training.recipes import train_policy
 
     out = _writable(out)
     earlier = (
@@ -437,7 +437,7 @@ def tradeoff(
         points.append({"lr": rate, **tradeoff_point(run.name, run, task, trials, seed, out_dir=root / "tradeoff")})
     points = pd.DataFrame(points)
     if earlier is not None:
-        from .evaluation.closed_loop import merge_points
+        from .evaluation.tradeoff import merge_points
 
         points = merge_points(earlier, points)
     from .core.storage import atomic_path
@@ -483,7 +483,8 @@ def evaluate(
     Wilson intervals) and its breakdown by start layout."""
     import pandas as pd
 
-    from .evaluation.closed_loop import layout_table, resolve_policy, run_suite, success_table
+    from .evaluation.closed_loop import resolve_policy, run_suite
+    from .evaluation.tables import layout_table, success_table
 
     name, factory = resolve_policy(policy, kind=kind, constrained=not unconstrained)
     out = _writable(out or Path("runs") / "evaluate" / f"{name}_s{seed}.jsonl")

@@ -20,11 +20,9 @@ import os
 from collections.abc import Iterable
 from pathlib import Path
 
-import numpy as np
-
 from ..core.errors import SettingsMismatch
-from ..core.storage import append_jsonl, atomic_path, read_jsonl, rewrite_jsonl
-from ..sim.tasks import TASKS, get_task, mentions
+from ..core.storage import append_jsonl, read_jsonl, rewrite_jsonl
+from ..sim.tasks import TASKS, get_task
 
 TASK_NAMES = tuple(TASKS)
 #: App. C.1: 30 roll-outs per task; the multilingual task has 30 per language (90 in all).
@@ -36,36 +34,6 @@ def trials_for(task: str, trials: int) -> int:
 
 
 # --- App. C.3 ----------------------------------------------------------------------------------
-
-
-def decomposition_success(task, text: str | None, target: str | None = None) -> bool:
-    """App. C.3: whether a planning text holds the task's required keywords (case-insensitive, with
-    the paper's synonyms: eggplant = purple / aubergine, carrot = orange / gajar).
-
-    - eggplant_in_pan_then_fish: 'eggplant', 'pan' and 'fish' all present;
-    - pick_up_carrot_multilingual: 'carrot' present;
-    - item_above_picture: the trial's target ('carrot' or 'eggplant', ``target``) present;
-    - pick_up_carrot, carrot_on_plate (not scored in the paper's Fig. 7): 'carrot' present.
-    """
-    name = get_task(task).name
-    if name == "eggplant_in_pan_then_fish":
-        return all(mentions(text, k) for k in ("eggplant", "pan", "fish"))
-    if name == "item_above_picture":
-        if target not in ("carrot", "eggplant"):
-            raise ValueError(f"item_above_picture needs the trial's target ('carrot' or 'eggplant'), got {target!r}")
-        return mentions(text, target)
-    return mentions(text, "carrot")
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion (95% for z = 1.96)."""
-    if n == 0:
-        return float("nan"), float("nan")
-    p = successes / n
-    d = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / d
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 # --- policies by name (picklable factories for worker processes) ------------------------------
@@ -147,7 +115,7 @@ def resolve_policy(
     import functools
     import json
 
-    from ..policy.policies import OracleVerifier
+    from ..policy.verifiers import OracleVerifier
 
     spec = str(spec)
     if spec in ("expert", "random"):
@@ -159,7 +127,7 @@ def resolve_policy(
         kind = "reactive" if list(kinds) == ["reactive"] else "hierarchical"
     extra = {"verifier": OracleVerifier()} if kind == "hierarchical" else {}
     if POLICY_SAMPLING.get(run.name) == "greedy":
-        from ..policy.policies import GREEDY
+        from ..policy.generation import GREEDY
 
         extra["sampling"] = GREEDY
     return run.name if spec not in shipped else spec, functools.partial(
@@ -251,7 +219,7 @@ def run_lockstep(
     Same prompts and per-episode seeds as ``run_episode``; under greedy decoding the rows are the
     same, sampled ones are drawn from one stream per batch (``Generator.batch``). A policy that does
     not generate (expert, random) runs its episodes one after another."""
-    from ..policy.policies import lockstep
+    from ..policy.generation import lockstep
 
     envs: dict = {}
 
@@ -435,446 +403,13 @@ def run_suite(
 # --- tables ------------------------------------------------------------------------------------
 
 
-def success_table(df):
-    """Per task and policy: n, successes, success rate with its 95% Wilson interval, mean partial credit."""
-    import pandas as pd
-
-    out = []
-    for (task, pol), g in df.groupby(["task", "policy"], sort=False):
-        k, n = int(g["success"].sum()), len(g)
-        lo, hi = wilson_interval(k, n)
-        out.append(
-            {
-                "task": task,
-                "policy": pol,
-                "n": n,
-                "successes": k,
-                "success_rate": k / n,
-                "ci_low": lo,
-                "ci_high": hi,
-                "mean_score": float(g["score"].mean()),
-            }
-        )
-    return pd.DataFrame(out)
-
-
-def layout_table(df):
-    """Per task, policy and start layout (App. C.1's variant; 'language/variant' for the multilingual
-    task): n, successes, success rate with its 95% Wilson interval."""
-    import pandas as pd
-
-    out = []
-    for (task, pol, var), g in df.groupby(["task", "policy", "variant"], sort=False):
-        k, n = int(g["success"].sum()), len(g)
-        lo, hi = wilson_interval(k, n)
-        out.append(
-            {
-                "task": task,
-                "policy": pol,
-                "variant": var,
-                "n": n,
-                "successes": k,
-                "success_rate": k / n,
-                "ci_low": lo,
-                "ci_high": hi,
-            }
-        )
-    return pd.DataFrame(out)
-
-
-def decomposition_rows(df):
-    """Fig. 7's data: one row per planning episode, with ``decomposed`` by App. C.3's rules."""
-    import pandas as pd
-
-    rows = [
-        {
-            "task": r.task,
-            "policy": r.policy,
-            "seed": r.seed,
-            "target": r.target,
-            "variant": r.variant,
-            "language": r.variant.split("/")[0] if r.task == "pick_up_carrot_multilingual" else "en",
-            "decomposed": decomposition_success(r.task, r.plan_text, r.target),
-            "plan_text": r.plan_text,
-        }
-        for r in df.itertuples()
-        if r.planning
-    ]
-    return pd.DataFrame(
-        rows, columns=["task", "policy", "seed", "target", "variant", "language", "decomposed", "plan_text"]
-    )
-
-
-def decomposition_table(df):
-    """Per task and planning policy: the share of episodes whose plan passes App. C.3, with a Wilson interval."""
-    import pandas as pd
-
-    rows = decomposition_rows(df)
-    out = []
-    for (task, pol), g in rows.groupby(["task", "policy"], sort=False):
-        k, n = int(g["decomposed"].sum()), len(g)
-        lo, hi = wilson_interval(k, n)
-        out.append({"task": task, "policy": pol, "n": n, "decomposed": k, "rate": k / n, "ci_low": lo, "ci_high": hi})
-    return pd.DataFrame(out)
-
-
-def counts_pivot(table, count: str = "successes", index: str = "policy", columns: str = "task"):
-    """A rate table (``success_table``, ``decomposition_table``, ``language_table``) as 'k/n' per
-    ``index`` and ``columns``, in the table's order: what a summary prints, so that no number in it is
-    typed by hand."""
-    cells = table.assign(_cell=table[count].astype(int).astype(str) + "/" + table["n"].astype(int).astype(str))
-    return cells.pivot_table(index=index, columns=columns, values="_cell", aggfunc="first", sort=False).fillna("")
-
-
-def language_table(df):
-    """The multilingual task's full success per policy and instruction language (es, zh, hi), with
-    95% Wilson intervals: the paper's claim needs every language above zero, not only the pool."""
-    import pandas as pd
-
-    ml = df[df.task == "pick_up_carrot_multilingual"]
-    out = []
-    for (pol, lang), g in ml.groupby([ml.policy, ml.variant.str.split("/").str[0]], sort=False):
-        k, n = int(g["success"].sum()), len(g)
-        lo, hi = wilson_interval(k, n)
-        out.append(
-            {
-                "policy": pol,
-                "language": lang,
-                "n": n,
-                "successes": k,
-                "success_rate": k / n,
-                "ci_low": lo,
-                "ci_high": hi,
-            }
-        )
-    return pd.DataFrame(out, columns=["policy", "language", "n", "successes", "success_rate", "ci_low", "ci_high"])
-
-
-def fisher_comparisons(
-    df,
-    reference: str,
-    others: Iterable[str],
-    tasks: Iterable[str] | None = None,
-    measure: str = "success",
-    alpha: float = 0.05,
-):
-    """Does ``reference`` beat each of ``others`` on each task? A one-sided Fisher exact test per
-    (task, other) on the 2x2 table of successes and failures (H1: the reference's rate is higher).
-
-    Args:
-        df: the suite's rows (``run_suite``).
-        tasks: default: the out-of-distribution tasks (Sec. 4.2's claim).
-        measure: 'success' (full success, Fig. 6) or 'decomposed' (App. C.3's rule on the subtask
-            list, Fig. 7; planning policies only).
-    Returns:
-        one row per (task, other): the counts of both, the one-sided p and ``beats`` (p < alpha).
-        A policy with no rows for a task is left out.
-    """
-    import pandas as pd
-    from scipy.stats import fisher_exact
-
-    if measure not in ("success", "decomposed"):
-        raise ValueError(f"measure must be 'success' or 'decomposed', got {measure!r}")
-    rows = decomposition_rows(df) if measure == "decomposed" else df
-    if reference not in set(rows.policy):
-        raise ValueError(f"no {measure} rows for the reference {reference!r}; have {sorted(set(rows.policy))}")
-    out = []
-    for task in OOD_TASKS if tasks is None else tasks:
-        mine = rows[(rows.task == task) & (rows.policy == reference)][measure]
-        for other in others:
-            theirs = rows[(rows.task == task) & (rows.policy == other)][measure]
-            if not len(mine) or not len(theirs):
-                continue
-            k, n, j, m = int(mine.sum()), len(mine), int(theirs.sum()), len(theirs)
-            _, p = fisher_exact([[k, n - k], [j, m - j]], alternative="greater")
-            out.append(
-                {
-                    "task": task,
-                    "measure": measure,
-                    "reference": reference,
-                    "other": other,
-                    "successes": k,
-                    "n": n,
-                    "other_successes": j,
-                    "other_n": m,
-                    "rate": k / n,
-                    "other_rate": j / m,
-                    "p_one_sided": float(p),
-                    "beats": bool(p < alpha),
-                }
-            )
-    return pd.DataFrame(
-        out,
-        columns=[
-            "task",
-            "measure",
-            "reference",
-            "other",
-            "successes",
-            "n",
-            "other_successes",
-            "other_n",
-            "rate",
-            "other_rate",
-            "p_one_sided",
-            "beats",
-        ],
-    )
-
-
-def latency_rows(df):
-    """One row per inference cycle of the model policies: policy, task, seed, cycle, cycle_s, motion_s, action_s, retries, constrained.
-    Episodes stepped in lockstep (``batch_size > 1``) are left out: their cycle times include the
-    other episodes' share of each batched call, not what one robot waits."""
-    import pandas as pd
-
-    rows = []
-    for r in df.itertuples():
-        batch = getattr(r, "batch_size", 1)
-        if batch == batch and batch is not None and batch > 1:  # NaN or None: a row from before lockstep, one at a time
-            continue
-        for i, c in enumerate(r.cycle_log):
-            rows.append(
-                {
-                    "policy": r.policy,
-                    "task": r.task,
-                    "seed": r.seed,
-                    "cycle": i,
-                    "cycle_s": c["cycle_s"],
-                    "motion_s": c["motion_s"],
-                    "action_s": c["action_s"],
-                    "retries": c["retries"],
-                    "fallback": c["fallback"],
-                    "constrained": r.constrained,
-                }
-            )
-    return pd.DataFrame(
-        rows,
-        columns=[
-            "policy",
-            "task",
-            "seed",
-            "cycle",
-            "cycle_s",
-            "motion_s",
-            "action_s",
-            "retries",
-            "fallback",
-            "constrained",
-        ],
-    )
-
-
-def latency_stats(lat):
-    """App. C.6's table per policy (and decoding): N, median, mean, standard deviation, IQR, min, max
-    of the cycle time in seconds, and the share of cycles that needed a retry."""
-    import pandas as pd
-
-    out = []
-    for (pol, con), g in lat.groupby(["policy", "constrained"], sort=False):
-        s = g["cycle_s"].to_numpy(float)
-        out.append(
-            {
-                "policy": pol,
-                "constrained": bool(con),
-                "N": len(s),
-                "median_s": np.median(s),
-                "mean_s": s.mean(),
-                "std_s": s.std(ddof=1) if len(s) > 1 else 0.0,
-                "iqr_low_s": np.percentile(s, 25),
-                "iqr_high_s": np.percentile(s, 75),
-                "min_s": s.min(),
-                "max_s": s.max(),
-                "retry_share": float((g["retries"] > 0).mean()),
-                "fallback_share": float(g["fallback"].mean()),
-            }
-        )
-    return pd.DataFrame(out)
-
-
-def verifier_agreement(df) -> dict:
-    """How often a policy's verifier agreed with the oracle (cycles where both gave a verdict)."""
-    out = {}
-    for pol, g in df.groupby("policy"):
-        pairs = [
-            (c["verified"], c["oracle"])
-            for log in g["cycle_log"]
-            for c in log
-            if c.get("verified") is not None and c.get("oracle") is not None
-        ]
-        if pairs:
-            out[pol] = {
-                "cycles": len(pairs),
-                "agreement": float(np.mean([a == b for a, b in pairs])),
-                "said_yes": float(np.mean([a for a, _ in pairs])),
-                "oracle_yes": float(np.mean([b for _, b in pairs])),
-            }
-    return out
-
-
 # --- the rollout viewer --------------------------------------------------------------------------
-
-
-def annotate_frames(frames, overlays, scale: int = 4) -> list[np.ndarray]:
-    """Frames enlarged ``scale`` times with the current subtask, plan and action written over them."""
-    from PIL import Image, ImageDraw
-
-    out = []
-    for frame, (subtask, plan, action) in zip(frames, overlays):
-        img = Image.fromarray(np.asarray(frame)).resize((frame.shape[1] * scale, frame.shape[0] * scale), Image.NEAREST)
-        canvas = Image.new("RGB", (img.width, img.height + 54), "white")
-        canvas.paste(img, (0, 0))
-        d = ImageDraw.Draw(canvas)
-        d.text((4, img.height + 2), (subtask or "")[:48], fill="black")
-        d.text((4, img.height + 18), (plan or "")[:48], fill=(60, 60, 60))
-        if action is not None:
-            d.text((4, img.height + 34), str(action), fill=(0, 0, 160))
-        out.append(np.asarray(canvas))
-    return out
-
-
-def rollout_table(row: dict):
-    """The data behind a rollout GIF: one row per frame with what ``annotate_frames`` writes on it
-    (subtask, motion plan, action), and the episode's task, policy, seed and score."""
-    import pandas as pd
-
-    if "overlays" not in row:
-        raise ValueError("this episode row was not recorded: run it with run_episode(..., record=True)")
-    table = pd.DataFrame(
-        [
-            (i, subtask, plan, None if action is None else [float(v) for v in action])
-            for i, (subtask, plan, action) in enumerate(row["overlays"])
-        ],
-        columns=["frame", "subtask", "plan", "action"],
-    )
-    for key in ("task", "policy", "seed", "score"):
-        if key in row:
-            table[key] = row[key]
-    return table
-
-
-def save_rollout_gif(frames, overlays, path: str | os.PathLike, fps: int = 8, scale: int = 4) -> Path:
-    """The rollout viewer as a GIF (``annotate_frames``), written atomically."""
-    from PIL import Image
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images = [Image.fromarray(f) for f in annotate_frames(frames, overlays, scale)]
-    with atomic_path(path) as tmp:
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    return path
 
 
 # --- retention against success -----------------------------------------------------------------
 
-#: The tasks of Fig. 6 that need no language or knowledge beyond the robot data (the long-horizon
-#: eggplant task is marked borderline in sim.tasks).
-ID_TASKS = ("pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish")
-#: What a deployed policy must keep of its base on MiniBench: overall, and in every category.
-RETENTION_BAR = {"overall": 0.85, "category": 0.70}
-
-
-def tradeoff_point(
-    name: str,
-    run: str | os.PathLike,
-    tasks=ID_TASKS,
-    trials: int = 30,
-    seed: int = 1000,
-    out_dir: str | os.PathLike | None = None,
-    benchmark=None,
-    progress: bool = True,
-) -> dict:
-    """One point of the retention-success trade-off for the run of one setting: its MiniBench
-    retention (overall and the lowest category) and its pooled closed-loop full success on
-    ``tasks`` (``trials`` episodes each from seed ``seed``, with a 95% Wilson interval), per task too.
-    With ``out_dir`` the episode rows are cached there (``<name>.jsonl``) and resumed."""
-    from .vqa import policy_retention
-
-    table, _ = policy_retention({name: run}, benchmark=benchmark)
-    factory = resolve_policy(str(run))[1]
-    out = Path(out_dir) / f"{name}.jsonl" if out_dir is not None else None
-    rows = run_suite({name: factory}, list(tasks), trials=trials, seed=seed, out=out, progress=progress)
-    k, n = int(rows["success"].sum()), len(rows)
-    lo, hi = wilson_interval(k, n)
-    point = {
-        "setting": name,
-        "retention": float(table.retention.loc[name, "overall"]),
-        "min_category_retention": float(table.retention.loc[name].drop("overall").min()),
-        "success": k / n,
-        "ci_low": lo,
-        "ci_high": hi,
-        "n": n,
-    }
-    for task, g in rows.groupby("task", sort=False):
-        point[f"success: {task}"] = float(g["success"].mean())
-    return point
-
-
-def merge_points(earlier, new):
-    """The trade-off table after new points: ``earlier``'s rows for other learning rates, then
-    ``new``, highest rate first (a rerun of one rate replaces its row)."""
-    import pandas as pd
-
-    if "lr" not in earlier.columns or "lr" not in new.columns:
-        raise ValueError(f"both tables need an 'lr' column, got {list(earlier.columns)} and {list(new.columns)}")
-    kept = earlier[~earlier["lr"].isin(new["lr"])]
-    return pd.concat([kept, new], ignore_index=True).sort_values("lr", ascending=False, ignore_index=True)
-
-
-def choose_setting(points, bar: dict = RETENTION_BAR) -> str:
-    """The stated rule for picking a fine-tuning setting (learning rate, rank): among the settings
-    that keep the base (``bar``: overall and every category), the one with the highest closed-loop
-    success; if none keeps it, the one that keeps the most (retention is the paper's claim; success
-    alone, like robot loss alone, would pick the setting that forgets). Ties go to the first row."""
-    kept = points[(points["retention"] >= bar["overall"]) & (points["min_category_retention"] >= bar["category"])]
-    if len(kept):
-        return str(kept.loc[kept["success"].idxmax(), "setting"])
-    return str(points.loc[points["retention"].idxmax(), "setting"])
-
 
 #: The out-of-distribution tasks of Fig. 6 (App. C.1).
-OOD_TASKS = ("pick_up_carrot_multilingual", "item_above_picture")
-
-
-def retention_success_points(retention_long, episodes, names: dict) -> "pd.DataFrame":  # noqa: F821
-    """One row per policy: its MiniBench retention (overall accuracy over the base's, from
-    ``vqa.policy_retention``'s long scores, the base named 'base') and its closed-loop full success pooled
-    over the in-distribution tasks and over the out-of-distribution ones (``episodes``: the suite's
-    rows), each with its 95% Wilson interval.
-
-    Args:
-        names: the policy's name in ``retention_long`` -> its name in ``episodes``.
-    Returns:
-        columns policy, retention, split ('in distribution' / 'out of distribution'), n, successes,
-        success, ci_low, ci_high.
-    """
-    import pandas as pd
-
-    overall = retention_long[retention_long.category == "overall"].set_index("model")["accuracy"]
-    if "base" not in overall:
-        raise ValueError("retention_long needs the base's rows, named 'base' (vqa.policy_retention's long scores)")
-    rows = []
-    for model, pol in names.items():
-        if model not in overall or pol not in set(episodes.policy):
-            continue
-        mine = episodes[episodes.policy == pol]
-        for split, tasks in (("in distribution", ID_TASKS), ("out of distribution", OOD_TASKS)):
-            ok = mine[mine.task.isin(tasks)]["success"]
-            k, n = int(ok.sum()), len(ok)
-            lo, hi = wilson_interval(k, n)
-            rows.append(
-                {
-                    "policy": pol,
-                    "retention": float(overall[model] / overall["base"]),
-                    "split": split,
-                    "n": n,
-                    "successes": k,
-                    "success": k / n if n else float("nan"),
-                    "ci_low": lo,
-                    "ci_high": hi,
-                }
-            )
-    return pd.DataFrame(rows)
 
 
 # --- lockstep speed ----------------------------------------------------------------------------

@@ -104,7 +104,7 @@ def english_instruction(trial) -> str:
         )
         i += 1
     text = ", then ".join(parts)
-    from ..data.relabel import instruction_parts
+    from ..data.annotators import instruction_parts
 
     own = instruction_parts(trial.instruction)
     ours = instruction_parts(text)
@@ -131,7 +131,7 @@ def expert_demo(task, seed: int, trial: int, image_size: int = 64, annotator=Non
 
 
 def _rule():
-    from ..data.relabel import RuleAnnotator
+    from ..data.annotators import RuleAnnotator
 
     return RuleAnnotator()
 
@@ -156,7 +156,7 @@ class OracleSubtasks:
 def subtask_goal(subtask: str, obs: dict, info: dict, gripper: float = 1.0) -> list[float]:
     """``[dx, dy, dz, gripper]``: the displacement from the current grasp point to where the expert
     ends ``subtask`` (``sim.expert``'s waypoints), and the gripper state at its end."""
-    from ..policy.policies import subtask_targets
+    from ..policy.verifiers import subtask_targets
     from ..sim.expert import CARRY, HOVER, drop_height, grasp_height
 
     s = subtask.lower()
@@ -248,7 +248,7 @@ def _prefix_share(pred: Sequence[str], true: Sequence[str]) -> float:
 
 def teacher_forced(policy, task, annotated, instruction: str, seed: int) -> list[dict]:
     """One row per stage item of one held-out expert episode (see the module docstring)."""
-    from ..policy.policies import PolicyOutputError, parse_subtasks
+    from ..policy.generation import PolicyOutputError, parse_subtasks
 
     task = get_task(task)
     true = [s.step_description for s in annotated.steps]
@@ -541,7 +541,8 @@ def policy_diagnostic(
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from ..policy.policies import PAPER_SAMPLING, OracleVerifier
+    from ..policy.generation import PAPER_SAMPLING
+    from ..policy.verifiers import OracleVerifier
     from .closed_loop import run_episode
 
     if policy_factory is None:

@@ -29,11 +29,12 @@ import dataclasses
 import os
 from collections.abc import Sequence
 
-from ..policy.policies import PAPER_SAMPLING, Sampling
-from .closed_loop import decomposition_success, trials_for, wilson_interval
+from ..policy.generation import PAPER_SAMPLING, Sampling
+from ..sim.tasks import OOD_TASKS
+from .closed_loop import trials_for
+from .tables import decomposition_success, wilson_interval
 
 #: The paper's out-of-distribution tasks (App. C.1).
-OOD_TASKS = ("pick_up_carrot_multilingual", "item_above_picture")
 STAGES = ("base knows", "policy keeps", "decomposes", "acts given the decomposition", "acts")
 #: The diagnostic beside link 3 (``own_answer_decompositions``): not a link of the chain.
 OWN_ANSWER = "decomposes from its own answer"
@@ -108,7 +109,7 @@ def decompositions(policy, items: Sequence[dict], batch_size: int = 32) -> list[
     """``(subtasks, raw text)`` of ``policy`` (a ``HierarchicalPolicy``) for each item's first frame and
     instruction, as its episode would start (the same prompt, temperature and per-episode seed),
     generated in lockstep batches."""
-    from ..policy.policies import lockstep, seed_stream
+    from ..policy.generation import lockstep, seed_stream
 
     out: dict = {}
     for start in range(0, len(items), batch_size):
@@ -289,7 +290,7 @@ def transfer_ladder(
 
     from ..models.loader import load
     from ..models.world import exact_match
-    from ..policy.policies import OracleVerifier
+    from ..policy.verifiers import OracleVerifier
     from ..training.finetune import load_run
     from .closed_loop import make_policy, run_suite
     from .diagnose import OracleSubtasks

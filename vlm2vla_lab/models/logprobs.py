@@ -537,7 +537,8 @@ def action_examples(trajectories, annotator=None, limit: int | None = None, prom
     rule annotator), then one row per subtask with App. A.2's training prompt (``prompt='appendix'``)
     or the test-time prompt with the motion plan ('inference'), its image, and the merged action
     chunk written as language. Rows: ``example_id``, ``prompt``, ``images``, ``completion``."""
-    from ..data.relabel import RuleAnnotator, annotate_trajectory
+    from ..data.annotators import RuleAnnotator
+    from ..data.relabel import annotate_trajectory
     from ..data.sft import build_examples, completion_text, prompt_text
 
     annotator = annotator or RuleAnnotator()

@@ -84,7 +84,7 @@ def tokenizer_corpus(n_scenes: int = 1500, seed: int = 0) -> list[str]:
 
     from ..core import prompts
     from ..core.actions import format_actions, merge_chunk
-    from ..data.relabel import RuleAnnotator
+    from ..data.annotators import RuleAnnotator
     from ..data.synthetic import SyntheticConfig, synthetic_trajectories
     from ..sim.tasks import MULTILINGUAL_INSTRUCTIONS
     from .world import RandomScene, Scene, scene_questions, text_corpus, text_questions

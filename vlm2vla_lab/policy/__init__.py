@@ -3,20 +3,9 @@ output well formed, verifiers, and the hierarchical, reactive, expert and random
 Imports ``core`` through ``training``.
 """
 
-from .policies import (
-    GREEDY,
-    PAPER_SAMPLING,
-    ExpertPolicy,
-    GenRequest,
-    HierarchicalPolicy,
-    ModelVerifier,
-    OracleVerifier,
-    Policy,
-    PolicyOutputError,
-    RandomPolicy,
-    ReactivePolicy,
-    Sampling,
-)
+from .generation import GREEDY, PAPER_SAMPLING, GenRequest, PolicyOutputError, Sampling
+from .policies import ExpertPolicy, HierarchicalPolicy, Policy, RandomPolicy, ReactivePolicy
+from .verifiers import ModelVerifier, OracleVerifier
 
 __all__ = [
     "GREEDY",

@@ -142,7 +142,7 @@ def step_names(objects: Iterable[str] | None = None, containers: Iterable[str] |
     Carrot', 'Lower the Carrot onto the Yellow Plate', 'Retract', ...) for the kitchen's objects and
     containers (default: all of ``sim.scene``'s). What the constrained subtask decoder may write
     (``constrained.SubtaskListGrammar``): a well-formed step, whatever object it names."""
-    from ..data.relabel import title_case
+    from ..data.annotators import title_case
     from ..sim.scene import CONTAINERS, OBJECTS
 
     objects = sorted(OBJECTS if objects is None else objects)

@@ -392,6 +392,11 @@ TASKS = {
     t.name: t
     for t in (PickUpCarrot(), CarrotOnPlate(), EggplantInPanThenFish(), PickUpCarrotMultilingual(), ItemAbovePicture())
 }
+
+#: Fig. 6's split: the in-distribution tasks (the eggplant task among them: each of its parts is in
+#: distribution, the combination is not, so its ``in_distribution`` is False), and the two that test transfer.
+ID_TASKS = ("pick_up_carrot", "carrot_on_plate", "eggplant_in_pan_then_fish")
+OOD_TASKS = ("pick_up_carrot_multilingual", "item_above_picture")
 """The paper's five evaluation tasks, by name (Sec. 4.2)."""
 
 

@@ -476,7 +476,7 @@ def check_lowest_retention(answer) -> CheckResult:
 @_safe
 def check_wilson(fn) -> CheckResult:
     """Exercise 05.1: ``fn(successes, n) -> (low, high)``, the 95% Wilson score interval."""
-    from ..evaluation.closed_loop import wilson_interval
+    from ..evaluation.tables import wilson_interval
 
     name = "wilson"
     for k, n in ((0, 30), (3, 30), (15, 30), (30, 30), (1, 90), (7, 10)):

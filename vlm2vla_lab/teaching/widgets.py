@@ -84,7 +84,7 @@ def chunk_explorer(trajectory, steps=None, cap: float | None = None):
     from ..core.actions import MERGE_CAP, format_actions, merge_chunk, merge_spans
 
     if steps is None:
-        from ..data.relabel import RuleAnnotator
+        from ..data.annotators import RuleAnnotator
 
         steps = RuleAnnotator().annotate(trajectory)
     if not steps:
