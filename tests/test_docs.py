@@ -129,18 +129,18 @@ def test_the_bridge_readers_of_real_data_md_expand_the_home_folder(tmp_path, mon
 
 
 def test_every_committed_data_file_belongs_to_a_figure_or_a_listed_table():
-    readme = (ROOT / "README.md").read_text()
-    images = set(re.findall(r'<img src="figures/([^".]+)\.\w+"', readme))
+    page = (ROOT / "docs" / "results.md").read_text()
+    images = set(re.findall(r'<img src="\.\./figures/([^".]+)\.\w+"', page))
     listed = set(
-        re.findall(r"`([\w.]+\.(?:csv|json|jsonl))`", readme.split("## Figure gallery", 1)[1].split("\n## ", 1)[0])
+        re.findall(r"`([\w.]+\.(?:csv|json|jsonl))`", page.split("## Figure gallery", 1)[1].split("\n## ", 1)[0])
     )
     for path in sorted((ROOT / "figures" / "data").iterdir()):
         assert path.stem in images or path.name in listed, (
-            f"figures/data/{path.name}: neither beside a gallery image nor in the README's list of tables"
+            f"figures/data/{path.name}: neither beside a gallery image nor in the list of tables of docs/results.md"
         )
     for name in listed:
         assert (ROOT / "figures" / "data" / name).exists(), (
-            f"the README lists {name}, which figures/data/ does not hold"
+            f"docs/results.md lists {name}, which figures/data/ does not hold"
         )
     for stem in images:
         assert any((ROOT / "figures" / "data" / f"{stem}{ext}").exists() for ext in (".csv", ".json")), (
@@ -156,3 +156,61 @@ def test_a_score_column_with_text_in_it_is_named_not_dropped():
     scores = pd.DataFrame({"MMMU": [50.0, "45,2"], "params": ["4b", "4b"]}, index=["base", "vla"])
     with pytest.raises(ValueError, match=r"'MMMU' mixes numbers and text: \{'vla': '45,2'\}"):
         retention_table(scores, base="base")
+
+
+def test_the_readme_is_a_front_door():
+    """About 150 lines: the idea, the pipeline, the two commands, the reading order, the results, the
+    module map and the guides; the timings, the results in depth and the history live in docs/."""
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) < 170
+    headings = re.findall(r"^## (.+)$", readme, re.M)
+    assert headings[:5] == ["Quick start", "Reading order", "Results", "The library", "Guides"]
+    for stage in ("core", "data", "sim", "models", "training", "policy", "evaluation", "teaching"):
+        assert f"| `{stage}` |" in readme  # the module map names every stage
+    for module in ("sim.expert", "data.relabel", "data.sft", "training.finetune", "policy.policies", "models.world"):
+        assert module in readme  # the pipeline diagram names the module of each box
+
+
+def test_the_readme_results_are_the_committed_suite():
+    """The README's table is ``tables.headline_table`` of the figures' data, row for row."""
+    import pandas as pd
+
+    from vlm2vla_lab.evaluation.tables import headline_table
+
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("## Results", 1)[1].split("\n\n| policy", 1)[1]
+    lines = ("| policy" + block).split("\n\n", 1)[0].strip().splitlines()
+    shown = [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
+    data = ROOT / "figures" / "data"
+    points = pd.read_csv(data / "05_retention_vs_success.csv")
+    table = headline_table(pd.read_csv(data / "fig6_success_rates.csv"), points, policies=[r[0] for r in shown])
+    assert shown == table.astype(str).values.tolist()
+    assert set(points.policy) <= {r[0] for r in shown}  # every policy with a retention is in the table
+    assert {"expert", "random"} <= {r[0] for r in shown}
+
+
+def _links(text: str) -> list[str]:
+    found = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text) + re.findall(r'(?:src|href)="([^"#]+)"', text)
+    return [f for f in found if not re.match(r"\w+://|mailto:", f)]
+
+
+@pytest.mark.parametrize("page", DOCS, ids=lambda p: p.name)
+def test_every_link_of_the_docs_points_to_a_file_in_the_repository(page):
+    missing = [f for f in _links(page.read_text()) if not (page.parent / f).exists()]
+    assert missing == []
+
+
+def test_the_docs_refer_to_no_file_outside_the_repository_and_to_no_issue():
+    texts = {p.name: p.read_text() for p in DOCS}
+    for name, text in texts.items():
+        assert "DESIGN.md" not in text, name
+        assert not re.search(r"\bissues?\b", text, re.I), (name, re.search(r".{40}\bissues?\b.{40}", text, re.I | re.S))
+
+
+@pytest.mark.parametrize("page", DOCS, ids=lambda p: p.name)
+def test_every_module_the_docs_name_exists(page):
+    """``vlm2vla_lab.a.b`` in any guide is a module of the package, or a name defined in one."""
+    from test_architecture import resolves
+
+    names = sorted(set(re.findall(r"vlm2vla_lab(?:\.\w+)+", page.read_text())))
+    assert [n for n in names if not resolves(n)] == []

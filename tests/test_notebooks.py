@@ -14,8 +14,8 @@ WRITTEN: dict[str, set[str]] = {}  # notebook -> the images it wrote (filled by 
 
 
 def gallery() -> set[str]:
-    """The images the README's figure gallery shows."""
-    return set(re.findall(r'<img src="figures/([^"]+)"', (ROOT / "README.md").read_text()))
+    """The images the figure gallery (docs/results.md) shows."""
+    return set(re.findall(r'<img src="\.\./figures/([^"]+)"', (ROOT / "docs" / "results.md").read_text()))
 
 
 @pytest.mark.notebook
@@ -35,7 +35,7 @@ def test_notebook_runs_in_quick_preset(path, tmp_path):
     if path.stem.startswith("02_"):
         assert_one_trajectory_per_walkthrough(tmp_path / "data")
     missing = WRITTEN[path.stem] - gallery()
-    assert not missing, f"{path.name} writes {sorted(missing)}, which the README's gallery does not show"
+    assert not missing, f"{path.name} writes {sorted(missing)}, which the gallery (docs/results.md) does not show"
 
 
 def walkthrough_trajectories(data_dir: Path) -> dict[str, set[str]]:

@@ -274,12 +274,12 @@ def test_gallery_thumbnails_link_to_their_full_figure_and_wide_ones_are_wider():
     """'Each thumbnail links to the full-size figure', and a wide figure is not squeezed into 220 px."""
     from PIL import Image
 
-    readme = (ROOT / "README.md").read_text()
-    images = re.findall(r'<img src="(figures/[^"]+)" width="(\d+)">', readme)
+    page = (ROOT / "docs" / "results.md").read_text()
+    images = re.findall(r'<img src="(\.\./figures/[^"]+)" width="(\d+)">', page)
     assert len(images) >= 20
     for src, width in images:
-        assert f'<a href="{src}"><img src="{src}"' in readme, f"{src} is not a link to itself"
-        im = Image.open(ROOT / src)
+        assert f'<a href="{src}"><img src="{src}"' in page, f"{src} is not a link to itself"
+        im = Image.open(ROOT / "docs" / src)
         if im.width / im.height >= 2.2 and not src.endswith(".gif"):
             assert int(width) >= 400, (
                 f"{src} is {im.width / im.height:.1f} times as wide as high, shown {width} px wide"

@@ -76,5 +76,5 @@ def test_the_zero2_config_is_valid_for_accelerates_own_loader():
     ds_file = ROOT / cfg.deepspeed_config["deepspeed_config_file"]
     ds = json.loads(ds_file.read_text())
     assert ds["zero_optimization"]["stage"] == 2
-    readme = (ROOT / "README.md").read_text()
-    assert "accelerate launch --config_file configs/accelerate_zero2.yaml" in readme
+    guide = (ROOT / "docs" / "real_models.md").read_text()
+    assert "accelerate launch --config_file configs/accelerate_zero2.yaml" in guide

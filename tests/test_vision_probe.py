@@ -110,7 +110,7 @@ def test_probe_figure_shows_its_table():
 
 
 def test_shipped_probe_table_says_what_the_readme_says():
-    """The committed figure data and the README's numbers are the same measurement."""
+    """The committed figure data and the numbers of docs/results.md are the same measurement."""
     from pathlib import Path
 
     import pandas as pd
@@ -119,7 +119,7 @@ def test_shipped_probe_table_says_what_the_readme_says():
     table = pd.read_csv(root / "figures" / "data" / "05_vision_probe.csv")
     t = table[table["quantity"] == QUANTITIES[0]].set_index("reader")["error_cm"]
     assert t[READERS[4]] < t[READERS[3]] < t[READERS[2]] < t[READERS[1]] < t[READERS[0]]
-    readme = (root / "README.md").read_text()
+    readme = (root / "docs" / "results.md").read_text()
     for reader, words in [
         (READERS[0], "always guessing the mean: {:.1f} cm"),
         (READERS[1], "{:.1f} cm (linear)"),

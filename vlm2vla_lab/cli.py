@@ -181,12 +181,13 @@ def relabel(
     retry_failed: bool = False,
 ):
     """Annotate trajectories into D_lan (App. A.1), resumably."""
+    from .data import annotators
     from .data import relabel as rl
 
     if annotator == "rule":
-        ann = rl.RuleAnnotator()
+        ann = annotators.RuleAnnotator()
     elif annotator == "gemini":
-        ann = rl.LLMAnnotator(rl.GoogleGenAIBackend(model=model), name=f"gemini:{model}")
+        ann = annotators.LLMAnnotator(annotators.GoogleGenAIBackend(model=model), name=f"gemini:{model}")
     else:
         raise typer.BadParameter(f"unknown annotator {annotator!r}; use 'rule' or 'gemini'", param_hint="'--annotator'")
     trajs = _load_input(source)

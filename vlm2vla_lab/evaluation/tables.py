@@ -319,3 +319,31 @@ def verifier_agreement(df) -> dict:
                 "oracle_yes": float(np.mean([b for _, b in pairs])),
             }
     return out
+
+
+def headline_table(success, points, policies=None):
+    """The README's results: per policy, the share of MiniBench it keeps and its full successes in and
+    out of distribution (``ID_TASKS``, ``OOD_TASKS``), as text ('86.0%', '0/90').
+
+    Args:
+        success: ``success_table``'s rows (``task``, ``policy``, ``n``, ``successes``), e.g. notebook 05's
+            ``figures/data/fig6_success_rates.csv``.
+        points: ``tradeoff.retention_success_points``' rows (``policy``, ``retention``), e.g.
+            ``figures/data/05_retention_vs_success.csv``; a policy without one (the expert) reads 'n/a'.
+        policies: the rows to show, in this order (default: every policy of ``success``).
+    """
+    import pandas as pd
+
+    from ..sim.tasks import ID_TASKS, OOD_TASKS
+
+    kept = points.drop_duplicates("policy").set_index("policy")["retention"]
+    rows = []
+    groups = dict(tuple(success.groupby("policy", sort=False)))
+    for policy in groups if policies is None else policies:
+        d = groups[policy]
+        row = {"policy": policy, "MiniBench kept": f"{kept[policy]:.1%}" if policy in kept.index else "n/a"}
+        for split, tasks in (("in distribution", ID_TASKS), ("out of distribution", OOD_TASKS)):
+            part = d[d.task.isin(tasks)]
+            row[split] = f"{int(part.successes.sum())}/{int(part.n.sum())}"
+        rows.append(row)
+    return pd.DataFrame(rows)
