@@ -58,9 +58,9 @@ def _epoch(dlan, cfg):
                 progress=False,
             )
             real = padded = 0
-            for b in job["trainer"].get_train_dataloader():
+            for b in job.trainer.get_train_dataloader():
                 real, padded = real + int(b["attention_mask"].sum()), padded + b["input_ids"].numel()
-            out = job["trainer"].train()
+            out = job.trainer.train()
             times[grouped] = out.metrics["train_runtime"]
             name = "length-grouped" if grouped else "shuffled"
             print(
@@ -93,7 +93,7 @@ def main():
     for method in () if a.epoch_only else ("lora", "full"):
         with tempfile.TemporaryDirectory() as tmp:
             job = finetune.build_trainer("micro", dlan, method, "language", cfg, seed=0, out_dir=tmp, progress=False)
-            trainer = job["trainer"]
+            trainer = job.trainer
             lr = trainer.args.learning_rate
             loader = trainer.get_train_dataloader()
             batches = [b for _, b in zip(range(a.steps), loader)]

@@ -86,7 +86,7 @@ def test_subtask_grammar_accepts_only_well_formed_step_lists():
     """The default grammar allows the rule annotator's step names only: fragments (the 'ld' that free
     decoding once produced), the bare instruction and unknown verbs cannot be decoded; every sentence
     it can produce parses and names steps the annotator knows."""
-    from vlm2vla_lab.data.annotators import RuleAnnotator
+    from vlm2vla_lab.data.annotators import parse_step_name
     from vlm2vla_lab.policy.constrained import step_names
 
     g = SubtaskListGrammar()
@@ -111,13 +111,12 @@ def test_subtask_grammar_accepts_only_well_formed_step_lists():
     assert len(step_names()) == 137 and "Lower the Green Pepper onto the Yellow Plate" in step_names()
     rng = np.random.default_rng(2)
     alphabet = "".join(sorted(set("".join(step_names())) | set("'[], ")))
-    ann = RuleAnnotator()
     for _ in range(30):
         s = sample_sentence(g, rng, alphabet)
         names = parse_subtasks(s)
         assert len(s) <= g.max_length and 1 <= len(names) <= g.max_items and set(names) <= set(step_names())
         for name in names:
-            ann._parse_name(name, "put the carrot on the yellow plate")  # raises for a name it does not know
+            parse_step_name(name, "put the carrot on the yellow plate")  # raises for a name it does not know
     with pytest.raises(ValueError, match="step names"):
         SubtaskListGrammar(names=["Grasp the 'Carrot'"])
 

@@ -258,7 +258,7 @@ def test_length_grouped_batches_hold_every_row_once_with_less_padding(tiny_base,
             tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / str(grouped), progress=False
         )
         real = padded = rows = 0
-        for batch in job["trainer"].get_train_dataloader():
+        for batch in job.trainer.get_train_dataloader():
             real, padded, rows = (
                 real + int(batch["attention_mask"].sum()),
                 padded + batch["input_ids"].numel(),

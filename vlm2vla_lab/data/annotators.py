@@ -99,6 +99,162 @@ def instruction_parts(instruction: str) -> list[tuple[str, str | None, str]]:
     return parts or [(instruction, None, "")]
 
 
+# --- the rule annotator: segments, their names, their text ------------------------------------
+
+
+def direction_of(row, still: float = 0.003) -> str | None:
+    """The direction of one action: 'up', 'down', 'horizontal', or None when it barely moves."""
+    if np.linalg.norm(row[:3]) < still:
+        return None
+    horiz = np.hypot(row[0], row[1])
+    if abs(row[2]) > horiz:
+        return "up" if row[2] > 0 else "down"
+    return "horizontal"
+
+
+def direction_runs(a, s: int, e: int, min_run: int = 3, still: float = 0.003) -> list[tuple[int, int, str]]:
+    """The runs of one direction in actions ``a[s:e]``, short runs (under ``min_run``) absorbed."""
+    kinds = [direction_of(a[t], still) for t in range(s, e)]
+    # fill still actions with the previous direction (or the next one at the start)
+    known = next((k for k in kinds if k is not None), "still")
+    filled = []
+    for k in kinds:
+        known = k or known
+        filled.append(known)
+    runs = []  # [start, end, kind]
+    for i, k in enumerate(filled):
+        if runs and runs[-1][2] == k:
+            runs[-1][1] = s + i + 1
+        else:
+            runs.append([s + i, s + i + 1, k])
+    # absorb short runs into the preceding run (or the next, at the start): sustained changes only
+    changed = True
+    while changed and len(runs) > 1:
+        changed = False
+        for i, r in enumerate(runs):
+            if r[1] - r[0] < min_run:
+                j = i - 1 if i > 0 else i + 1
+                lo, hi = min(r[0], runs[j][0]), max(r[1], runs[j][1])
+                runs[j] = [lo, hi, runs[j][2]]
+                del runs[i]
+                changed = True
+                break
+        merged = []
+        for r in runs:
+            if merged and merged[-1][2] == r[2]:
+                merged[-1][1] = r[1]
+            else:
+                merged.append(r)
+        runs = merged
+    return [tuple(r) for r in runs]
+
+
+def segment_actions(actions: np.ndarray, min_run: int = 3, still: float = 0.003) -> list[tuple[int, int, str]]:
+    """[(start, end, kind)] with kind in {'grasp', 'release', 'horizontal', 'up', 'down', 'still'}."""
+    a = np.asarray(actions, dtype=np.float64)
+    closed = a[:, 3] < 0.5
+    bounds = [0] + [t for t in range(1, len(a)) if closed[t] != closed[t - 1]] + [len(a)]
+    out = []
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        if s > 0:  # the transition action (and any still actions after it) is the grasp/release step
+            k = s + 1
+            while k < e and np.linalg.norm(a[k, :3]) < still:
+                k += 1
+            out.append((s, k, "grasp" if closed[s] else "release"))
+            s = k
+        if s < e:
+            out.extend(direction_runs(a, s, e, min_run, still))
+    return out
+
+
+#: The rule annotator's step names: (pattern, kind, phase).
+STEP_NAME_PATTERNS = (
+    (r"Grasp the (?P<o>.+)", "grasp", None),
+    (r"Release the (?P<o>.+)", "release", "after"),
+    (r"Move Above the (?P<o>.+)", "horizontal", "before"),
+    (r"Move Down to the (?P<o>.+)", "down", "before"),
+    (r"Move to the (?P<o>.+)", "horizontal", "before"),
+    (r"Lift the (?P<o>.+)", "up", "holding"),
+    (r"Lower the (?P<o>.+?) (?P<p>onto|into) the (?P<t>.+)", "down", "holding"),
+    (r"Lower the (?P<o>.+)", "down", "holding"),
+    (r"Move the (?P<o>.+?) to the (?P<t>.+)", "horizontal", "holding"),
+    (r"Move the (?P<o>.+)", "horizontal", "holding"),
+    (r"Retract", "up", "after"),
+)
+
+
+def name_step(
+    kind: str, phase: str, obj: str, tgt: str | None, first_open_kinds, prep: str = "onto"
+) -> tuple[str, str]:
+    """(step description, the goal used in the reasoning text) of a segment of ``kind`` in ``phase``
+    ('before' the grasp, 'holding', 'after' the release)."""
+    O, T, o, t = title_case(obj), (title_case(tgt) if tgt else None), obj, tgt
+    if kind == "grasp":
+        return f"Grasp the {O}", f"close the gripper (0) on the {o} while it sits between the fingers"
+    if kind == "release":
+        return f"Release the {O}", f"open the gripper (1) to let go of the {o}" + (f" {prep[:-2]} the {t}" if t else "")
+    if phase == "before":
+        if kind == "down" and "horizontal" in first_open_kinds:
+            return f"Move Down to the {O}", f"descend (-dz) until the open fingers surround the {o}"
+        if kind == "horizontal" and "down" in first_open_kinds:
+            return f"Move Above the {O}", f"bring the open gripper directly above the {o}"
+        if kind == "down" and set(first_open_kinds) <= {"down", "still"}:
+            return f"Move Down to the {O}", f"descend (-dz) onto the {o}, which is already below the gripper"
+        return f"Move to the {O}", f"bring the open gripper to the {o} so that a grasp will succeed"
+    if phase == "holding":
+        if kind == "up":
+            return f"Lift the {O}", f"raise the {o} (+dz) so that it clears the table"
+        if kind == "down":
+            return (
+                (f"Lower the {O} {prep} the {T}", f"lower the {o} (-dz) {prep} the {t}")
+                if T
+                else (f"Lower the {O}", f"lower the {o} (-dz)")
+            )
+        return (
+            (f"Move the {O} to the {T}", f"carry the {o} until it is above the {t}")
+            if T
+            else (f"Move the {O}", f"carry the {o}")
+        )
+    return "Retract", "move the open gripper away to a safe position"
+
+
+def parse_step_name(subtask: str, instruction: str):
+    """(kind, phase, object, target, preposition) of one of ``name_step``'s step names."""
+    for pattern, kind, phase in STEP_NAME_PATTERNS:
+        m = re.fullmatch(pattern, subtask.strip())
+        if m:
+            break
+    else:
+        raise UserInputError(
+            f"{subtask!r} is not a step name of the rule annotator (Move Above / Move Down to / Grasp / Lift / "
+            "Move the X to the Y / Lower the X onto the Y / Release / Retract)"
+        )
+    groups = m.groupdict()
+    obj = (groups.get("o") or "").lower()
+    tgt = (groups.get("t") or "").lower() or None
+    prep = groups.get("p") or "onto"
+    if tgt is None:  # the instruction says where a released (or carried) object goes
+        part = next((p for p in instruction_parts(instruction) if p[0].lower() == obj and p[1]), None)
+        if part is not None and kind in ("release",):
+            tgt, prep = part[1], part[2] or "onto"
+    return kind, phase, obj or "object", tgt, prep
+
+
+def step_reasoning(goal: str, motion: str, closed: bool, gripper_changes: bool) -> str:
+    """The reasoning text of a step: its goal, how it moves, and what the gripper does."""
+    moves = motion.split(".")[0]
+    how = (
+        "This needs almost no translation."
+        if moves.startswith("No significant")
+        else f"This requires movement that is {moves[0].lower() + moves[1:]}."
+    )
+    if gripper_changes:
+        grip = ""
+    else:
+        grip = " The gripper stays closed (0) to hold the object." if closed else " The gripper stays open (1)."
+    return f"The robot must {goal}. {how}{grip}"
+
+
 @dataclass
 class RuleAnnotator:
     """An offline annotator that needs no LLM.
@@ -122,109 +278,7 @@ class RuleAnnotator:
 
     def segment(self, actions: np.ndarray) -> list[tuple[int, int, str]]:
         """[(start, end, kind)] with kind in {'grasp', 'release', 'horizontal', 'up', 'down', 'still'}."""
-        a = np.asarray(actions, dtype=np.float64)
-        closed = a[:, 3] < 0.5
-        bounds = [0] + [t for t in range(1, len(a)) if closed[t] != closed[t - 1]] + [len(a)]
-        out = []
-        for s, e in zip(bounds[:-1], bounds[1:]):
-            if s > 0:  # the transition action (and any still actions after it) is the grasp/release step
-                k = s + 1
-                while k < e and np.linalg.norm(a[k, :3]) < self.still:
-                    k += 1
-                out.append((s, k, "grasp" if closed[s] else "release"))
-                s = k
-            if s < e:
-                out.extend(self._split_directions(a, s, e))
-        return out
-
-    def _kind(self, row) -> str | None:
-        if np.linalg.norm(row[:3]) < self.still:
-            return None
-        horiz = np.hypot(row[0], row[1])
-        if abs(row[2]) > horiz:
-            return "up" if row[2] > 0 else "down"
-        return "horizontal"
-
-    def _split_directions(self, a, s, e) -> list[tuple[int, int, str]]:
-        kinds = [self._kind(a[t]) for t in range(s, e)]
-        # fill still actions with the previous direction (or the next one at the start)
-        known = next((k for k in kinds if k is not None), "still")
-        filled = []
-        for k in kinds:
-            known = k or known
-            filled.append(known)
-        runs = []  # [start, end, kind]
-        for i, k in enumerate(filled):
-            if runs and runs[-1][2] == k:
-                runs[-1][1] = s + i + 1
-            else:
-                runs.append([s + i, s + i + 1, k])
-        # absorb short runs into the preceding run (or the next, at the start): sustained changes only
-        changed = True
-        while changed and len(runs) > 1:
-            changed = False
-            for i, r in enumerate(runs):
-                if r[1] - r[0] < self.min_run:
-                    j = i - 1 if i > 0 else i + 1
-                    lo, hi = min(r[0], runs[j][0]), max(r[1], runs[j][1])
-                    runs[j] = [lo, hi, runs[j][2]]
-                    del runs[i]
-                    changed = True
-                    break
-            merged = []
-            for r in runs:
-                if merged and merged[-1][2] == r[2]:
-                    merged[-1][1] = r[1]
-                else:
-                    merged.append(r)
-            runs = merged
-        return [tuple(r) for r in runs]
-
-    def _name(self, kind, phase, obj, tgt, first_open_kinds, prep="onto") -> tuple[str, str]:
-        """(step description, the goal used in the reasoning text)."""
-        O, T, o, t = title_case(obj), (title_case(tgt) if tgt else None), obj, tgt
-        if kind == "grasp":
-            return f"Grasp the {O}", f"close the gripper (0) on the {o} while it sits between the fingers"
-        if kind == "release":
-            return f"Release the {O}", f"open the gripper (1) to let go of the {o}" + (
-                f" {prep[:-2]} the {t}" if t else ""
-            )
-        if phase == "before":
-            if kind == "down" and "horizontal" in first_open_kinds:
-                return f"Move Down to the {O}", f"descend (-dz) until the open fingers surround the {o}"
-            if kind == "horizontal" and "down" in first_open_kinds:
-                return f"Move Above the {O}", f"bring the open gripper directly above the {o}"
-            if kind == "down" and set(first_open_kinds) <= {"down", "still"}:
-                return f"Move Down to the {O}", f"descend (-dz) onto the {o}, which is already below the gripper"
-            return f"Move to the {O}", f"bring the open gripper to the {o} so that a grasp will succeed"
-        if phase == "holding":
-            if kind == "up":
-                return f"Lift the {O}", f"raise the {o} (+dz) so that it clears the table"
-            if kind == "down":
-                return (
-                    (f"Lower the {O} {prep} the {T}", f"lower the {o} (-dz) {prep} the {t}")
-                    if T
-                    else (f"Lower the {O}", f"lower the {o} (-dz)")
-                )
-            return (
-                (f"Move the {O} to the {T}", f"carry the {o} until it is above the {t}")
-                if T
-                else (f"Move the {O}", f"carry the {o}")
-            )
-        return "Retract", "move the open gripper away to a safe position"
-
-    def _reasoning(self, goal: str, motion: str, closed: bool, gripper_changes: bool) -> str:
-        moves = motion.split(".")[0]
-        how = (
-            "This needs almost no translation."
-            if moves.startswith("No significant")
-            else f"This requires movement that is {moves[0].lower() + moves[1:]}."
-        )
-        if gripper_changes:
-            grip = ""
-        else:
-            grip = " The gripper stays closed (0) to hold the object." if closed else " The gripper stays open (1)."
-        return f"The robot must {goal}. {how}{grip}"
+        return segment_actions(actions, self.min_run, self.still)
 
     def motion_plan(
         self, subtask: str, chunk, previous_gripper: float | None, instruction: str, subtasks: Sequence[str] = ()
@@ -238,54 +292,19 @@ class RuleAnnotator:
         Raises:
             UserInputError: ``subtask`` is not one of this annotator's step names.
         """
-        kind, phase, obj, tgt, prep = self._parse_name(subtask, instruction)
+        kind, phase, obj, tgt, prep = parse_step_name(subtask, instruction)
         names = [s.lower() for s in subtasks]
         here = names.index(subtask.lower()) if subtask.lower() in names else len(names)
         if kind == "down" and phase == "before":
             first = ["horizontal", "down"] if f"move above the {obj}" in names[:here] else ["down"]
         else:
             first = {"Move Above": ["horizontal", "down"]}.get(subtask[:10], [])
-        _, goal = self._name(kind, phase, obj, tgt, first, prep)
+        _, goal = name_step(kind, phase, obj, tgt, first, prep)
         rows = [list(map(float, r)) for r in np.asarray(chunk, dtype=np.float64).reshape(-1, 4)]
         main = describe_motion(rows, previous_gripper, self.threshold)
         changes = previous_gripper is not None and (previous_gripper < 0.5) != (rows[-1][3] < 0.5)
-        reasoning = self._reasoning(goal, main, rows[-1][3] < 0.5, changes)
+        reasoning = step_reasoning(goal, main, rows[-1][3] < 0.5, changes)
         return Step(subtask, reasoning, main, rows).motion_plan
-
-    _NAMES = (
-        (r"Grasp the (?P<o>.+)", "grasp", None),
-        (r"Release the (?P<o>.+)", "release", "after"),
-        (r"Move Above the (?P<o>.+)", "horizontal", "before"),
-        (r"Move Down to the (?P<o>.+)", "down", "before"),
-        (r"Move to the (?P<o>.+)", "horizontal", "before"),
-        (r"Lift the (?P<o>.+)", "up", "holding"),
-        (r"Lower the (?P<o>.+?) (?P<p>onto|into) the (?P<t>.+)", "down", "holding"),
-        (r"Lower the (?P<o>.+)", "down", "holding"),
-        (r"Move the (?P<o>.+?) to the (?P<t>.+)", "horizontal", "holding"),
-        (r"Move the (?P<o>.+)", "horizontal", "holding"),
-        (r"Retract", "up", "after"),
-    )
-
-    def _parse_name(self, subtask: str, instruction: str):
-        """(kind, phase, object, target, preposition) of one of ``_name``'s step names."""
-        for pattern, kind, phase in self._NAMES:
-            m = re.fullmatch(pattern, subtask.strip())
-            if m:
-                break
-        else:
-            raise UserInputError(
-                f"{subtask!r} is not a step name of the rule annotator (Move Above / Move Down to / Grasp / Lift / "
-                "Move the X to the Y / Lower the X onto the Y / Release / Retract)"
-            )
-        groups = m.groupdict()
-        obj = (groups.get("o") or "").lower()
-        tgt = (groups.get("t") or "").lower() or None
-        prep = groups.get("p") or "onto"
-        if tgt is None:  # the instruction says where a released (or carried) object goes
-            part = next((p for p in instruction_parts(instruction) if p[0].lower() == obj and p[1]), None)
-            if part is not None and kind in ("release",):
-                tgt, prep = part[1], part[2] or "onto"
-        return kind, phase, obj or "object", tgt, prep
 
     def annotate(self, trajectory: Trajectory) -> list[Step]:
         """Steps covering every logged action, in order (validated against the trajectory)."""
@@ -309,10 +328,10 @@ class RuleAnnotator:
                 # past the retract that follows a release, the robot approaches the next object
                 last_release = max(r for r in releases if r < i)
                 approach = [k for _, _, k in segs[last_release + 2 : nxt]]
-                name, goal = self._name(kind, "before", obj, tgt, approach, prep)
+                name, goal = name_step(kind, "before", obj, tgt, approach, prep)
             else:
                 start_kinds = [k for _, _, k in segs[: grasps[0]]] if grasps else [k for _, _, k in segs]
-                name, goal = self._name(kind, phase, obj, tgt, start_kinds, prep or "onto")
+                name, goal = name_step(kind, phase, obj, tgt, start_kinds, prep or "onto")
             if steps and steps[-1].step_description == name:  # e.g. two retract runs
                 steps[-1].actions = steps[-1].actions + a[s:e].tolist()
                 continue
@@ -322,7 +341,7 @@ class RuleAnnotator:
             before = a[st.start - 1, 3] if st.start else None
             st.main_movements = describe_motion(rows, before, self.threshold)
             changes = before is not None and (before < 0.5) != (rows[-1, 3] < 0.5)
-            st.reasoning = self._reasoning(st.reasoning, st.main_movements, rows[-1, 3] < 0.5, changes)
+            st.reasoning = step_reasoning(st.reasoning, st.main_movements, rows[-1, 3] < 0.5, changes)
         return validate_annotation(steps, trajectory)
 
 

@@ -490,6 +490,139 @@ def eval_subset(n: int):
     return bench.select(range(0, len(bench), step)[:n])
 
 
+def initial_model(cfg: PretrainConfig, seed: int):
+    """The model a run starts from: the untrained micro checkpoint, or a fresh micro model of
+    ``cfg.micro``'s shape with the same tokenizer."""
+    from .loader import load
+    from .micro import MicroConfig, build_micro
+
+    if cfg.micro:
+        _, base_proc = load("micro-untrained")
+        return build_micro(base_proc.tokenizer, MicroConfig(**cfg.micro), seed)
+    return load("micro-untrained")
+
+
+def warmup_cosine(cfg: PretrainConfig):
+    """The learning-rate factor of step ``s``: a linear warm-up over ``cfg.warmup_steps``, then a
+    cosine decay to 10% at ``cfg.steps`` (and 10% after, through ``cfg.tune_steps``)."""
+
+    def factor(step):
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+        return 0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(1.0, t)))
+
+    return factor
+
+
+def optimiser(model, cfg: PretrainConfig):
+    """``(AdamW, its schedule, the vision tower's parameters)``: the tower at ``cfg.vision_lr``, the rest
+    at ``cfg.lr``, both on ``warmup_cosine``."""
+    import torch
+
+    vision = [p for n, p in model.named_parameters() if "vision_tower" in n]
+    other = [p for n, p in model.named_parameters() if "vision_tower" not in n]
+    opt = torch.optim.AdamW(
+        [{"params": other, "lr": cfg.lr}, {"params": vision, "lr": cfg.vision_lr}], weight_decay=cfg.weight_decay
+    )
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(cfg)), vision
+
+
+def save_checkpoint(path: Path, model, opt, sched, step: int, rng: np.random.Generator) -> None:
+    """Everything a run needs to go on exactly as if it had not stopped (weights, optimiser,
+    schedule, step, both random states), written atomically."""
+    import torch
+
+    state = {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "step": step,
+        "rng": rng.bit_generator.state,
+        "torch_rng": torch.get_rng_state(),
+    }
+    _atomic_torch_save(state, path)
+
+
+def restore_checkpoint(path: Path, model, opt, sched, rng: np.random.Generator, metrics: Path) -> int:
+    """Load ``save_checkpoint``'s state into the run's objects; returns its step. What was logged after
+    the checkpoint is dropped from ``metrics`` (the run logs it again as it goes on)."""
+    import torch
+
+    state = torch.load(path, weights_only=False)
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    rng.bit_generator.state = state["rng"]
+    torch.set_rng_state(state["torch_rng"])
+    step = state["step"]
+    rewrite_jsonl(
+        metrics, [r for r in read_jsonl(metrics) if r["event"].startswith("vision_") or r.get("step", 0) <= step]
+    )
+    return step
+
+
+def vision_stage(cfg: PretrainConfig, model, scenes, seed: int, out: Path, progress: bool) -> None:
+    """Stage 1 (``cfg.vision_steps``): the tower and projector learn what each image token's cell
+    shows (``pretrain_vision`` on dense targets), scored on 200 held-out scenes; the result is kept in
+    ``<run>/vision_stage.pt``, so that an interrupted run does not repeat it."""
+    from .world import BENCH_SEED_OFFSET, VISION_SEED_OFFSET, render_scenes
+
+    metrics = out / "metrics.jsonl"
+    image_size = model.config.vision_config.image_size
+    init_vision_positions(model, cfg.vision_position_init)
+    side = int(round(model.config.mm_tokens_per_image**0.5))
+    sub = cfg.vision_sub_cells
+    heldout = VisionTargets(
+        render_scenes(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 200), image_size, labels=True), side, sub
+    )
+    if cfg.vision_scenes:
+        seeds = range(VISION_SEED_OFFSET, VISION_SEED_OFFSET + cfg.vision_scenes)
+        scenes = render_scenes(seeds, image_size, progress, labels=True, jitter=cfg.vision_jitter)
+    head = pretrain_vision(
+        model,
+        VisionTargets(scenes, side, sub),
+        cfg.vision_steps,
+        cfg.vision_batch_size,
+        cfg.vision_stage_lr,
+        seed,
+        heldout,
+        eval_every=max(1, cfg.vision_steps // 4),
+        log=lambda r: _log(metrics, r),
+        progress=progress,
+    )
+    _atomic_torch_save({"model": model.state_dict(), "head": head.state_dict()}, out / "vision_stage.pt")
+
+
+def minibench_record(model, processor, bench, step: int) -> dict:
+    """The ``eval`` line of ``metrics.jsonl``: MiniBench accuracy overall, per category and per question
+    family on the run's fixed subset ``bench``."""
+    from .minibench import answer_minibench
+
+    model.eval()
+    res = answer_minibench(model, processor, bench, progress=False)
+    model.train()
+    fam = {}
+    for c, f, row in zip(bench["category"], bench["family"], res["predictions"]):
+        fam.setdefault(f"{c}/{f}", []).append(row["correct"])
+    return {
+        "event": "eval",
+        "step": step,
+        "accuracy": res["overall"]["accuracy"],
+        **{f"acc/{k}": v["accuracy"] for k, v in res["categories"].items()},
+        **{f"family/{k}": float(np.mean(v)) for k, v in sorted(fam.items())},
+    }
+
+
+def batch_indices(pools, step: int, n_items: int, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+    """The items of step ``step``: drawn from the curriculum phase it falls in (``phase_pools``), with
+    that phase's weights, or uniformly from every item once the curriculum has ended."""
+    pool, probs = next((pl for until, pl in pools if step < until), (None, None))
+    if pool is None:
+        return rng.integers(n_items, size=batch_size)
+    return pool[rng.choice(len(pool), size=batch_size, p=probs)]
+
+
 def pretrain(
     config: PretrainConfig | str = "teach",
     seed: int = 0,
@@ -505,16 +638,15 @@ def pretrain(
     ``stop_at`` ends this call after that many steps in total (checkpointed), to continue later:
     a run done in pieces is identical to one done at once. ``extra_items`` (question-answer items with
     ``image`` and ``scene_seed``, e.g. ``world.continuation_items``) join the corpus; pass the same ones
-    when resuming. With ``model`` (e.g. a loaded base) the run continues that model's training. When all ``steps + tune_steps`` are done the
-    model and processor are saved to ``<run>/final`` (loadable with ``models.load``).
+    when resuming. With ``model`` (e.g. a loaded base) the run continues that model's training. When
+    all ``steps + tune_steps`` are done the model and processor are saved to ``<run>/final``
+    (loadable with ``models.load``).
     """
     import torch
     from tqdm.auto import tqdm
 
-    from .loader import load
-    from .micro import MicroConfig, build_micro, save_micro
-    from .minibench import answer_minibench
-    from .world import BENCH_SEED_OFFSET, VISION_SEED_OFFSET, render_scenes
+    from .micro import save_micro
+    from .world import render_scenes
 
     cfg = pretrain_config(config)
     out = Path(out_dir).expanduser() if out_dir else run_dir(cfg, seed)
@@ -526,11 +658,7 @@ def pretrain(
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(seed)
     if model is None:
-        if cfg.micro:
-            _, base_proc = load("micro-untrained")
-            model, processor = build_micro(base_proc.tokenizer, MicroConfig(**cfg.micro), seed)
-        else:
-            model, processor = load("micro-untrained")
+        model, processor = initial_model(cfg, seed)
     image_size = model.config.vision_config.image_size
     ckpt, vision_ckpt, metrics = out / "checkpoint.pt", out / "vision_stage.pt", out / "metrics.jsonl"
     run_stage1 = bool(cfg.vision_steps) and not ckpt.exists() and not vision_ckpt.exists()
@@ -538,34 +666,13 @@ def pretrain(
     data = QADataset(pretraining_items(cfg, scenes, image_size) + list(extra_items or ()), processor)
     bench = eval_subset(cfg.eval_items)
     pools = phase_pools(cfg, data)
-
-    vision = [p for n, p in model.named_parameters() if "vision_tower" in n]
-    other = [p for n, p in model.named_parameters() if "vision_tower" not in n]
-    opt = torch.optim.AdamW(
-        [{"params": other, "lr": cfg.lr}, {"params": vision, "lr": cfg.vision_lr}], weight_decay=cfg.weight_decay
-    )
-
-    def lr_factor(step):  # linear warm-up, then cosine decay to 10%
-        if step < cfg.warmup_steps:
-            return (step + 1) / cfg.warmup_steps
-        t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
-        return 0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(1.0, t)))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+    opt, sched, vision = optimiser(model, cfg)
     rng = np.random.default_rng(seed)
+
+    # resume from the last checkpoint, or start: stage 1 (once), then the language stage from step 0
     step = 0
     if ckpt.exists():
-        state = torch.load(ckpt, weights_only=False)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
-        step = state["step"]
-        # what was logged after this checkpoint is logged again as the run goes on: keep one copy
-        rewrite_jsonl(
-            metrics, [r for r in read_jsonl(metrics) if r["event"].startswith("vision_") or r.get("step", 0) <= step]
-        )
+        step = restore_checkpoint(ckpt, model, opt, sched, rng, metrics)
     else:
         keep_stage1 = bool(cfg.vision_steps) and not run_stage1  # stage 1 finished before an interruption
         if metrics.exists():  # a run that never checkpointed starts over (from stage 1's result if that finished)
@@ -574,68 +681,23 @@ def pretrain(
             if keep_stage1:
                 model.load_state_dict(torch.load(vision_ckpt, weights_only=False)["model"])
             else:
-                init_vision_positions(model, cfg.vision_position_init)
-                side = int(round(model.config.mm_tokens_per_image**0.5))
-                sub = cfg.vision_sub_cells
-                heldout = VisionTargets(
-                    render_scenes(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 200), image_size, labels=True), side, sub
-                )
-                if cfg.vision_scenes:
-                    seeds = range(VISION_SEED_OFFSET, VISION_SEED_OFFSET + cfg.vision_scenes)
-                    vision_scenes = render_scenes(seeds, image_size, progress, labels=True, jitter=cfg.vision_jitter)
-                else:
-                    vision_scenes = scenes
-                head = pretrain_vision(
-                    model,
-                    VisionTargets(vision_scenes, side, sub),
-                    cfg.vision_steps,
-                    cfg.vision_batch_size,
-                    cfg.vision_stage_lr,
-                    seed,
-                    heldout,
-                    eval_every=max(1, cfg.vision_steps // 4),
-                    log=lambda r: _log(metrics, r),
-                    progress=progress,
-                )
-                _atomic_torch_save({"model": model.state_dict(), "head": head.state_dict()}, vision_ckpt)
-                del vision_scenes
+                vision_stage(cfg, model, scenes, seed, out, progress)
             torch.manual_seed(seed)
         del scenes
 
-    def evaluate():
-        model.eval()
-        res = answer_minibench(model, processor, bench, progress=False)
-        model.train()
-        fam = {}
-        for c, f, row in zip(bench["category"], bench["family"], res["predictions"]):
-            fam.setdefault(f"{c}/{f}", []).append(row["correct"])
-        rec = {
-            "event": "eval",
-            "step": step,
-            "accuracy": res["overall"]["accuracy"],
-            **{f"acc/{k}": v["accuracy"] for k, v in res["categories"].items()},
-            **{f"family/{k}": float(np.mean(v)) for k, v in sorted(fam.items())},
-        }
-        _log(metrics, rec)
-        return rec
-
+    # the language stage (the tower frozen for cfg.freeze_vision_steps), then cfg.tune_steps more
     model.train()
     total = cfg.steps + cfg.tune_steps
     bar = tqdm(total=total, initial=step, desc=f"pretrain {cfg.name}", unit="step", disable=not progress)
     tokens, t0, losses = 0, time.perf_counter(), []
     if step == 0:
-        evaluate()
+        _log(metrics, minibench_record(model, processor, bench, step))
     end = total if stop_at is None else min(total, stop_at)
     while step < end:
         frozen = step < min(cfg.freeze_vision_steps, cfg.steps)
         for p in vision:
             p.requires_grad_(not frozen)
-        pool, probs = next((pl for until, pl in pools if step < until), (None, None))
-        if pool is None:
-            idx = rng.integers(len(data), size=cfg.batch_size)
-        else:
-            idx = pool[rng.choice(len(pool), size=cfg.batch_size, p=probs)]
-        batch = data.batch(idx)
+        batch = data.batch(batch_indices(pools, step, len(data), cfg.batch_size, rng))
         loss = model(**batch).loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -647,33 +709,23 @@ def pretrain(
         losses.append(float(loss.detach()))
         bar.update(1)
         if step % cfg.log_every == 0 or step == total:
-            dt = time.perf_counter() - t0
             rec = {
                 "event": "train",
                 "step": step,
                 "loss": float(np.mean(losses)),
                 "lr": sched.get_last_lr()[0],
-                "tokens_per_s": tokens / dt,
+                "tokens_per_s": tokens / (time.perf_counter() - t0),
                 "vision_frozen": frozen,
             }
             _log(metrics, rec)
             bar.set_postfix(loss=f"{rec['loss']:.3f}", tok_s=f"{rec['tokens_per_s']:.0f}")
             tokens, t0, losses = 0, time.perf_counter(), []
         if step % cfg.eval_every == 0 or step in (cfg.steps, total):
-            rec = evaluate()
+            rec = minibench_record(model, processor, bench, step)
+            _log(metrics, rec)
             bar.set_postfix(acc=f"{rec['accuracy']:.3f}")
         if step % cfg.checkpoint_every == 0 or step == end:
-            _atomic_torch_save(
-                {
-                    "model": model.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(),
-                    "step": step,
-                    "rng": rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state(),
-                },
-                ckpt,
-            )
+            save_checkpoint(ckpt, model, opt, sched, step, rng)
     bar.close()
     if step < total:
         return out

@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import os
 import re
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -245,55 +245,40 @@ def _trainer_class(model_loss: bool = True, length_column: str | None = None):
     return VLM2VLASFTTrainer
 
 
-def build_trainer(
-    base="micro",
-    data=None,
-    method: str = "lora",
-    representation: str = "language",
-    preset: str | TrainConfig = "teach",
-    seed: int = 0,
-    out_dir: str | os.PathLike | None = None,
-    lr: float | None = None,
-    codec: TokenActionCodec | None = None,
-    progress: bool = True,
-    eval_every: int | None = None,
-    stop_at: int | None = None,
-) -> dict:
-    """Set up a fine-tuning run (``finetune`` runs it): the run folder, the rows, TRL's ``SFTTrainer``.
+@dataclass
+class TrainingJob:
+    """A fine-tuning run set up by ``build_trainer``, for ``finetune`` to run.
 
-    Args:
-        base: a model name or folder for ``models.load`` (``micro``, ``smollm2-135m``, a Gemma-3 folder).
-        data: D_lan: ``AnnotatedTrajectory`` objects or a folder written by ``relabel``.
-        method: 'lora' (PEFT, language model projections) or 'full' (every parameter).
-        representation: 'language' (actions as text) or 'tokens' (digits -> ``codec``; default the
-            paper's table for Gemma-3, else the base model's ten least likely tokens).
-        preset: a ``PRESETS`` name or a ``TrainConfig``.
-        lr: overrides the preset's learning rate (e.g. the one ``sweep_lr`` picked).
-        stop_at: end this call after that many optimiser steps (checkpointed), to continue later.
+    Attributes:
+        out: the run folder.
+        done: True when the folder holds a finished run (then nothing else is set).
+        trainer: TRL's ``SFTTrainer`` on the training rows.
+        processor, codec: the base's processor; the token codec (None for actions as language).
+        total: the run's optimiser steps.
+        checkpoint: ``(step, folder)`` of the last complete checkpoint, to resume from (or None).
+        val_rows: the validation trajectories' SFT rows.
+        quality: ``quality(step)`` scores held-out action chunks and appends them to ``metrics``.
+        metrics: the run's ``metrics.jsonl``.
+        method: 'lora' or 'full'.
     """
-    import torch
-    from transformers import TrainerCallback
-    from trl import SFTConfig
 
-    from ..data.sft import build_examples
-    from ..models.loader import load
+    out: Path
+    done: bool = False
+    trainer: object = None
+    processor: object = None
+    codec: TokenActionCodec | None = None
+    total: int = 0
+    checkpoint: tuple[int, Path] | None = None
+    val_rows: list = field(default_factory=list)
+    quality: object = None
+    metrics: Path | None = None
+    method: str = "lora"
 
-    if method not in METHODS:
-        raise UnknownName(f"method must be one of {METHODS}, got {method!r}")
-    if representation not in REPRESENTATIONS:
-        raise UnknownName(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
-    if data is None:
-        raise UserInputError("finetune needs D_lan data (AnnotatedTrajectory objects or a relabel folder)")
-    cfg = train_config(preset)
-    if eval_every is not None:
-        cfg = replace(cfg, eval_every=eval_every)
-    lr = lr if lr is not None else (cfg.lr if cfg.lr is not None else cfg.default_lr[method])
-    out = Path(out_dir) if out_dir is not None else run_dir(base, method, representation, cfg, seed)
-    out.mkdir(parents=True, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+
+def run_identity(cfg: TrainConfig, base, method: str, representation: str, lr: float, seed: int) -> dict:
+    """What defines a run: every setting, the base's name, the method, representation, rate and seed."""
     base_name = str(base) if isinstance(base, (str, os.PathLike)) else getattr(base[0].config, "_name_or_path", "model")
-    identity = {
+    return {
         **asdict(cfg),
         "base": base_name,
         "method": method,
@@ -301,6 +286,14 @@ def build_trainer(
         "lr": lr,
         "seed": seed,
     }
+
+
+def check_run_folder(out: Path, identity: dict) -> dict | None:
+    """The ``config.json`` a run folder already holds (None for a new folder).
+
+    Raises:
+        SettingsMismatch: the folder holds a run with other settings.
+    """
     old = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
     if old is not None:
         changed = sorted(
@@ -310,76 +303,60 @@ def build_trainer(
             raise SettingsMismatch(
                 f"{out} holds a run with other settings ({', '.join(changed)}); pass another out_dir or delete it"
             )
-        if (out / "DONE").exists():
-            return {"done": True, "out": out}  # finished: nothing to do
-    model, processor = load(base) if isinstance(base, (str, os.PathLike)) else base
-    train_dlan, val_dlan = split_dlan(data, cfg.val_fraction, seed)
-    writer = main_process()
-    if representation == "tokens":
-        saved = out / "codec.json"
-        codec = codec or (
-            TokenActionCodec.from_json(saved.read_text()) if saved.exists() else default_codec(model, processor)
-        )
-        if writer:
-            atomic_write_text(saved, codec.to_json())
-    else:
-        codec = None
-    kw = dict(representation=representation, codec=codec, kinds=cfg.kinds, action_prompt=cfg.action_prompt, seed=seed)
-    train_rows = repeat_kinds(build_examples(train_dlan, **kw), cfg.kind_repeats)
-    val_rows = build_examples(val_dlan, **kw)
-    eval_rows = [r for r in val_rows if r["kind"] in ("action", "reactive")][: cfg.eval_actions]
-    record = {
-        **identity,
-        "n_train_rows": len(train_rows),
-        "n_val_rows": len(val_rows),
-        "processes": int(os.environ.get("WORLD_SIZE", "1")),
-        "train_trajectories": [t.trajectory_id for t in train_dlan],
-        "val_trajectories": [t.trajectory_id for t in val_dlan],
-    }
-    if old is not None and old.get("train_trajectories", record["train_trajectories"]) != record["train_trajectories"]:
-        raise SettingsMismatch(f"{out} holds a run on other D_lan trajectories; pass another out_dir or delete it")
+    return old
+
+
+def run_codec(representation: str, codec, out: Path, model, processor, writer: bool) -> TokenActionCodec | None:
+    """The token codec of a run on token actions: the one given, the one the folder saved, or the base's
+    default (``default_codec``), saved to ``codec.json``; None for actions as language."""
+    if representation != "tokens":
+        return None
+    saved = out / "codec.json"
+    codec = codec or (
+        TokenActionCodec.from_json(saved.read_text()) if saved.exists() else default_codec(model, processor)
+    )
     if writer:
-        atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
-    metrics = out / "metrics.jsonl"
-    trainer_dir = out / "trainer"
+        atomic_write_text(saved, codec.to_json())
+    return codec
 
-    peft_config = None
-    if method == "lora":
-        from peft import LoraConfig
 
-        extra = {}
-        if cfg.new_token_rows:
-            extra["trainable_token_indices"] = record["new_token_ids"] = new_token_ids(processor, train_rows + val_rows)
-            if writer:
-                atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
-        peft_config = LoraConfig(
-            r=cfg.lora_r,
-            lora_alpha=cfg.lora_alpha,
-            lora_dropout=cfg.lora_dropout,
-            target_modules=lora_target_regex(model),
-            task_type="CAUSAL_LM",
-            bias="none",
-            **extra,
+def lora_config(cfg: TrainConfig, model, trainable_token_indices: list[int] | None = None):
+    """PEFT's ``LoraConfig`` of App. E: rank ``cfg.lora_r``, alpha ``cfg.lora_alpha``, on the language
+    model's projections only (``lora_target_regex``); ``trainable_token_indices`` also trains those
+    embedding rows (``TrainConfig.new_token_rows``)."""
+    from peft import LoraConfig
+
+    extra = {"trainable_token_indices": trainable_token_indices} if trainable_token_indices is not None else {}
+    return LoraConfig(
+        r=cfg.lora_r,
+        lora_alpha=cfg.lora_alpha,
+        lora_dropout=cfg.lora_dropout,
+        target_modules=lora_target_regex(model),
+        task_type="CAUSAL_LM",
+        bias="none",
+        **extra,
+    )
+
+
+def gradient_accumulation(cfg: TrainConfig, world: int = 1) -> int:
+    """Accumulation steps that keep the effective batch (App. E: 8) over ``world`` processes."""
+    if not cfg.effective_batch:
+        return cfg.grad_accum
+    if cfg.effective_batch % (cfg.batch_size * world):
+        raise ValueError(
+            f"effective batch {cfg.effective_batch} is not a multiple of {cfg.batch_size} per device x {world} devices"
         )
-    elif cfg.new_token_rows:
-        raise UserInputError("new_token_rows applies to LoRA; full fine-tuning trains every embedding row already")
+    return cfg.effective_batch // (cfg.batch_size * world)
+
+
+def sft_config(cfg: TrainConfig, trainer_dir: Path, lr: float, accum: int, total: int, seed: int, progress: bool):
+    """TRL's ``SFTConfig`` of a run: loss on the completion only, bf16 on a GPU, checkpoints every
+    ``cfg.save_steps`` (or at the end), no evaluation during training (``metrics.jsonl`` has it)."""
+    import torch
+    from trl import SFTConfig
+
     cuda = torch.cuda.is_available()
-    world = int(os.environ.get("WORLD_SIZE", "1"))  # set by accelerate launch / torchrun
-    accum = cfg.grad_accum
-    if cfg.effective_batch:
-        if cfg.effective_batch % (cfg.batch_size * world):
-            raise ValueError(
-                f"effective batch {cfg.effective_batch} is not a multiple of {cfg.batch_size} per device x {world} devices"
-            )
-        accum = cfg.effective_batch // (cfg.batch_size * world)
-    steps_per_epoch = max(1, int(np.ceil(len(train_rows) / (cfg.batch_size * accum * world))))
-    total = cfg.max_steps if cfg.max_steps > 0 else int(np.ceil(cfg.epochs * steps_per_epoch))
-    checkpoint = complete_checkpoint(trainer_dir)
-    if checkpoint is None:
-        metrics.unlink(missing_ok=True)
-    else:
-        _resumed_metrics(metrics, checkpoint[0], total)
-    args = SFTConfig(
+    return SFTConfig(
         output_dir=str(trainer_dir),
         per_device_train_batch_size=cfg.batch_size,
         per_device_eval_batch_size=cfg.batch_size,
@@ -408,21 +385,49 @@ def build_trainer(
         save_only_model=False,
         train_sampling_strategy="group_by_length" if cfg.group_by_length else "random",
     )
-    quality_every = cfg.eval_every
+
+
+def run_rows(cfg: TrainConfig, train_dlan, val_dlan, representation: str, codec, seed: int) -> tuple[list, list]:
+    """The SFT rows (Eq. 1 and App. A.2's augmentations, ``cfg.kinds``) of the training trajectories,
+    each kind repeated as ``cfg.kind_repeats`` says, and of the validation trajectories."""
+    from ..data.sft import build_examples
+
+    kw = dict(representation=representation, codec=codec, kinds=cfg.kinds, action_prompt=cfg.action_prompt, seed=seed)
+    return repeat_kinds(build_examples(train_dlan, **kw), cfg.kind_repeats), build_examples(val_dlan, **kw)
+
+
+def run_record(identity: dict, train_rows, val_rows, train_dlan, val_dlan) -> dict:
+    """A run's ``config.json``: its identity, how many rows it trains and validates on, the number of
+    processes, and which trajectories went to training and to validation."""
+    return {
+        **identity,
+        "n_train_rows": len(train_rows),
+        "n_val_rows": len(val_rows),
+        "processes": int(os.environ.get("WORLD_SIZE", "1")),
+        "train_trajectories": [t.trajectory_id for t in train_dlan],
+        "val_trajectories": [t.trajectory_id for t in val_dlan],
+    }
+
+
+def run_schedule(cfg: TrainConfig, n_rows: int, world: int = 1) -> tuple[int, int]:
+    """``(gradient accumulation steps, optimiser steps)`` of a run on ``n_rows`` rows over ``world``
+    processes: ``cfg.max_steps``, or ``cfg.epochs`` epochs of effective batches."""
+    accum = gradient_accumulation(cfg, world)
+    steps_per_epoch = max(1, int(np.ceil(n_rows / (cfg.batch_size * accum * world))))
+    return accum, cfg.max_steps if cfg.max_steps > 0 else int(np.ceil(cfg.epochs * steps_per_epoch))
+
+
+def run_recorder(metrics: Path, trainer_dir: Path, total: int, stop_at: int | None, quality_every: int, quality):
+    """The trainer callback of a run: each log line to ``metrics``, a ``COMPLETE`` mark in every
+    checkpoint once it is whole, action quality every ``quality_every`` steps, and a stop (with a
+    checkpoint) at ``stop_at``."""
+    from transformers import TrainerCallback
 
     class Record(TrainerCallback):
         def on_log(self, a, state, control, logs=None, **k):
-            if (
-                logs and "train_runtime" not in logs and state.is_world_process_zero
-            ):  # the summary is the train_output record
-                append_jsonl(
-                    metrics,
-                    {
-                        "event": "log",
-                        "step": state.global_step,
-                        **{k2: v for k2, v in logs.items() if isinstance(v, (int, float))},
-                    },
-                )
+            if logs and "train_runtime" not in logs and state.is_world_process_zero:  # the summary: train_output
+                record = {k2: v for k2, v in logs.items() if isinstance(v, (int, float))}
+                append_jsonl(metrics, {"event": "log", "step": state.global_step, **record})
 
         def on_save(self, a, state, control, **k):  # the trainer has written the whole checkpoint
             folder = trainer_dir / f"checkpoint-{state.global_step}"
@@ -434,7 +439,104 @@ def build_trainer(
                 control.should_save = True
                 control.should_training_stop = True
             if quality_every and state.global_step % quality_every == 0 and state.global_step < total:
-                _quality(state.global_step)
+                quality(state.global_step)
+
+    return Record()
+
+
+def build_trainer(
+    base="micro",
+    data=None,
+    method: str = "lora",
+    representation: str = "language",
+    preset: str | TrainConfig = "teach",
+    seed: int = 0,
+    out_dir: str | os.PathLike | None = None,
+    lr: float | None = None,
+    codec: TokenActionCodec | None = None,
+    progress: bool = True,
+    eval_every: int | None = None,
+    stop_at: int | None = None,
+) -> TrainingJob:
+    """Set up a fine-tuning run (``finetune`` runs it): the run folder, the rows, TRL's ``SFTTrainer``.
+
+    Args:
+        base: a model name or folder for ``models.load`` (``micro``, ``smollm2-135m``, a Gemma-3 folder).
+        data: D_lan: ``AnnotatedTrajectory`` objects or a folder written by ``relabel``.
+        method: 'lora' (PEFT, language model projections) or 'full' (every parameter).
+        representation: 'language' (actions as text) or 'tokens' (digits -> ``codec``; default the
+            paper's table for Gemma-3, else the base model's ten least likely tokens).
+        preset: a ``PRESETS`` name or a ``TrainConfig``.
+        lr: overrides the preset's learning rate (e.g. the one ``sweep_lr`` picked).
+        stop_at: end this call after that many optimiser steps (checkpointed), to continue later.
+    """
+    import torch
+
+    from ..models.loader import load
+
+    if method not in METHODS:
+        raise UnknownName(f"method must be one of {METHODS}, got {method!r}")
+    if representation not in REPRESENTATIONS:
+        raise UnknownName(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
+    if data is None:
+        raise UserInputError("finetune needs D_lan data (AnnotatedTrajectory objects or a relabel folder)")
+    cfg = train_config(preset)
+    if eval_every is not None:
+        cfg = replace(cfg, eval_every=eval_every)
+    lr = lr if lr is not None else (cfg.lr if cfg.lr is not None else cfg.default_lr[method])
+    out = Path(out_dir) if out_dir is not None else run_dir(base, method, representation, cfg, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    identity = run_identity(cfg, base, method, representation, lr, seed)
+    old = check_run_folder(out, identity)
+    if old is not None and (out / "DONE").exists():
+        return TrainingJob(out, done=True)  # finished: nothing to do
+
+    # the rows (Eq. 1 and App. A.2's augmentations) of the training and validation trajectories
+    model, processor = load(base) if isinstance(base, (str, os.PathLike)) else base
+    train_dlan, val_dlan = split_dlan(data, cfg.val_fraction, seed)
+    writer = main_process()
+    codec = run_codec(representation, codec, out, model, processor, writer)
+    train_rows, val_rows = run_rows(cfg, train_dlan, val_dlan, representation, codec, seed)
+    eval_rows = [r for r in val_rows if r["kind"] in ("action", "reactive")][: cfg.eval_actions]
+    record = run_record(identity, train_rows, val_rows, train_dlan, val_dlan)
+    if old is not None and old.get("train_trajectories", record["train_trajectories"]) != record["train_trajectories"]:
+        raise SettingsMismatch(f"{out} holds a run on other D_lan trajectories; pass another out_dir or delete it")
+    if writer:
+        atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
+
+    # the method: LoRA's adapter (App. E), or every parameter
+    peft_config = None
+    if method == "lora":
+        new_ids = None
+        if cfg.new_token_rows:
+            new_ids = record["new_token_ids"] = new_token_ids(processor, train_rows + val_rows)
+            if writer:
+                atomic_write_text(out / "config.json", json.dumps(record, indent=1, default=list))
+        peft_config = lora_config(cfg, model, new_ids)
+    elif cfg.new_token_rows:
+        raise UserInputError("new_token_rows applies to LoRA; full fine-tuning trains every embedding row already")
+
+    # the schedule, and where an interrupted run resumes
+    accum, total = run_schedule(cfg, len(train_rows), int(os.environ.get("WORLD_SIZE", "1")))  # set by torchrun
+    metrics, trainer_dir = out / "metrics.jsonl", out / "trainer"
+    checkpoint = complete_checkpoint(trainer_dir)
+    if checkpoint is None:
+        metrics.unlink(missing_ok=True)
+    else:
+        _resumed_metrics(metrics, checkpoint[0], total)
+    args = sft_config(cfg, trainer_dir, lr, accum, total, seed, progress)
+
+    def quality(step):
+        if not writer:  # generation is local to a process: the writer's sample is the record
+            return
+        m = trainer.model
+        was = m.training
+        m.eval()
+        q = action_quality(m, processor, eval_rows, codec)
+        m.train(was)
+        append_jsonl(metrics, {"event": "actions", "step": step, **q})
 
     trainer_cls = _trainer_class(
         model_loss=not cfg.fused_loss, length_column=args.length_column_name if cfg.group_by_length else None
@@ -445,36 +547,13 @@ def build_trainer(
         train_dataset=_dataset(train_rows, processor, cfg.group_by_length),
         processing_class=processor,
         peft_config=peft_config,
-        callbacks=[Record()],
+        callbacks=[run_recorder(metrics, trainer_dir, total, stop_at, cfg.eval_every, quality)],
     )
     if not progress:  # quiet: no printed log dicts either (metrics.jsonl has them)
         from transformers.trainer_callback import PrinterCallback
 
         trainer.remove_callback(PrinterCallback)
-
-    def _quality(step):
-        if not writer:  # generation is local to a process: the writer's sample is the record
-            return
-        m = trainer.model
-        was = m.training
-        m.eval()
-        q = action_quality(m, processor, eval_rows, codec)
-        m.train(was)
-        append_jsonl(metrics, {"event": "actions", "step": step, **q})
-
-    return {
-        "done": False,
-        "out": out,
-        "trainer": trainer,
-        "processor": processor,
-        "codec": codec,
-        "total": total,
-        "checkpoint": checkpoint,
-        "val_rows": val_rows,
-        "quality": _quality,
-        "metrics": metrics,
-        "method": method,
-    }
+    return TrainingJob(out, False, trainer, processor, codec, total, checkpoint, val_rows, quality, metrics, method)
 
 
 def row_lengths(rows, processor) -> list[int]:
@@ -514,12 +593,11 @@ def finetune(
     job = build_trainer(
         base, data, method, representation, preset, seed, out_dir, lr, codec, progress, eval_every, stop_at
     )
-    out = job["out"]
-    if job["done"]:
+    out = job.out
+    if job.done:
         return out
-    trainer, metrics, processor = job["trainer"], job["metrics"], job["processor"]
-    checkpoint = job["checkpoint"]
-    if checkpoint is not None and checkpoint[0] >= job["total"]:
+    trainer, metrics, processor, checkpoint = job.trainer, job.metrics, job.processor, job.checkpoint
+    if checkpoint is not None and checkpoint[0] >= job.total:
         # killed after the last checkpoint: training is done. (Trainer.train resumed from a checkpoint
         # at max_steps trains one step more, so the weights are restored without it.)
         from transformers import TrainerState
@@ -540,16 +618,16 @@ def finetune(
                 **{k: v for k, v in train_metrics.items() if isinstance(v, (int, float))},
             },
         )
-    if trainer.state.global_step < job["total"]:
+    if trainer.state.global_step < job.total:
         return out  # stopped early (stop_at): resume with the same call
-    val_rows = job["val_rows"]
+    val_rows = job.val_rows
     grouped = trainer.args.train_sampling_strategy == "group_by_length"
     # every process evaluates (the loss is gathered across them); one records and saves
     val_loss = trainer.evaluate(_dataset(val_rows, processor, grouped))["eval_loss"] if val_rows else float("nan")
     if not writer:
         return out
     append_jsonl(metrics, {"event": "val", "step": trainer.state.global_step, "val_loss": val_loss})
-    job["quality"](trainer.state.global_step)
+    job.quality(trainer.state.global_step)
     with atomic_dir(
         out / ("adapter" if method == "lora" else "model")
     ) as final:  # a kill mid-save leaves no half model
