@@ -1,6 +1,6 @@
 # vlm2vla-lab: one-command setup, figures and tests.
 #   make figures   set up (if needed), then execute every notebook and write figures/ (PRESET=teach)
-#   make test      set up (if needed), then run the test suite (notebooks in the quick preset)
+#   make test      set up (if needed), then check the code with ruff and run the test suite (notebooks in the quick preset)
 #   make lab       set up (if needed), then open JupyterLab on notebooks/ (PRESET=quick for small runs)
 PYTHON ?= python3
 VENV   := .venv
@@ -11,7 +11,7 @@ CONSTRAINTS := requirements/constraints.txt
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: setup browser constraints figures test lab bench base-model policies clean-venv
+.PHONY: setup browser constraints figures lint test lab bench base-model policies clean-venv
 
 setup: $(STAMP)
 
@@ -52,7 +52,14 @@ figures: setup
 	@mkdir -p build/notebooks figures
 	$(BIN)/python -m vlm2vla_lab.cli figures --preset $(PRESET) --out-dir build/notebooks
 
-test: setup
+# ruff: the code formatted and linted (pyproject's [tool.ruff]: line length 120, import order), and the
+# notebooks' code free of undefined names and with sorted imports; make test fails on any of it
+lint: setup
+	$(BIN)/ruff format --check .
+	$(BIN)/ruff check .
+	$(BIN)/ruff check --select F821,I notebooks
+
+test: setup lint
 	$(BIN)/python -m pytest
 
 # The notebooks in a browser, for the explorers and the exercises; the kernel is this .venv's Python.

@@ -66,4 +66,5 @@ dependencies:
       - papermill==2.7.0
       - playwright==1.66.0
       - uv==0.13.15
+      - ruff==0.17.7
       - -e .

@@ -23,6 +23,7 @@ from vlm2vla_lab.evaluation import closed_loop, tables, tradeoff
 from vlm2vla_lab.policy.generation import GREEDY
 from vlm2vla_lab.policy.verifiers import OracleVerifier
 from vlm2vla_lab.teaching import plotting
+from vlm2vla_lab.training import recipes
 
 ROOT = Path(__file__).resolve().parent.parent
 #: shipped name -> notebook 05's table name, and how the notebook deploys it
@@ -43,7 +44,7 @@ def main(argv=None):
         "--figure", action="store_true", help="write the figure and its data under runs/retention_vs_success/"
     )
     args = ap.parse_args(argv)
-    shipped = closed_loop.shipped_policies()
+    shipped = recipes.shipped_policies()
     policies = {}
     for key, (name, kind, extra) in DEPLOYED.items():
         verifier = {"verifier": OracleVerifier()} if kind == "hierarchical" else {}

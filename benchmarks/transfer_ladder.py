@@ -21,6 +21,7 @@ import pandas as pd
 from vlm2vla_lab.evaluation import closed_loop, transfer
 from vlm2vla_lab.policy.generation import GREEDY
 from vlm2vla_lab.teaching import plotting
+from vlm2vla_lab.training import recipes
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -35,7 +36,7 @@ def main(argv=None):
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--figures", action="store_true")
     args = ap.parse_args(argv)
-    shipped = closed_loop.shipped_policies()
+    shipped = recipes.shipped_policies()
     policies = {
         "VLM2VLA (constrained)": shipped["vlm2vla"],
         "VLM2VLA-AT (constrained)": shipped["vlm2vla-at"],

@@ -354,8 +354,8 @@ def test_tradeoff_figure_puts_each_setting_where_its_data_says():
 
 def test_tradeoff_point_measures_retention_and_success_of_one_run(tmp_path):
     from vlm2vla_lab.evaluation import vqa
-    from vlm2vla_lab.evaluation.closed_loop import shipped_policies
     from vlm2vla_lab.evaluation.tradeoff import tradeoff_point
+    from vlm2vla_lab.training.recipes import shipped_policies
 
     run = shipped_policies()["vlm2vla"]
     small = vqa.load_benchmark().select(range(0, 1423, 71))  # 21 items, every category

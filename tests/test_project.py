@@ -284,3 +284,15 @@ def test_gallery_thumbnails_link_to_their_full_figure_and_wide_ones_are_wider():
             assert int(width) >= 400, (
                 f"{src} is {im.width / im.height:.1f} times as wide as high, shown {width} px wide"
             )
+
+
+def test_the_code_is_formatted_and_linted_and_make_test_checks_it():
+    """ruff format and ruff check pass (pyproject's settings), the notebooks name nothing undefined, and
+    ``make test`` runs all three before the tests, so CI fails on any of them."""
+    ruff = Path(sys.executable).parent / "ruff"
+    for args in (["format", "--check", "."], ["check", "."], ["check", "--select", "F821,I", "notebooks"]):
+        done = subprocess.run([str(ruff), *args], cwd=ROOT, capture_output=True, text=True)
+        assert done.returncode == 0, f"ruff {' '.join(args)}:\n{done.stdout[-2000:]}{done.stderr[-500:]}"
+    dry = subprocess.run(["make", "-n", "test"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    lines = [line for line in dry.splitlines() if "ruff" in line or "pytest" in line]
+    assert [("ruff" in line) for line in lines] == [True, True, True, False], lines  # ruff first, then pytest

@@ -136,8 +136,9 @@ def test_lora_language_run_is_a_standard_peft_adapter_and_resumes(tiny_base, dla
         )  # training changed it
 
     # shipped: the files a policy needs, the command that remakes it, no absolute path of this machine
-    from vlm2vla_lab.evaluation.closed_loop import resolve_policy, shipped_policies
+    from vlm2vla_lab.evaluation.closed_loop import resolve_policy
     from vlm2vla_lab.policy.policies import HierarchicalPolicy
+    from vlm2vla_lab.training.recipes import shipped_policies
 
     shipped = ship_run(whole, tmp_path / "policies" / "mine", command="make policies")
     assert sorted(p.name for p in shipped.iterdir()) == ["COMMAND", "DONE", "adapter", "config.json", "metrics.jsonl"]

@@ -6,10 +6,10 @@ import pandas as pd
 import pytest
 
 from vlm2vla_lab.evaluation import transfer
-from vlm2vla_lab.evaluation.closed_loop import shipped_policies
 from vlm2vla_lab.evaluation.tradeoff import retention_success_points
 from vlm2vla_lab.sim.tasks import MULTILINGUAL_INSTRUCTIONS
 from vlm2vla_lab.teaching import plotting
+from vlm2vla_lab.training.recipes import shipped_policies
 
 matplotlib.use("Agg")
 

@@ -300,9 +300,9 @@ def test_minibench_report_and_the_eval_vqa_command(tmp_path):
 
 def test_policy_retention_scores_the_deployed_policy_beside_its_base(bench, tmp_path, capsys):
     from vlm2vla_lab.cli import main
-    from vlm2vla_lab.evaluation.closed_loop import shipped_policies
     from vlm2vla_lab.models.loader import load
     from vlm2vla_lab.training.finetune import load_run
+    from vlm2vla_lab.training.recipes import shipped_policies
 
     run = shipped_policies()["vlm2vla"]
     small = bench.select(range(0, len(bench), 48))  # every category, 30 items
@@ -321,8 +321,8 @@ def test_policy_retention_scores_the_deployed_policy_beside_its_base(bench, tmp_
 
 
 def test_policy_retention_reuses_given_base_scores_and_merged_adapters_answer_alike(bench, monkeypatch):
-    from vlm2vla_lab.evaluation.closed_loop import shipped_policies
     from vlm2vla_lab.models.loader import load
+    from vlm2vla_lab.training.recipes import shipped_policies
 
     run = shipped_policies()["vlm2vla"]
     small = bench.select(range(0, len(bench), 48))

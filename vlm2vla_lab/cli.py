@@ -578,8 +578,8 @@ def diagnose(
     closed-loop success with oracle subtasks, oracle plans and oracle chunks swapped in."""
     import pandas as pd
 
-    from .evaluation.closed_loop import shipped_policies
     from .evaluation.diagnose import DIAGNOSTIC_SEED, policy_diagnostic
+    from .training.recipes import shipped_policies
 
     shipped = shipped_policies()
     folder = shipped.get(str(run)) or _need(run, "the run folder", "dir")

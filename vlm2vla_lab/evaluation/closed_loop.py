@@ -6,16 +6,14 @@ Rows are appended to a JSON-lines file as they finish, so an interrupted suite r
 stopped; ``workers > 1`` runs episodes in parallel processes (each policy is then given as a
 picklable factory, e.g. ``functools.partial(make_policy, 'hierarchical', run=...)``).
 
-Tables and figures from the rows: ``success_table`` (Fig. 6: success rates with 95% Wilson
-intervals and partial-credit means; the multilingual task pools its three languages),
-``decomposition_table`` (Fig. 7: App. C.3's keyword rules), ``latency_rows`` / ``latency_stats``
-(App. C.6's table per inference cycle, and the share of cycles that needed a retry),
-``language_table`` (the multilingual task per language) and ``fisher_comparisons`` (does one policy
-beat the others on a task: one-sided Fisher exact tests).
+Policies by name: ``make_policy`` builds one from a run folder, ``resolve_policy`` from a shipped
+name, and ``suite_policies`` notebook 05's whole suite. The rows' tables (Fig. 6-7, App. C.6) are in
+``evaluation.tables``.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Iterable
 from pathlib import Path
@@ -23,6 +21,7 @@ from pathlib import Path
 from ..core.errors import SettingsMismatch
 from ..core.storage import append_jsonl, read_jsonl, rewrite_jsonl
 from ..sim.tasks import TASKS, get_task
+from ..training.recipes import is_run_folder, shipped_policies
 
 TASK_NAMES = tuple(TASKS)
 #: App. C.1: 30 roll-outs per task; the multilingual task has 30 per language (90 in all).
@@ -66,22 +65,6 @@ def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
 #: OpenVLA- and ECoT-style baselines decode greedily (Sec. 4.2), by name.
 POLICY_SAMPLING = {"openvla-style": "greedy", "ecot-style": "greedy"}
 
-#: Where the shipped, evaluated policies live (one fine-tuning run folder each).
-SHIPPED_POLICIES = Path(__file__).resolve().parents[2] / "data_samples" / "policies"
-
-
-def shipped_policies(root: str | os.PathLike | None = None) -> dict[str, Path]:
-    """name -> run folder of every shipped policy under ``root`` (default ``SHIPPED_POLICIES``)."""
-    root = Path(root) if root is not None else SHIPPED_POLICIES
-    if not root.is_dir():
-        return {}
-    return {p.name: p for p in sorted(root.iterdir()) if _is_run(p)}
-
-
-def _is_run(path: Path) -> bool:
-    """A finished fine-tuning run folder: its config and an adapter or a model."""
-    return (path / "config.json").is_file() and ((path / "adapter").is_dir() or (path / "model").is_dir())
-
 
 def policy_run(spec: str | os.PathLike, root: str | os.PathLike | None = None, extra=()) -> Path:
     """The run folder of a shipped policy's name (``shipped_policies``) or of a run folder.
@@ -93,7 +76,7 @@ def policy_run(spec: str | os.PathLike, root: str | os.PathLike | None = None, e
 
     shipped = shipped_policies(root)
     run = shipped.get(str(spec)) or Path(spec).expanduser()
-    if not _is_run(run):
+    if not is_run_folder(run):
         known = ", ".join([*extra, *shipped]) or "none shipped"
         raise UnknownName(
             f"{str(spec)!r} is neither a policy name ({known}) nor a finished fine-tuning run folder (config.json and adapter/ or model/)"
@@ -135,12 +118,55 @@ def resolve_policy(
     )
 
 
+#: Notebook 05's names for the shipped policies, in its tables and figures.
+SUITE_NAMES = {
+    "vlm2vla": "VLM2VLA (constrained)",
+    "vlm2vla-at": "VLM2VLA-AT (constrained)",
+    "openvla-style": "OpenVLA-style",
+    "ecot-style": "ECoT-style",
+    "reactive": "reactive (full FT, constrained)",
+}
+
+
+def suite_policies(runs: dict) -> tuple[dict, dict]:
+    """Notebook 05's suite: ``(constrained, unconstrained)``, each ``table name -> make_policy factory``.
+
+    ``runs`` maps each shipped name (``SUITE_NAMES``) to its run folder. The hierarchical policies ask the
+    simulator's oracle whether a subtask is done (App. C.5's verifier, swapped for the ground truth);
+    the OpenVLA- and ECoT-style baselines decode greedily (Sec. 4.2); every learned policy decodes under
+    its grammar, and VLM2VLA once more without it (its latency and retries). The expert and a random
+    policy bound the table from above and below.
+    """
+    from ..policy.generation import GREEDY
+    from ..policy.verifiers import OracleVerifier
+
+    oracle = OracleVerifier()
+
+    def hierarchical(name, **kw):
+        return functools.partial(make_policy, "hierarchical", run=str(runs[name]), verifier=oracle, **kw)
+
+    def reactive(name, **kw):
+        return functools.partial(make_policy, "reactive", run=str(runs[name]), constrained=True, **kw)
+
+    constrained = {
+        SUITE_NAMES["vlm2vla"]: hierarchical("vlm2vla", constrained=True),
+        SUITE_NAMES["vlm2vla-at"]: hierarchical("vlm2vla-at", constrained=True),
+        SUITE_NAMES["openvla-style"]: reactive("openvla-style", sampling=GREEDY),
+        SUITE_NAMES["ecot-style"]: hierarchical("ecot-style", constrained=True, sampling=GREEDY),
+        SUITE_NAMES["reactive"]: reactive("reactive"),
+        "expert": functools.partial(make_policy, "expert"),
+        "random": functools.partial(make_policy, "random"),
+    }
+    return constrained, {"VLM2VLA (unconstrained)": hierarchical("vlm2vla")}
+
+
 # --- the harness -------------------------------------------------------------------------------
 
 _WORKER_POLICIES: dict = {}
 
 
-def _policy(spec):
+def as_policy(spec):
+    """A ``Policy``: ``spec`` itself, or what its factory (e.g. ``make_policy``'s partial) makes."""
     from ..policy.policies import Policy
 
     return spec if isinstance(spec, Policy) else spec()
@@ -246,7 +272,7 @@ def _worker_run(name, spec, task, trial, seed, image_size, max_steps):
 
     torch.set_num_threads(1)
     if name not in _WORKER_POLICIES:
-        _WORKER_POLICIES[name] = _policy(spec)
+        _WORKER_POLICIES[name] = as_policy(spec)
     pol = _WORKER_POLICIES[name]
     pol.name = name
     return run_episode(pol, task, trial, seed, image_size, max_steps=max_steps)
@@ -372,7 +398,7 @@ def run_suite(
             mine = [(task, trial, s) for n, task, trial, s in todo if n == name]
             if not mine:
                 continue
-            pol = _policy(policies[name])
+            pol = as_policy(policies[name])
             pol.name = name
             for row in run_lockstep(pol, mine, image_size, max_steps, width=batch_size):
                 keep(row)
@@ -380,7 +406,7 @@ def run_suite(
         built = {}
         for name, task, trial, s in todo:
             if name not in built:
-                built[name] = _policy(policies[name])
+                built[name] = as_policy(policies[name])
                 built[name].name = name
             keep(run_episode(built[name], task, trial, s, image_size, max_steps=max_steps))
     else:

@@ -310,3 +310,27 @@ class RetentionTable:
             ]
 
         return self.scores.style.apply(css, axis=0).format(f"{{:.{self.decimals}f}}")
+
+
+def forgetting_curve(runs: dict, benchmark, base) -> "pd.DataFrame":  # noqa: F821
+    """MiniBench accuracy along fine-tuning, from the checkpoints each run saved: one row per run
+    (``variant``, its name in ``runs``), checkpoint ``step`` and ``accuracy``, starting at step 0 with
+    the ``base`` model's ``(model, processor)``."""
+    import pandas as pd
+
+    from ..training.finetune import checkpoints, load_checkpoint
+
+    base_acc = evaluate_vqa(*base, benchmark, progress=False)["overall"]["accuracy"]
+    rows = []
+    for name, run in runs.items():
+        rows.append({"variant": name, "step": 0, "accuracy": base_acc})
+        for step, ckpt in checkpoints(run):
+            model, processor = load_checkpoint(run, ckpt, merge=True)
+            rows.append(
+                {
+                    "variant": name,
+                    "step": step,
+                    "accuracy": evaluate_vqa(model, processor, benchmark, progress=False)["overall"]["accuracy"],
+                }
+            )
+    return pd.DataFrame(rows)

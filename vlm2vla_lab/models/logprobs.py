@@ -557,3 +557,31 @@ def action_examples(trajectories, annotator=None, limit: int | None = None, prom
             if limit is not None and len(out) >= limit:
                 return out
     return out
+
+
+def gap_table(scores, representations=("least_likely", "frequent", "last_ids"), n_boot: int = 2000, seed: int = 0):
+    """Fig. 3's gaps: per model (``scores``' ``model`` column), per alternative representation and per
+    measure (log-prob per token, and per sequence), the mean log-prob of the chunks as language and
+    as that representation, with paired bootstrap intervals (``logprob_gap``)."""
+    import pandas as pd
+
+    rows = []
+    for model_name, sub in scores.groupby("model", sort=False):
+        for rep in representations:
+            for column in ("logprob_per_token", "logprob_sum"):
+                g = logprob_gap(sub, "language", rep, column=column, n_boot=n_boot, seed=seed)
+                rows.append(
+                    {
+                        "model": model_name,
+                        "vs": rep,
+                        "measure": column,
+                        "language": g["mean_a"],
+                        "language_ci": g["ci_a"],
+                        "other": g["mean_b"],
+                        "other_ci": g["ci_b"],
+                        "gap": g["gap"],
+                        "gap_ci": g["ci_gap"],
+                        "n": g["n"],
+                    }
+                )
+    return pd.DataFrame(rows)

@@ -28,15 +28,11 @@ The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
    ``text_items`` extra text-only questions (``pretraining_items``), MiniBench's number questions
    left out.
 
-Why: trained end to end from scratch the model learns the text-only prior and never uses the image
-(the previous base did exactly that: 0.555 on MiniBench, the same with a blank image). The
-diagnostic ladder (``vlm2vla_lab.models.ladder``; English presence questions, 600 steps) shows where the
-time goes: a fresh language model binds a question word to the objects within 200-400 steps when
-they are listed in text (1.00) or given as clean oracle tokens (0.82), but stays near chance with
-the frozen stage-1 tower's tokens (0.51-0.56; in the full run the loss starts to fall after about
-1,000 steps) and at chance from pixels (0.51). So the binding is learnable, its speed depends on how
-cleanly the image tokens carry the objects, and it is learned alone before the other families
-compete for the same steps (a probe here found a two-family mixture delays it past 800 steps).
+Why staged: trained end to end from scratch, a model learns the text-only prior and never uses the
+image. A fresh language model binds a question word to the objects quickly when the image tokens
+carry them cleanly, and slowly from a weak tower (the diagnostic ladder, ``models.ladder``, measures
+it), so stage 1 makes the tokens clean and the curriculum teaches that binding alone first. The
+measurements behind the recipe are in docs/history.md.
 Images are rendered at the model's input size and normalised exactly as ``Gemma3ImageProcessorPil``
 does (tested), so batches are built from cached uint8 scenes without calling the processor per step.
 """

@@ -49,6 +49,7 @@ class FinetuneSettings:
     n_demos: int  #: demonstrations relabeled into D_lan (the same runs in both notebooks)
     eval_items: int | None  #: MiniBench items of notebook 04's table (None: all 1,423)
     curve_items: int  #: MiniBench items per checkpoint of the forgetting curve
+    by_hand_steps: int  #: notebook 03's training loop written out, and TRL's trainer beside it: optimiser steps
 
 
 @dataclass(frozen=True)
@@ -76,9 +77,9 @@ class KitchenTourSettings:
 
 
 _FINETUNE = {
-    "quick": FinetuneSettings(n_demos=4, eval_items=28, curve_items=14),
-    "teach": FinetuneSettings(n_demos=32, eval_items=None, curve_items=280),
-    "paper": FinetuneSettings(n_demos=400, eval_items=None, curve_items=1423),
+    "quick": FinetuneSettings(n_demos=4, eval_items=28, curve_items=14, by_hand_steps=2),
+    "teach": FinetuneSettings(n_demos=32, eval_items=None, curve_items=280, by_hand_steps=10),
+    "paper": FinetuneSettings(n_demos=400, eval_items=None, curve_items=1423, by_hand_steps=10),
 }
 
 #: notebook number -> preset -> its settings.

@@ -544,7 +544,7 @@ def build_trainer(
     trainer = trainer_cls(
         model=model,
         args=args,
-        train_dataset=_dataset(train_rows, processor, cfg.group_by_length),
+        train_dataset=sft_dataset(train_rows, processor, cfg.group_by_length),
         processing_class=processor,
         peft_config=peft_config,
         callbacks=[run_recorder(metrics, trainer_dir, total, stop_at, cfg.eval_every, quality)],
@@ -565,13 +565,41 @@ def row_lengths(rows, processor) -> list[int]:
     return [len(tok(prompt_text(r) + completion_text(r), add_special_tokens=False)["input_ids"]) for r in rows]
 
 
-def _dataset(rows, processor, grouped: bool):
+def sft_dataset(rows, processor, grouped: bool = False):
     """The trainer's dataset of SFT rows; with ``grouped``, a ``length`` column for the length-grouped
     samplers (transformers groups the evaluation batches by length too)."""
     from ..data.sft import examples_to_dataset
 
     data = examples_to_dataset(rows)
     return data.add_column("length", row_lengths(rows, processor)) if grouped else data
+
+
+def sft_collator(processor, cfg: TrainConfig | str = "teach"):
+    """The collator ``SFTTrainer`` batches these rows with: TRL's vision collator, which tokenises the
+    prompt and the completion with the chat template, processes the images, and sets the label of
+    every prompt and padding token to -100, so that the loss (Eq. 1) is on the completion only."""
+    from trl.trainer.sft_trainer import DataCollatorForVisionLanguageModeling
+
+    return DataCollatorForVisionLanguageModeling(
+        processor, max_length=train_config(cfg).max_length, completion_only_loss=True
+    )
+
+
+def label_mask_table(batch, tokenizer, row: int = 0):
+    """One row per token of a collated batch's ``row``: its id, its text, and whether the loss is on it
+    (``trained``: its label is not -100). Padding is left out."""
+    import pandas as pd
+
+    ids = batch["input_ids"][row]
+    keep = batch["attention_mask"][row].bool()
+    labels = batch["labels"][row]
+    return pd.DataFrame(
+        {
+            "token_id": ids[keep].tolist(),
+            "token": [tokenizer.decode([i]) for i in ids[keep].tolist()],
+            "trained": (labels[keep] != -100).tolist(),
+        }
+    )
 
 
 def finetune(
@@ -623,7 +651,7 @@ def finetune(
     val_rows = job.val_rows
     grouped = trainer.args.train_sampling_strategy == "group_by_length"
     # every process evaluates (the loss is gathered across them); one records and saves
-    val_loss = trainer.evaluate(_dataset(val_rows, processor, grouped))["eval_loss"] if val_rows else float("nan")
+    val_loss = trainer.evaluate(sft_dataset(val_rows, processor, grouped))["eval_loss"] if val_rows else float("nan")
     if not writer:
         return out
     append_jsonl(metrics, {"event": "val", "step": trainer.state.global_step, "val_loss": val_loss})

@@ -262,3 +262,116 @@ def ship_run(run: str | os.PathLike, out: str | os.PathLike, command: str = POLI
             conf.write_text(json.dumps(data, indent=2))
         (tmp / "COMMAND").write_text(f"{command}\n")
     return out
+
+
+#: Where the shipped, evaluated policies live (one fine-tuning run folder each).
+SHIPPED_POLICIES = Path(__file__).resolve().parents[2] / "data_samples" / "policies"
+
+
+def shipped_policies(root: str | os.PathLike | None = None) -> dict[str, Path]:
+    """name -> run folder of every shipped policy under ``root`` (default ``SHIPPED_POLICIES``)."""
+    root = Path(root) if root is not None else SHIPPED_POLICIES
+    if not root.is_dir():
+        return {}
+    return {p.name: p for p in sorted(root.iterdir()) if is_run_folder(p)}
+
+
+def is_run_folder(path: Path) -> bool:
+    """Whether ``path`` is a finished fine-tuning run folder: its config and an adapter or a model."""
+    return (path / "config.json").is_file() and ((path / "adapter").is_dir() or (path / "model").is_dir())
+
+
+def variant_table(runs: dict, best: dict):
+    """Notebook 03's two tables of ``compare_variants``' runs: the training-loss curves (``variant``,
+    ``step``, ``loss``) and one row per variant with its rate, steps, validation loss, the held-out
+    chunks' quality at the end (format-valid share, displacement error in cm, gripper accuracy) and
+    the LoRA adapter's size in MB (NaN for full fine-tuning)."""
+    import pandas as pd
+
+    from .finetune import adapter_bytes, read_run_metrics
+
+    curves, quality = [], []
+    for (method, rep), run in runs.items():
+        logs, actions = read_run_metrics(run)
+        name = VARIANTS[method, rep]
+        curves.append(logs.assign(variant=name)[["variant", "step", "loss"]])
+        done, last = json.loads((Path(run) / "DONE").read_text()), actions.iloc[-1]
+        quality.append(
+            {
+                "variant": name,
+                "lr": best[method, rep],
+                "steps": done["steps"],
+                "val_loss": done["val_loss"],
+                "format_valid": last["valid"],
+                "displacement_mae_cm": 100 * last["mae"],
+                "gripper_correct": last["gripper"],
+                "adapter_MB": adapter_bytes(run) / 1e6 if method == "lora" else float("nan"),
+            }
+        )
+    return pd.concat(curves, ignore_index=True), pd.DataFrame(quality)
+
+
+def policy_runs(
+    preset: str,
+    root: str | os.PathLike = "runs",
+    seed: int = 0,
+    n_demos: int = 4,
+    retrain: bool = False,
+    progress: bool = False,
+) -> dict[str, Path]:
+    """The run folder of each of ``POLICY_RECIPES``, as notebook 05 evaluates them: in the ``quick``
+    preset a few optimiser steps of each recipe on ``n_demos`` demonstrations (the code path, not a
+    policy); otherwise the shipped policies (``shipped_policies``), trained here from nothing under
+    ``root/policies`` when ``retrain`` or when one is not shipped (hours on a CPU, resumable)."""
+    root = Path(root)
+    shipped = shipped_policies()
+    if preset == "quick":
+        cfg = PRESETS["quick"]
+        dlan = simulated_dlan(n_demos, seed, out_dir=root / "demos_quick")
+        variants, _, _ = compare_variants(
+            "micro",
+            dlan,
+            cfg,
+            seed,
+            root=root,
+            variants=[("lora", "language"), ("lora", "tokens"), ("full", "tokens")],
+            progress=progress,
+        )
+        return {
+            "vlm2vla": variants["lora", "language"],
+            "vlm2vla-at": variants["lora", "tokens"],
+            "reactive": train_reactive("micro", dlan, cfg, seed, root=root, progress=progress),
+            "openvla-style": train_reactive(
+                "micro", dlan, cfg, seed, root=root, progress=progress, representation="tokens"
+            ),
+            "ecot-style": variants["full", "tokens"],
+        }
+    if retrain or any(name not in shipped for name in POLICY_RECIPES):
+        return {name: train_policy(name, root / "policies", progress=progress) for name in POLICY_RECIPES}
+    return {name: shipped[name] for name in POLICY_RECIPES}
+
+
+def run_summary(runs: dict):
+    """One row per run folder (name -> folder): its method, representation, learning rate, number of
+    training demonstrations, and the held-out chunks' quality at the end of training."""
+    import pandas as pd
+
+    from .finetune import read_run_metrics
+
+    rows = []
+    for name, run in runs.items():
+        config = json.loads((Path(run) / "config.json").read_text())
+        _, quality = read_run_metrics(run)
+        last = quality.iloc[-1] if len(quality) else {}
+        rows.append(
+            {
+                "policy": name,
+                "method": config["method"],
+                "representation": config["representation"],
+                "lr": config["lr"],
+                "demonstrations": len(config["train_trajectories"]),
+                **{f"held-out {k}": float(last[k]) for k in ("valid", "mae", "gripper") if k in last},
+                "run": str(run),
+            }
+        )
+    return pd.DataFrame(rows)
