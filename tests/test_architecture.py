@@ -157,3 +157,17 @@ def test_the_architecture_page_names_every_module():
 @pytest.mark.parametrize("bad", ["vlm2vla_lab.models.nowhere", "vlm2vla_lab.policy.policies.NoSuchPolicy"])
 def test_the_page_check_catches_a_wrong_name(bad):
     assert not resolves(bad)
+
+
+def test_the_old_flat_module_names_still_resolve_and_say_where_they_went():
+    import importlib
+
+    import vlm2vla_lab
+
+    for old, new in vlm2vla_lab.MOVED.items():
+        assert not (PKG / f"{old}.py").exists()
+        with pytest.warns(DeprecationWarning, match=f"vlm2vla_lab.{new}"):
+            module = getattr(vlm2vla_lab, old)
+        assert module is importlib.import_module(f"vlm2vla_lab.{new}")
+    with pytest.raises(AttributeError):
+        vlm2vla_lab.no_such_module  # noqa: B018

@@ -212,5 +212,5 @@ def test_every_module_the_docs_name_exists(page):
     """``vlm2vla_lab.a.b`` in any guide is a module of the package, or a name defined in one."""
     from test_architecture import resolves
 
-    names = sorted(set(re.findall(r"vlm2vla_lab(?:\.\w+)+", page.read_text())))
+    names = sorted(set(re.findall(r"vlm2vla_lab(?:\.\w+)+(?![\w<])", page.read_text())))
     assert [n for n in names if not resolves(n)] == []

@@ -384,3 +384,24 @@ def test_the_command_lines_in_distribution_tasks_are_the_evaluations():
         "pick_up_carrot_multilingual",
         "item_above_picture",
     }  # out of distribution by language or knowledge
+
+
+def test_notebook_05s_suite_is_the_one_its_cached_rows_were_run_with():
+    """``suite_policies`` of the shipped runs gives every policy the fingerprint its committed episode
+    rows carry (so ``make figures`` reuses them), in the tables' names and order."""
+    import json
+    from pathlib import Path
+
+    from vlm2vla_lab.evaluation.closed_loop import SUITE_NAMES, policy_fingerprint, suite_policies
+    from vlm2vla_lab.training.recipes import POLICY_RECIPES, shipped_policies
+
+    shipped = shipped_policies()
+    constrained, free = suite_policies({name: shipped[name] for name in POLICY_RECIPES})
+    assert list(constrained) == [*SUITE_NAMES.values(), "expert", "random"]
+    rows = Path(__file__).resolve().parents[1] / "figures" / "data" / "05_episodes.jsonl"
+    committed = {}
+    for line in rows.read_text().splitlines():
+        row = json.loads(line)
+        committed[row["policy"]] = row["fingerprint"]
+    for name, factory in {**constrained, **free}.items():
+        assert policy_fingerprint(factory) == committed[name], name

@@ -385,3 +385,39 @@ def test_kind_repeats_give_the_policy_stages_more_rows_and_are_part_of_the_run(t
             out_dir=tmp_path / "rep",
             progress=False,
         )
+
+
+def test_the_collator_puts_the_loss_on_the_completion_only(dlan):
+    """finetune.sft_collator is TRL's vision collator as SFTTrainer builds it: every prompt token's
+    label is -100, and the trained tokens are exactly the completion and the end of the turn."""
+    from vlm2vla_lab.data.sft import build_examples, completion_text
+    from vlm2vla_lab.models import load
+    from vlm2vla_lab.training.finetune import label_mask_table, sft_collator, sft_dataset
+
+    _, processor = load("micro-untrained")
+    rows = build_examples(dlan[:1], kinds=("action", "subtask"))
+    data = sft_dataset(rows, processor)
+    batch = sft_collator(processor, "paper")([data[0], data[1]])  # max length 1024: nothing cut
+    for r, row in enumerate(rows[:2]):
+        table = label_mask_table(batch, processor.tokenizer, r)
+        assert table.trained.any() and not table.trained.iloc[0]
+        first = int(table.trained.values.argmax())
+        assert table.trained.iloc[first:].all()  # one block at the end: the completion
+        assert "".join(table.token[table.trained]) == completion_text(row) + "<end_of_turn>\n"
+        assert (table.token == "<image_soft_token>").sum() > 0 and not table.trained[table.token == "<image_soft_token>"].any()
+
+
+def test_lora_config_is_app_e():
+    from vlm2vla_lab.models import load
+    from vlm2vla_lab.training.config import LORA_TARGETS, PRESETS
+    from vlm2vla_lab.training.finetune import gradient_accumulation, lora_config, run_schedule
+
+    model, _ = load("micro-untrained")
+    lora = lora_config(PRESETS["paper"], model)
+    assert (lora.r, lora.lora_alpha) == (16, 32)
+    assert all(t in lora.target_modules for t in LORA_TARGETS) and "language_model" in lora.target_modules
+    assert getattr(lora, "trainable_token_indices", None) is None
+    assert lora_config(PRESETS["paper"], model, [5, 7]).trainable_token_indices == [5, 7]
+    assert gradient_accumulation(PRESETS["paper"], world=4) * 4 * PRESETS["paper"].batch_size == 8
+    accum, total = run_schedule(PRESETS["paper"], n_rows=80, world=1)
+    assert accum == 8 and total == 10  # one epoch of effective batches of 8

@@ -128,6 +128,8 @@ def test_shipped_probe_table_says_what_the_readme_says():
         (READERS[4], "64 px pixels: {:.1f} cm"),
     ]:
         assert words.format(t[reader]) in readme, words.format(t[reader])
+    front = (root / "README.md").read_text()  # the README's one sentence of it
+    assert f"place the carrot {t[READERS[2]]:.1f} cm off" in front and f"within {t[READERS[4]]:.1f} cm" in front
 
 
 def test_image_tokens_normalise_as_the_processor_does():

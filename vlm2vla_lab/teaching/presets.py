@@ -156,4 +156,4 @@ def settings_table(notebook: str):
     import pandas as pd
 
     by_preset = lookup(NOTEBOOK_SETTINGS, notebook, "notebook")
-    return pd.DataFrame({p: dataclasses.asdict(by_preset[p]) for p in PRESETS}, dtype=object)
+    return pd.DataFrame({p: pd.Series(dataclasses.asdict(by_preset[p]), dtype=object) for p in PRESETS})
