@@ -35,9 +35,8 @@ TASK_CHOICES = (
     "pick_up_carrot_multilingual",
     "item_above_picture",
 )
-ID_TASKS = TASK_CHOICES[
-    1:4
-]  # the in-distribution evaluation tasks (evaluate.ID_TASKS; not imported here: it loads the simulator)
+#: the in-distribution evaluation tasks (sim.tasks.ID_TASKS; not imported here: it loads the simulator)
+ID_TASKS = TASK_CHOICES[1:4]
 #: Exceptions that mean the input, not the program, is wrong: one line, exit status 2.
 USER_ERRORS = (UserInputError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
 # typer vendors its own click: its usage errors are found through a public exception's bases
