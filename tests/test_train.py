@@ -404,7 +404,9 @@ def test_the_collator_puts_the_loss_on_the_completion_only(dlan):
         first = int(table.trained.values.argmax())
         assert table.trained.iloc[first:].all()  # one block at the end: the completion
         assert "".join(table.token[table.trained]) == completion_text(row) + "<end_of_turn>\n"
-        assert (table.token == "<image_soft_token>").sum() > 0 and not table.trained[table.token == "<image_soft_token>"].any()
+        assert (table.token == "<image_soft_token>").sum() > 0 and not table.trained[
+            table.token == "<image_soft_token>"
+        ].any()
 
 
 def test_lora_config_is_app_e():

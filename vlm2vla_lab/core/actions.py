@@ -135,7 +135,7 @@ def format_actions(chunk, decimals: int = DECIMALS) -> str:
 #: (``constrained.ActionChunkGrammar``) writes only values below it.
 MAX_DISPLACEMENT = 0.1
 #: App. A.2: the gripper value of an action, 1 open and 0 closed (continuous logs are binarised
-#: when they are read, ``data.binarise_gripper``).
+#: when they are read, ``trajectories.binarise_gripper``).
 GRIPPER_VALUES = (0.0, 1.0)
 
 _PREFIX = re.compile(r"[A-Za-z][A-Za-z0-9 _-]{0,40}:\s*")

@@ -219,7 +219,7 @@ def relabel(
 
     Args:
         trajectories: ``Trajectory`` objects, or lazy references with ``trajectory_id`` and
-            ``load()`` (e.g. ``data.bridge_folders(root)``), which are read only when needed; one
+            ``load()`` (e.g. ``trajectories.bridge_folders(root)``), which are read only when needed; one
             that fails to load is recorded as a failure.
         annotator: anything with ``annotate(trajectory) -> list[Step]`` (and optionally ``name``
             and ``settings()``).

@@ -48,7 +48,7 @@ from .annotation import AnnotatedTrajectory
 
 KINDS = ("subtask", "motion", "action", "completion", "direction")
 #: Also buildable, never part of VLM2VLA's data: ``reactive`` (o_i and L -> the step's action chunk,
-#: no subtask or plan), the training data of the reactive baseline (``policy.ReactivePolicy``).
+#: no subtask or plan), the training data of the reactive baseline (``policies.ReactivePolicy``).
 EXTRA_KINDS = ("reactive",)
 
 

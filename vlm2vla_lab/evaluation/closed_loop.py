@@ -236,10 +236,10 @@ def run_lockstep(
 ):
     """Episodes of one policy stepped together: ``jobs`` is a list of ``(task, trial, seed)``; at most
     ``width`` run at once (None: all), and a finished episode's place goes to the next job. Each
-    round, every running episode's pending generation (``policy.Policy.episode``) is gathered, the
+    round, every running episode's pending generation (``policies.Policy.episode``) is gathered, the
     requests of one kind (``GenRequest.batch_key``: the same stage, grammar and temperature) are
     generated in one batched call, and each episode is sent its text and runs on to its next request
-    (``policy.lockstep``). Yields each episode's row (as ``run_episode`` makes it) as it ends, in the
+    (``generation.lockstep``). Yields each episode's row (as ``run_episode`` makes it) as it ends, in the
     order they end.
 
     Same prompts and per-episode seeds as ``run_episode``; under greedy decoding the rows are the

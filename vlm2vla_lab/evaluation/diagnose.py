@@ -487,7 +487,7 @@ def summarise(items, episodes):
 
 def rung_policies(policy_factory, annotator=None) -> dict:
     """The closed-loop rungs: name -> a policy. ``policy_factory(**kw)`` builds the hierarchical
-    policy (``evaluate.make_policy('hierarchical', run=...)`` with its keywords bound)."""
+    policy (``closed_loop.make_policy('hierarchical', run=...)`` with its keywords bound)."""
     from ..policy.policies import ExpertPolicy
 
     subtasks = OracleSubtasks(annotator)
@@ -526,7 +526,7 @@ def policy_diagnostic(
     held-out episodes per task (episode i seeded ``seed + i``, trial i: App. C.1's layouts cycle).
 
     Args:
-        run: a fine-tuning run folder (``train.finetune``'s result) of a hierarchical policy.
+        run: a fine-tuning run folder (``finetune.finetune``'s result) of a hierarchical policy.
         tasks: evaluation task names (default: the paper's five).
         constrained, sampling: how the policy decodes (default: grammar-constrained, paper sampling);
             the verifier is the simulator's oracle, as in notebook 05.

@@ -1,4 +1,4 @@
-"""An lmms-eval model for anything ``models.load`` accepts, registered as ``vlm2vla_lab``.
+"""An lmms-eval model for anything ``loader.load`` accepts, registered as ``vlm2vla_lab``.
 
 Registration is through the entry-point group ``lmms_eval.models`` (see ``pyproject.toml``), so
 after ``pip install -e .``::

@@ -3,7 +3,7 @@
 The paper's central claim (Sec. 4.2) is that what the base VLM knows carries into control: VLM2VLA
 follows a Spanish, Mandarin or Hindi instruction it never saw in robot data, and picks the item
 above a picture only the base knows. In the mini-world that chain has five links, each measured on
-the same trials (episode i of a task seeded ``seed + i``, as ``evaluate.run_suite`` runs them):
+the same trials (episode i of a task seeded ``seed + i``, as ``closed_loop.run_suite`` runs them):
 
 1. ``base knows``: the base answers the mini-internet question the task needs, asked about the
    trial itself: 'Translate to English: recoger la zanahoria' (answer 'pick up the carrot'), or
@@ -272,11 +272,11 @@ def transfer_ladder(
         runs: policy name -> fine-tuning run folder of a hierarchical policy (e.g.
             ``{'VLM2VLA': 'data_samples/policies/vlm2vla'}``).
         trials: trials per task (x3 for the multilingual task), as the suite runs them.
-        base: the base model (``models.load``) for 'base knows'.
-        episodes: the suite's rows (``evaluate.run_suite``) holding each policy's deployed episodes
+        base: the base model (``loader.load``) for 'base knows'.
+        episodes: the suite's rows (``closed_loop.run_suite``) holding each policy's deployed episodes
             on these tasks, under the same names; None runs them here (link 5).
         closed_loop_trials: trials for the closed-loop links (default ``trials``).
-        batch_size: episodes stepped in lockstep (``evaluate.run_lockstep``).
+        batch_size: episodes stepped in lockstep (``closed_loop.run_lockstep``).
         sampling: the policies' decoding (the paper's, App. C.4); ``samplings`` maps a policy's name
             to its own (the ECoT-style baseline decodes greedily).
     Returns:

@@ -171,8 +171,8 @@ def policy_retention(
     merge: bool = False,
 ):
     """The MiniBench retention of deployed policies: ``(RetentionTable, long scores)`` with the base
-    (``base``, a ``models.load`` name) as the first row, named 'base'. ``policies`` maps a name to a
-    fine-tuning run folder (``train.load_run``).
+    (``base``, a ``loader.load`` name) as the first row, named 'base'. ``policies`` maps a name to a
+    fine-tuning run folder (``finetune.load_run``).
 
     ``base_scores``: the base's rows of ``minibench_scores`` on the same ``benchmark``, when they are
     already at hand (their model name is replaced by 'base'), so the base is not scored twice.

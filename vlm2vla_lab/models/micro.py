@@ -2,7 +2,7 @@
 tokenizer, sized so that pretraining and fine-tuning run on a CPU in minutes.
 
 ``build_micro_checkpoint`` writes the randomly initialised starting point (``micro-untrained``);
-``models.pretrain`` turns it into the base (``micro``) that ``loader.load`` finds.
+``pretrain.pretrain`` turns it into the base (``micro``) that ``loader.load`` finds.
 """
 
 from __future__ import annotations

@@ -178,7 +178,7 @@ def baselines(train_items, benchmark):
 def minibench_report(
     model_name: str = "micro", limit: int | None = None, n_train_scenes: int = 2000, progress: bool = True
 ):
-    """MiniBench accuracy of a model beside the three baselines of the base-model issue: the
+    """MiniBench accuracy of a model beside three baselines: the
     majority answer, the same model given a blank image (blind), and an untrained micro model.
     Returns a DataFrame (rows: categories and 'overall'; columns: model, blind, untrained, majority, n)."""
     import pandas as pd

@@ -1,6 +1,6 @@
 """Pretraining the micro VLM on the mini-internet (the paper's 'internet-scale pretraining', in miniature).
 
-``pretrain(config, seed)`` trains ``micro`` (or any Gemma-3-style VLM built by ``models.build_micro``)
+``pretrain(config, seed)`` trains ``micro`` (or any Gemma-3-style VLM built by ``micro.build_micro``)
 on question-answer items of ``world.corpus_items``: one user turn with the image and the question,
 the answer as the target (labels are -100 on the prompt and image tokens). The loop:
 
@@ -636,7 +636,7 @@ def pretrain(
     ``image`` and ``scene_seed``, e.g. ``world.continuation_items``) join the corpus; pass the same ones
     when resuming. With ``model`` (e.g. a loaded base) the run continues that model's training. When
     all ``steps + tune_steps`` are done the model and processor are saved to ``<run>/final``
-    (loadable with ``models.load``).
+    (loadable with ``loader.load``).
     """
     import torch
     from tqdm.auto import tqdm

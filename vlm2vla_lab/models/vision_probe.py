@@ -355,7 +355,7 @@ def vision_probe(
     progress: bool = True,
 ):
     """The probe's table: one row per (quantity, reader) with the mean Euclidean error on the held-out
-    episodes (cm), beside the grasp tolerance. ``model``: a loaded VLM or a name for ``models.load``;
+    episodes (cm), beside the grasp tolerance. ``model``: a loaded VLM or a name for ``loader.load``;
     ``reader_epochs=0`` / ``cnn_epochs=0`` leave the transformer reader / the pixel reference out;
     ``tower_epochs > 0`` adds the tower trained end to end (minutes per epoch on a CPU; Gemma-3-style
     models, micro normalisation). Returns a ``pandas.DataFrame``."""

@@ -161,7 +161,7 @@ def step_names(objects: Iterable[str] | None = None, containers: Iterable[str] |
 #: ``SubtaskListGrammar``'s default vocabulary: the rule annotator's step names (``step_names``).
 KITCHEN_STEPS = "kitchen"
 #: Bumped when a grammar's language changes, so that cached episode rows of constrained policies
-#: (``policy._ModelPolicy.fingerprint``) are run again. 2: subtask names from the step vocabulary.
+#: (``policies._ModelPolicy.fingerprint``) are run again. 2: subtask names from the step vocabulary.
 GRAMMAR_REVISION = 2
 
 
@@ -232,7 +232,7 @@ class SubtaskListGrammar(CharGrammar):
         raise ValueError(f"unknown state {state!r}")
 
     def well_formed(self, subtasks) -> bool:
-        """Whether a parsed list (``policy.parse_subtasks``) is one this grammar accepts."""
+        """Whether a parsed list (``generation.parse_subtasks``) is one this grammar accepts."""
         return bool(subtasks) and len(subtasks) <= self.max_items and self.matches(repr(list(subtasks)))
 
 

@@ -65,7 +65,7 @@ def parse_subtasks(text: str) -> list[str]:
 class GenRequest:
     """One generation a policy's episode asks for: what ``Generator.__call__`` takes. An episode
     (``Policy.episode``) yields these and is sent back the generated text, so that one episode can be
-    driven alone (``drive``) or many in lockstep, one batched call per round (``evaluate.run_suite``'s
+    driven alone (``drive``) or many in lockstep, one batched call per round (``closed_loop.run_suite``'s
     ``batch_size``). ``share_prefix``: the request may reuse the key/value cache of its images'
     prefix computed for an earlier request on the same images (the motion and action prompts of one
     cycle, ``reuse_prefix=True``); batched generation ignores it."""

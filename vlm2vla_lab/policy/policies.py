@@ -14,7 +14,7 @@ Robustness, measured rather than assumed:
   ``max_retries`` times; every retry is counted in the cycle's record; after the last one the
   policy does something safe (a zero action that keeps the gripper as it is; a subtask list of the
   instruction alone) and the rollout goes on;
-- ``constrained=True`` decodes under a grammar (``constrained.py``), so a chunk or a list always
+- ``constrained=True`` decodes under a grammar (``policy.constrained``), so a chunk or a list always
   parses;
 - ``reuse_prefix=True`` encodes the shared prefix of the motion-planning and action prompts (the
   chat header and the image tokens) once per cycle and generates both answers from a copy of its
@@ -23,14 +23,12 @@ Robustness, measured rather than assumed:
 An episode is also a generator (``Policy.episode``) that yields each generation it needs as a
 ``GenRequest`` and is sent the text back: ``drive`` runs one alone, ``lockstep`` runs many together
 and generates the requests of one kind in one batched call (``Generator.batch``);
-``evaluate.run_suite(batch_size=...)`` evaluates that way.
+``closed_loop.run_suite(batch_size=...)`` evaluates that way (``policy.generation`` has the machinery).
 
 Baselines in the same harness: ``ReactivePolicy`` (instruction and image straight to an action chunk,
 trained with full fine-tuning like OpenVLA), ``HierarchicalPolicy(representation='tokens')``
 (VLM2VLA-AT), ``ExpertPolicy`` (the scripted expert, an upper bound) and ``RandomPolicy`` (a lower
-bound). Verifiers: ``OracleVerifier`` (the simulator's ground truth), ``LLMVerifier`` (App. C.5's
-prompt and JSON answer, any backend) and ``ModelVerifier`` (the fine-tuned model answering the
-subtask-completion question it was trained on, App. A.2).
+bound). The verifiers are in ``policy.verifiers``.
 """
 
 from __future__ import annotations
@@ -144,7 +142,7 @@ class Policy:
     """The harness's interface: ``run_episode(env, obs, info, seed)`` returns an ``EpisodeLog``.
 
     A policy that generates text also offers ``episode(...)``: the same episode as a generator that
-    yields each ``GenRequest`` and is sent back its text, so that ``evaluate.run_suite`` can step many
+    yields each ``GenRequest`` and is sent back its text, so that ``closed_loop.run_suite`` can step many
     episodes in lockstep and generate for all of them in one batched call per round. The default
     ``episode`` asks for nothing and runs ``run_episode``."""
 
@@ -194,7 +192,7 @@ class _ModelPolicy(Policy):
     @functools.cached_property
     def fingerprint(self) -> str:
         """A short hash of what this policy is: its class, settings, codec, verifier and oracles (by
-        type) and the model's weights. ``evaluate.run_suite`` reuses a cached episode row only under the
+        type) and the model's weights. ``closed_loop.run_suite`` reuses a cached episode row only under the
         same one, so rows of another model under the same policy name are run again. Computed on first use."""
         import hashlib
 
@@ -282,7 +280,7 @@ class HierarchicalPolicy(_ModelPolicy):
     verifier per cycle. ``representation='tokens'`` with the run's codec is VLM2VLA-AT.
 
     Args:
-        model, processor: the fine-tuned VLM (``train.load_run``).
+        model, processor: the fine-tuned VLM (``finetune.load_run``).
         sampling: ``PAPER_SAMPLING`` (default) or ``GREEDY``; every call seeded from the episode seed.
         verifier: called after every chunk; None advances after every chunk (open loop).
         constrained: grammar-constrained decoding of the subtask list and the action chunks.
@@ -480,7 +478,7 @@ class HierarchicalPolicy(_ModelPolicy):
 class ReactivePolicy(_ModelPolicy):
     """No planning: the instruction and the image straight to an action chunk (``REACTIVE_PROMPT``),
     repeated until the episode ends; the OpenVLA-style baseline when the model was fully fine-tuned
-    on ``sft.build_examples(kinds=('reactive',))`` with actions as tokens (``train.POLICY_RECIPES``)."""
+    on ``sft.build_examples(kinds=('reactive',))`` with actions as tokens (``recipes.POLICY_RECIPES``)."""
 
     name = "reactive"
     planning = False

@@ -228,7 +228,7 @@ def plot_rates(
     ylabel: str = "full success rate",
     points: str | None = None,
 ):
-    """Grouped bars of a rate per ``x`` and ``hue`` from a summary table (``evaluate.success_table``),
+    """Grouped bars of a rate per ``x`` and ``hue`` from a summary table (``tables.success_table``),
     with its interval (Wilson, from ``low`` / ``high``) as error bars and, with ``points``, a second
     value (e.g. the partial-credit mean) as a dot on each bar."""
     import matplotlib.pyplot as plt
@@ -462,7 +462,7 @@ def plot_retention_success(
     points, x_target: float | None = 0.85, title: str = "What a policy keeps against what it does"
 ):
     """MiniBench retention (x) against closed-loop full success (y), in distribution and out of
-    distribution side by side, one point per policy (``evaluate.retention_success_points``), with the
+    distribution side by side, one point per policy (``tradeoff.retention_success_points``), with the
     success's Wilson interval; the dashed line is the 85% retention bar."""
     import matplotlib.pyplot as plt
 

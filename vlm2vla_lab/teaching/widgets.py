@@ -187,7 +187,7 @@ def logprob_explorer(model, processor, codec, prompt: str, image=None, chunk: st
 
 
 def rollout_player(row, scale: int = 4):
-    """Step through a recorded episode (``evaluate.run_episode(..., record=True)``): the frame, and
+    """Step through a recorded episode (``closed_loop.run_episode(..., record=True)``): the frame, and
     the subtask, motion plan and action the policy was executing at that frame.
 
     Returns:

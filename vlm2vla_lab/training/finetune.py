@@ -461,7 +461,7 @@ def build_trainer(
     """Set up a fine-tuning run (``finetune`` runs it): the run folder, the rows, TRL's ``SFTTrainer``.
 
     Args:
-        base: a model name or folder for ``models.load`` (``micro``, ``smollm2-135m``, a Gemma-3 folder).
+        base: a model name or folder for ``loader.load`` (``micro``, ``smollm2-135m``, a Gemma-3 folder).
         data: D_lan: ``AnnotatedTrajectory`` objects or a folder written by ``relabel``.
         method: 'lora' (PEFT, language model projections) or 'full' (every parameter).
         representation: 'language' (actions as text) or 'tokens' (digits -> ``codec``; default the
@@ -701,7 +701,7 @@ def load_run(run: str | os.PathLike, merge: bool = False):
 
 
 def merge_and_export(run: str | os.PathLike, out: str | os.PathLike) -> Path:
-    """Merge a LoRA run's adapter into its base and save a plain model folder (loadable by ``models.load``)."""
+    """Merge a LoRA run's adapter into its base and save a plain model folder (loadable by ``loader.load``)."""
     model, processor, codec = load_run(run, merge=True)
     out = Path(out)
     model.save_pretrained(str(out))

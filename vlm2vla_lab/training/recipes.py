@@ -129,7 +129,7 @@ def train_reactive(
     progress: bool = True,
     representation: str = "language",
 ) -> Path:
-    """The reactive baseline (``policy.ReactivePolicy``): full fine-tuning on the ``reactive`` rows of
+    """The reactive baseline (``policies.ReactivePolicy``): full fine-tuning on the ``reactive`` rows of
     the same D_lan (o_i and the instruction -> the step's action chunk, no subtasks or plans), one
     epoch as the preset says, at ``lr`` or, if None, the rate the same small sweep picks on these
     rows (``sweep_lr``). ``representation='tokens'`` writes the actions as least-likely tokens: the
@@ -200,7 +200,7 @@ POLICY_RECIPES = {
     "reactive": PolicyRecipe("full", "language", lr=3e-4, kinds=("reactive",), new_token_rows=False),
     # the paper's baselines (Sec. 4.2), on the same demonstrations: OpenVLA (full fine-tuning, actions
     # as least-likely tokens, reactive) and ECoT (full fine-tuning, the reasoning in language, then
-    # token actions); both decode greedily (``evaluate.POLICY_SAMPLING``)
+    # token actions); both decode greedily (``closed_loop.POLICY_SAMPLING``)
     "openvla-style": PolicyRecipe("full", "tokens", lr=3e-4, kinds=("reactive",), new_token_rows=False),
     "ecot-style": PolicyRecipe("full", "tokens", lr=3e-4, new_token_rows=False),
 }
