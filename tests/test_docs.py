@@ -85,8 +85,8 @@ def test_the_readme_python_example_gives_what_its_comments_say():
             target = lines[i - 1].split("=")[0].strip()
             assert str(env[target]) == expected
             checked += 1
-        elif "   # '" in line:  # an expression and the start of its value
-            expr, comment = line.split("   # ", 1)
+        elif "  # '" in line:  # an expression and the start of its value
+            expr, comment = line.split("  # ", 1)
             value = eval(expr.strip(), env)
             prefix = comment.strip().strip("'").removesuffix("...").rstrip(", ")
             assert str(value).startswith(prefix), (str(value)[:80], prefix)
