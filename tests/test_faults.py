@@ -54,7 +54,7 @@ def test_demos_killed_anywhere_resume_to_the_same_shards(tmp_path, clean):
 
 def test_relabel_killed_anywhere_resumes_to_the_same_d_lan(tmp_path, clean):
     kills = [
-        Kill("vlm2vla_lab.data.relabel:RuleAnnotator.annotate", nth=3),  # mid-annotation
+        Kill("vlm2vla_lab.data.annotators:RuleAnnotator.annotate", nth=3),  # mid-annotation
         Kill("datasets:Dataset.to_parquet", "shard-00000", when="during"),  # the first shard half written
         Kill(
             "vlm2vla_lab.data.relabel:append_jsonl", "synthetic_000107", when="during"
