@@ -15,16 +15,16 @@ STAGES = ("core", "data", "sim", "models", "training", "policy", "evaluation", "
 TOP = len(STAGES)  # cli, __main__ and the package's __init__ sit above every stage
 
 
-def module_name(path: Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+def module_name(path: Path, root: Path = ROOT) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def imports(path: Path) -> list[tuple[int, str, list[str]]]:
+def imports(path: Path, root: Path = ROOT) -> list[tuple[int, str, list[str]]]:
     """(line, imported module, names) of every import in ``path``, at any depth (lazy ones too),
     relative imports resolved."""
     tree = ast.parse(path.read_text(encoding="utf-8"))
-    here = module_name(path).split(".")
+    here = module_name(path, root).split(".")
     package = here if path.name == "__init__.py" else here[:-1]
     found = []
     for node in ast.walk(tree):
@@ -59,17 +59,18 @@ def test_the_package_is_made_of_the_stages_only():
     assert folders == sorted(STAGES)
 
 
-def test_no_stage_imports_a_higher_one():
+def upward_imports(paths, root: Path = ROOT) -> list[str]:
+    """'file:line (stage) imports module' for every import in ``paths`` of a higher stage's module."""
     upward = []
-    for path in MODULES:
-        mine = stage_of(module_name(path))
-        for line, target, names in imports(path):
+    for path in paths:
+        mine = stage_of(module_name(path, root))
+        for line, target, names in imports(path, root):
             if not target.startswith("vlm2vla_lab"):
                 continue
             targets = [target]
             if (
                 target == "vlm2vla_lab" or target.count(".") == 1
-            ):  # `from vlm2vla_lab.data import relabel`: the names may be modules
+            ):  # `from vlm2vla_lab.data import relabel`: names may be modules
                 targets += [
                     f"{target}.{n}"
                     for n in names
@@ -78,22 +79,27 @@ def test_no_stage_imports_a_higher_one():
             for t in targets:
                 if t != "vlm2vla_lab" and stage_of(t) > mine:
                     upward.append(
-                        f"{path.relative_to(ROOT)}:{line} ({STAGES[mine] if mine < TOP else 'top'}) imports {t}"
+                        f"{path.relative_to(root)}:{line} ({STAGES[mine] if mine < TOP else 'top'}) imports {t}"
                     )
-    assert upward == []
+    return upward
 
 
-def test_the_import_check_sees_an_upward_import(tmp_path, monkeypatch):
-    """The check itself: a data module that imported the policy stage would be caught."""
-    fake = PKG / "data" / "relabel.py"
-    source = fake.read_text(encoding="utf-8") + "\n\ndef _probe():\n    from ..policy import policies\n"
+def test_no_stage_imports_a_higher_one():
+    assert upward_imports(MODULES) == []
+
+
+def test_the_import_check_sees_an_upward_import(tmp_path):
+    """The check itself: a data module that imported the policy stage, even lazily, would be caught."""
+    source = (PKG / "data" / "relabel.py").read_text(
+        encoding="utf-8"
+    ) + "\n\ndef _probe():\n    from ..policy import policies\n"
     copy = tmp_path / "vlm2vla_lab" / "data" / "relabel.py"
     copy.parent.mkdir(parents=True)
     copy.write_text(source, encoding="utf-8")
-    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path)
-    lines = [(t, n) for _, t, n in imports(copy)]
-    assert ("vlm2vla_lab.policy", ["policies"]) in lines
-    assert stage_of("vlm2vla_lab.policy.policies") > stage_of("vlm2vla_lab.data.relabel")
+    found = upward_imports([copy], root=tmp_path)
+    line = len(source.splitlines())  # the planted import is the last line
+    where = f"vlm2vla_lab/data/relabel.py:{line} (data) imports"
+    assert found == [f"{where} vlm2vla_lab.policy", f"{where} vlm2vla_lab.policy.policies"]
 
 
 def test_no_private_name_is_imported_from_another_module():
