@@ -152,6 +152,8 @@ def load(name_or_path: str, adapter: str | os.PathLike | None = None, dtype=None
     optional PEFT adapter folder. The model is in eval mode on ``device`` (default: CPU)."""
     from transformers import AutoConfig, AutoModelForCausalLM, AutoModelForImageTextToText, AutoProcessor, AutoTokenizer
 
+    from . import conv_stem  # noqa: F401 - registers the micro's convolutional-stem tower with the Auto classes
+
     source, local = resolve(name_or_path)
     kw = {"local_files_only": _offline() or local}
     config = AutoConfig.from_pretrained(source, **kw)

@@ -113,7 +113,9 @@ class MicroConfig:
     """The micro VLM: a tiny Gemma-3 language model with a tiny SigLIP vision tower.
 
     64 px images in 8 px patches give 8 x 8 patches, average-pooled to 4 x 4 = 16 image tokens
-    (``mm_tokens_per_image`` must be a perfect square).
+    (``mm_tokens_per_image`` must be a perfect square). ``stem_channels`` (empty: SigLIP's patchify
+    layer) replaces the patch embedding with a convolutional stem of that many stride-2 3 x 3
+    convolutions (``conv_stem``; then ``patch_size`` must be 2 ** len(stem_channels)).
     """
 
     hidden_size: int = 192
@@ -131,8 +133,15 @@ class MicroConfig:
     image_size: int = 64
     patch_size: int = 8
     mm_tokens_per_image: int = 16
+    stem_channels: tuple = ()
 
     def __post_init__(self):
+        self.stem_channels = tuple(int(c) for c in self.stem_channels)
+        if self.stem_channels and self.patch_size != 2 ** len(self.stem_channels):
+            raise ValueError(
+                f"a stem of {len(self.stem_channels)} stride-2 convolutions gives {2 ** len(self.stem_channels)} px cells; "
+                f"set patch_size={2 ** len(self.stem_channels)} (got {self.patch_size})"
+            )
         side = int(round(self.mm_tokens_per_image**0.5))
         if side * side != self.mm_tokens_per_image:
             raise ValueError(f"mm_tokens_per_image must be a perfect square, got {self.mm_tokens_per_image}")
@@ -162,7 +171,7 @@ def gemma3_config(cfg: MicroConfig, tokenizer):
         eos_token_id=tokenizer.eos_token_id,
         query_pre_attn_scalar=cfg.head_dim,
     )
-    vision = SiglipVisionConfig(
+    vision_kwargs = dict(
         hidden_size=cfg.vision_hidden_size,
         intermediate_size=cfg.vision_intermediate_size,
         num_hidden_layers=cfg.vision_layers,
@@ -171,6 +180,12 @@ def gemma3_config(cfg: MicroConfig, tokenizer):
         patch_size=cfg.patch_size,
         vision_use_head=False,
     )
+    if cfg.stem_channels:
+        from .conv_stem import ConvStemSiglipVisionConfig
+
+        vision = ConvStemSiglipVisionConfig(stem_channels=list(cfg.stem_channels), **vision_kwargs)
+    else:
+        vision = SiglipVisionConfig(**vision_kwargs)
     return Gemma3Config(
         text_config=text,
         vision_config=vision,

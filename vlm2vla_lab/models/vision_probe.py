@@ -29,6 +29,8 @@ not the fine-tuning, is what an action chunk cannot get past. ``vision_probe()``
 
 from __future__ import annotations
 
+import os
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +43,11 @@ VISION_PROBE_SEED = 7000
 #: carrot with the grasp point up to 3.0 cm from its centre in every direction (5 cm along it), and
 #: the eggplant and the fish up to 2.0 cm.
 GRASP_TOLERANCE_CM = 1.5
+#: The carrot's measured capture radius (cm, ``sim.grasp.grasp_capture``): a grasp point this close lifts it.
+CAPTURE_RADIUS_CM = 3.0
+#: States whose true gripper-to-carrot offset is under this (cm) are 'near the goal': the last chunks
+#: of an approach, where a closed loop must converge.
+NEAR_GOAL_CM = 6.0
 #: The readers, in the table's order.
 READERS = (
     "mean of the training rows",
@@ -74,18 +81,28 @@ class ProbeStates:
 
 
 def random_walk_states(
-    n_episodes: int, seed: int = VISION_PROBE_SEED, steps: int = 12, image_size: int = 64, max_step: float = 0.03
+    n_episodes: int,
+    seed: int = VISION_PROBE_SEED,
+    steps: int = 12,
+    image_size: int = 64,
+    max_step: float = 0.03,
+    rendering=None,
+    progress: bool = False,
 ) -> ProbeStates:
     """States of the training task's scenes that hold a carrot: the gripper starts where the layout
     puts it and moves by uniform random steps of up to ``max_step`` m per axis (gripper open), so
-    that the probe sees it over the workspace. Deterministic in ``seed``."""
+    that the probe sees it over the workspace. Deterministic in ``seed``; the states (positions,
+    episodes) do not depend on ``image_size`` or ``rendering`` (``sim.scene.Rendering`` or its name),
+    only their images do."""
+    from tqdm.auto import tqdm
+
     from ..sim import make_env
 
-    env = make_env("training", seed=seed, image_size=image_size)
+    env = make_env("training", seed=seed, image_size=image_size, rendering=rendering)
     rng = np.random.default_rng(seed)
     images, gripper, target, episode = [], [], [], []
     try:
-        for e in range(n_episodes):
+        for e in tqdm(range(n_episodes), desc="probe states", disable=not progress):
             obs, info = env.reset(seed=seed + e)
             if "carrot" not in info["objects"]:
                 continue
@@ -442,6 +459,117 @@ def error_by_distance(
                 }
             )
     return pd.DataFrame(rows)
+
+
+def near_goal_scores(predicted: np.ndarray, truth: np.ndarray, near_cm: float = NEAR_GOAL_CM) -> dict:
+    """What decides a grasp, from held-out predictions of the gripper-to-carrot offset (cm): the mean
+    error overall and on the states nearer than ``near_cm``, and the share of those within the
+    carrot's capture radius (``CAPTURE_RADIUS_CM``)."""
+    predicted, truth = np.asarray(predicted, float), np.asarray(truth, float)
+    if predicted.shape != truth.shape:
+        raise ValueError(f"predicted {predicted.shape} and truth {truth.shape} differ in shape")
+    err, near = np.linalg.norm(predicted - truth, axis=1), np.linalg.norm(truth, axis=1) < near_cm
+    return {
+        "error_cm": float(err.mean()),
+        "near_error_cm": float(err[near].mean()) if near.any() else float("nan"),
+        "near_within_capture": float((err[near] <= CAPTURE_RADIUS_CM).mean()) if near.any() else float("nan"),
+        "near_states": int(near.sum()),
+        "test_states": len(err),
+    }
+
+
+def held_out_split(episode: np.ndarray, test_fraction: float = 0.2) -> np.ndarray:
+    """(N,) bool: True for the states of the last ``test_fraction`` of the episodes (held out whole)."""
+    episodes = np.unique(episode)
+    if len(episodes) < 2:
+        raise ValueError("the probe needs states from at least two episodes (one to fit, one to test)")
+    first_test = episodes[min(len(episodes) - 1, max(1, int(round(len(episodes) * (1 - test_fraction)))))]
+    return episode >= first_test
+
+
+#: The headroom sweep's options: (rendering name in ``sim.scene.RENDERINGS``, image size in px).
+SWEEP_OPTIONS = (
+    ("classic", 64),
+    ("shadows", 64),
+    ("classic", 96),
+    ("classic", 128),
+    ("counter", 64),
+    ("counter+shadows", 64),
+)
+
+
+def rendering_sweep(
+    options=SWEEP_OPTIONS,
+    n_episodes: int = 1500,
+    seed: int = VISION_PROBE_SEED,
+    steps: int = 12,
+    cnn_epochs: int = 15,
+    model_seeds=(0,),
+    test_fraction: float = 0.2,
+    out=None,
+    progress: bool = True,
+):
+    """The image's headroom under each rendering: the pixel CNN (``cnn_predict``) fitted on the same
+    probe states (same seeds, so the same positions) rendered as each option says, scored on the same
+    held-out episodes by ``near_goal_scores``. ``options``: (rendering, image size) pairs. One row per
+    option and model seed; with ``out`` (a CSV path) each row is appended as it is measured and rows
+    already there are not measured again, so an interrupted sweep resumes. Returns a ``pandas.DataFrame``."""
+    import pandas as pd
+
+    from ..core.storage import atomic_write_text
+
+    done = pd.read_csv(out) if out is not None and os.path.exists(out) else pd.DataFrame()
+    rows = done.to_dict("records")
+    for rendering, size in options:
+        todo = [
+            m
+            for m in model_seeds
+            if not any(
+                r["rendering"] == rendering and r["image_size"] == size and r["model_seed"] == m and r["episodes"] == n_episodes
+                for r in rows
+            )
+        ]
+        if not todo:
+            continue
+        t0 = time.perf_counter()
+        states = random_walk_states(n_episodes, seed, steps, image_size=size, rendering=rendering, progress=progress)
+        render_s = time.perf_counter() - t0
+        test = held_out_split(states.episode, test_fraction)
+        y = states.quantity(QUANTITIES[0])
+        for m in todo:
+            t0 = time.perf_counter()
+            pred = cnn_predict(states.images[~test], y[~test], states.images[test], epochs=cnn_epochs, seed=m, progress=progress)
+            rows.append(
+                {
+                    "rendering": rendering,
+                    "image_size": size,
+                    "model_seed": m,
+                    "episodes": n_episodes,
+                    "train_states": int((~test).sum()),
+                    "cnn_epochs": cnn_epochs,
+                    **near_goal_scores(pred, y[test]),
+                    "render_s": round(render_s, 1),
+                    "fit_s": round(time.perf_counter() - t0, 1),
+                }
+            )
+            if out is not None:
+                atomic_write_text(out, pd.DataFrame(rows).to_csv(index=False))
+    return pd.DataFrame(rows)
+
+
+def sweep_summary(table):
+    """The sweep's rows per option: mean and spread (standard deviation over model seeds) of the
+    near-goal error, sorted best first; the first row is the rendering to choose."""
+    g = table.groupby(["rendering", "image_size"])
+    out = g.agg(
+        error_cm=("error_cm", "mean"),
+        near_error_cm=("near_error_cm", "mean"),
+        near_error_sd=("near_error_cm", "std"),
+        near_within_capture=("near_within_capture", "mean"),
+        near_states=("near_states", "first"),
+        seeds=("model_seed", "count"),
+    )
+    return out.sort_values("near_error_cm").reset_index()
 
 
 def probe_verdict(table) -> str:

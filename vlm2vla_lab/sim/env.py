@@ -37,7 +37,9 @@ from .scene import (
     OBJECT_COLOURS,
     OBJECTS,
     WORKSPACE,
+    Rendering,
     build_scene_xml,
+    get_rendering,
     parked_position,
 )
 from .tasks import APPROACH_DISTANCE, LIFT_HEIGHT, Episode, Trial, get_task
@@ -52,13 +54,13 @@ CONTROL_SUBSTEPS = 25  # physics steps per env step (0.002 s each)
 _MODEL_CACHE = {}
 
 
-def _model():
+def _model(rendering: Rendering):
     import mujoco
 
-    if "model" not in _MODEL_CACHE:
-        xml, assets = build_scene_xml()
-        _MODEL_CACHE["model"] = mujoco.MjModel.from_xml_string(xml, assets)
-    return _MODEL_CACHE["model"]
+    if rendering not in _MODEL_CACHE:
+        xml, assets = build_scene_xml(rendering)
+        _MODEL_CACHE[rendering] = mujoco.MjModel.from_xml_string(xml, assets)
+    return _MODEL_CACHE[rendering]
 
 
 class KitchenEnv(gym.Env):
@@ -68,7 +70,9 @@ class KitchenEnv(gym.Env):
     ``gripper`` (1,) finger opening in [0, 1] (1 open). The reward of a step is the change of the
     task's (non-planning) partial-credit rubric score (App. C.1) that the step made, so the rewards of
     an episode sum to its final score; ``info['score']`` is the score so far and ``terminated`` is
-    full success. ``render_mode`` is ``'rgb_array'`` (``render()`` returns the camera image) or None. ``info``: ``instruction``,
+    full success. ``render_mode`` is ``'rgb_array'`` (``render()`` returns the camera image) or None;
+    ``rendering`` (a ``scene.Rendering`` or a name in ``scene.RENDERINGS``) sets the lighting and the
+    camera's framing (the physics is the same under every rendering). ``info``: ``instruction``,
     ``objects`` (name -> position), ``object_poses`` (name -> [x, y, z, qw, qx, qy, qz]),
     ``containers``, ``cards``, ``contacts`` (objects a finger touches now),
     ``grasped`` (name or None), ``touching_counter``, ``touching_wall``, ``episode`` (the
@@ -85,6 +89,7 @@ class KitchenEnv(gym.Env):
         max_steps: int | None = None,
         render: bool = True,
         render_mode: str | None = "rgb_array",
+        rendering: Rendering | str | None = None,
     ):
         import mujoco
 
@@ -104,7 +109,11 @@ class KitchenEnv(gym.Env):
         self.safety_filter = safety_filter
         self.max_steps = max_steps or self.task.max_steps
         self.render_images = render
-        self.model = _model()
+        try:
+            self.rendering = get_rendering(rendering)
+        except (TypeError, ValueError) as exc:
+            raise UserInputError(str(exc)) from exc
+        self.model = _model(self.rendering)
         self.data = mujoco.MjData(self.model)
         self._renderer = None
         m = self.model

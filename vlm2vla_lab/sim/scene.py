@@ -175,10 +175,77 @@ def _lookat_xyaxes(pos, target, up=(0, 0, 1)):
 #: across the counter so that +x (forward) recedes upward in the image and +y (left) goes left.
 CAMERA_POS = (-0.10, -0.30, 0.46)
 CAMERA_TARGET = (0.38, 0.0, 0.0)
+CAMERA_FOVY = 50.0
 
 
-def build_scene_xml() -> tuple[str, dict]:
-    """(MJCF text, assets) of the mini-kitchen with every object, container and card."""
+@dataclass(frozen=True)
+class Rendering:
+    """How the camera image is made: the renderer's realism and the camera's framing, which the
+    mini-world may change where the image lacks a cue a real camera image has (docs/architecture.md).
+    The scene's physics, objects and tasks are the same under every rendering.
+
+    The default is the rendering the shipped base and policies were trained on.
+    """
+
+    #: a ceiling light that casts shadows (as a room's does): the gripper's shadow on the counter is
+    #: then a cue of its height, which the image lacks without it
+    shadows: bool = False
+    #: the camera's position and the point it looks at (metres, base frame), and its vertical field of view
+    camera_pos: tuple = CAMERA_POS
+    camera_target: tuple = CAMERA_TARGET
+    fovy: float = CAMERA_FOVY
+
+    def __post_init__(self):
+        if not 5.0 <= float(self.fovy) <= 120.0:
+            raise ValueError(f"fovy must be in [5, 120] degrees, got {self.fovy!r}")
+        if np.allclose(self.camera_pos, self.camera_target):
+            raise ValueError("the camera cannot look at its own position")
+
+    @property
+    def name(self) -> str:
+        """The name in ``RENDERINGS``, or 'custom'."""
+        return next((k for k, v in RENDERINGS.items() if v == self), "custom")
+
+
+#: The renderings of the headroom sweep (``vision_probe.rendering_sweep``). 'counter' keeps the
+#: camera on the robot's right side and brings it closer and lower in field of view, so that the
+#: counter fills the frame instead of about half of it (the rest: wall, floor, counter edge).
+RENDERINGS = {
+    "classic": Rendering(),
+    "shadows": Rendering(shadows=True),
+    "counter": Rendering(camera_pos=(-0.02, -0.24, 0.40), camera_target=(0.36, 0.0, 0.02), fovy=42.0),
+    "counter+shadows": Rendering(
+        shadows=True, camera_pos=(-0.02, -0.24, 0.40), camera_target=(0.36, 0.0, 0.02), fovy=42.0
+    ),
+}
+
+
+def get_rendering(rendering) -> Rendering:
+    """A ``Rendering`` from itself, a name in ``RENDERINGS``, a dict of its fields, or None (the default)."""
+    if rendering is None:
+        return Rendering()
+    if isinstance(rendering, Rendering):
+        return rendering
+    if isinstance(rendering, str):
+        if rendering not in RENDERINGS:
+            raise ValueError(f"unknown rendering {rendering!r}; choose from {sorted(RENDERINGS)} or pass a Rendering")
+        return RENDERINGS[rendering]
+    if isinstance(rendering, dict):
+        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in rendering.items()}
+        return Rendering(**fields)
+    raise TypeError(f"rendering must be a Rendering, a name, a dict or None, got {type(rendering).__name__}")
+
+
+def build_scene_xml(rendering: Rendering | str | None = None) -> tuple[str, dict]:
+    """(MJCF text, assets) of the mini-kitchen with every object, container and card, rendered as
+    ``rendering`` says (``Rendering``; None: the default)."""
+    r = get_rendering(rendering)
+    # with shadows, the ceiling light carries more of the light (a headlight casts no visible shadow)
+    shadowsize, headlight, light = (
+        (1024, ("0.35 0.35 0.35", "0.25 0.25 0.25"), ("true", "0.75 0.75 0.75"))
+        if r.shadows
+        else (0, ("0.45 0.45 0.45", "0.5 0.5 0.5"), ("false", "0.5 0.5 0.5"))
+    )
     assets = {f"card_{i}.png": card_texture(kind, word) for i, (kind, word) in enumerate(CARDS.values())}
     tex = "\n".join(
         f'    <texture name="tex_card{i}" type="2d" file="card_{i}.png"/>\n    <material name="mat_card{i}" texture="tex_card{i}"/>'
@@ -215,9 +282,9 @@ def build_scene_xml() -> tuple[str, dict]:
   <compiler angle="degree" autolimits="true"/>
   <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="{shadowsize}" offsamples="0"/>
     <global offwidth="512" offheight="512"/>
-    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5"/>
+    <headlight ambient="{headlight[0]}" diffuse="{headlight[1]}"/>
   </visual>
   <asset>
     <texture name="tex_wood" type="2d" builtin="checker" rgb1="0.78 0.66 0.50" rgb2="0.74 0.62 0.46" width="64" height="64"/>
@@ -225,11 +292,11 @@ def build_scene_xml() -> tuple[str, dict]:
 {tex}
   </asset>
   <worldbody>
-    <light pos="0.3 0 1.2" dir="0 0 -1" castshadow="false" diffuse="0.5 0.5 0.5"/>
+    <light pos="0.3 0 1.2" dir="0 0 -1" castshadow="{light[0]}" diffuse="{light[1]}"/>
     <geom name="floor" type="plane" size="5 5 0.1" pos="0 0 -0.6" rgba="0.3 0.3 0.3 1"/>
     <geom name="counter" type="box" size="{hx} {hy} 0.02" pos="{cx} {cy} -0.02" material="mat_counter"/>
     <geom name="wall" type="box" size="0.01 {hy} 0.25" pos="{WALL_X + 0.01} {cy} 0.25" rgba="0.86 0.88 0.90 1"/>
-    <camera name="robot_right" pos="{" ".join(map(str, CAMERA_POS))}" xyaxes="{_lookat_xyaxes(CAMERA_POS, CAMERA_TARGET)}" fovy="50"/>
+    <camera name="robot_right" pos="{" ".join(map(str, r.camera_pos))}" xyaxes="{_lookat_xyaxes(r.camera_pos, r.camera_target)}" fovy="{r.fovy:g}"/>
     <body name="hand" pos="0 0 0" gravcomp="1">
       <joint name="hand_x" type="slide" axis="1 0 0" damping="40"/>
       <joint name="hand_y" type="slide" axis="0 1 0" damping="40"/>
