@@ -1,5 +1,6 @@
 """MiniBench, the mini-world's VQA benchmark: its held-out items, the built-in scorer (greedy
-answers, exact match after ``world.normalize_answer``) and the image-free baselines.
+answers, exact match after ``world.normalize_answer``, pointing answers by distance: ``world.answer_correct``)
+and the image-free baselines.
 
 ``build_minibench`` writes ``data_samples/minibench/test.parquet`` (columns ``image``, ``question``,
 ``answer``, ``category``, ``family``, ``language``, ``scene_seed``, ``id``); ``load_benchmark`` reads
@@ -15,7 +16,7 @@ from pathlib import Path
 
 from ..core.storage import atomic_path
 from .micro import REPO_ROOT
-from .world import exact_match
+from .world import answer_correct
 
 MAX_NEW_TOKENS = 16
 
@@ -25,15 +26,21 @@ def minibench_path() -> Path:
 
 
 def build_minibench(
-    out: str | os.PathLike | None = None, n_scenes: int = 120, image_size: int = 96, progress: bool = True
+    out: str | os.PathLike | None = None,
+    n_scenes: int = 120,
+    image_size: int = 96,
+    progress: bool = True,
+    pointing: bool = True,
 ) -> Path:
-    """Render MiniBench's held-out scenes and write its parquet (JPEG images keep it small)."""
+    """Render MiniBench's held-out scenes and write its parquet (JPEG images keep it small).
+    ``pointing=False`` leaves the pointing category out: the benchmark the shipped base and policies were
+    scored on (its 1,423 items are the first rows of the one with pointing, byte for byte)."""
     import datasets
     from PIL import Image
 
     from .world import minibench_items
 
-    items = minibench_items(n_scenes, image_size, progress=progress)
+    items = minibench_items(n_scenes, image_size, progress=progress, pointing=pointing)
     rows = []
     for i, it in enumerate(items):
         buf = io.BytesIO()
@@ -139,7 +146,7 @@ def answer_minibench(
                     "question": batch["question"][i],
                     "answer": batch["answer"][i],
                     "prediction": pred,
-                    "correct": bool(exact_match(pred, batch["answer"][i])),
+                    "correct": bool(answer_correct(pred, batch["answer"][i], batch["category"][i])),
                 }
             )
     return summarise_answers(rows)
@@ -167,7 +174,7 @@ def baselines(train_items, benchmark):
     for q, a, c in zip(benchmark["question"], benchmark["answer"], benchmark["category"]):
         major = by_cat[c].most_common(1)[0][0] if c in by_cat else ""
         blind = by_q[q].most_common(1)[0][0] if q in by_q else major
-        rows.append({"category": c, "majority": exact_match(major, a), "blind": exact_match(blind, a)})
+        rows.append({"category": c, "majority": answer_correct(major, a, c), "blind": answer_correct(blind, a, c)})
     df = pd.DataFrame(rows)
     table = df.groupby("category")[["majority", "blind"]].mean()
     table.loc["overall"] = df[["majority", "blind"]].mean()

@@ -91,6 +91,9 @@ class PretrainConfig:
     # 'Continue the text' items (world.continuation_items): the words of the paper's prompts that the
     # scene questions never use (0: none, as in the shipped base)
     web_items: int = 0
+    # the pointing family (world.pointing_questions: 'Point to the carrot.' -> '(0.41, 0.62)', which
+    # of two is closer to the gripper) in every question scene's items (False: none, as in the shipped base)
+    pointing: bool = False
     eval_every: int = 500
     eval_items: int = 280  # MiniBench items (every k-th, so all categories) scored at each evaluation
     checkpoint_every: int = 500
@@ -444,7 +447,7 @@ def pretraining_items(cfg: PretrainConfig, scenes, image_size: int) -> list[dict
     from .minibench import load_benchmark
     from .world import SKILL_FAMILIES, corpus_items, text_items
 
-    items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, scenes=scenes)
+    items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, scenes=scenes, pointing=cfg.pointing)
     if cfg.web_items:
         from .world import continuation_items, web_texts
 

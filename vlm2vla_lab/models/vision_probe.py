@@ -491,10 +491,10 @@ def held_out_split(episode: np.ndarray, test_fraction: float = 0.2) -> np.ndarra
 SWEEP_OPTIONS = (
     ("classic", 64),
     ("shadows", 64),
-    ("classic", 96),
-    ("classic", 128),
     ("counter", 64),
     ("counter+shadows", 64),
+    ("classic", 96),
+    ("classic", 128),
 )
 
 
@@ -525,7 +525,10 @@ def rendering_sweep(
             m
             for m in model_seeds
             if not any(
-                r["rendering"] == rendering and r["image_size"] == size and r["model_seed"] == m and r["episodes"] == n_episodes
+                r["rendering"] == rendering
+                and r["image_size"] == size
+                and r["model_seed"] == m
+                and r["episodes"] == n_episodes
                 for r in rows
             )
         ]
@@ -538,7 +541,9 @@ def rendering_sweep(
         y = states.quantity(QUANTITIES[0])
         for m in todo:
             t0 = time.perf_counter()
-            pred = cnn_predict(states.images[~test], y[~test], states.images[test], epochs=cnn_epochs, seed=m, progress=progress)
+            pred = cnn_predict(
+                states.images[~test], y[~test], states.images[test], epochs=cnn_epochs, seed=m, progress=progress
+            )
             rows.append(
                 {
                     "rendering": rendering,

@@ -12,7 +12,13 @@ pictures        which picture is on the counter; which object is above (beyond, 
 reading         the word printed on a card
 multilingual    the same about objects in Spanish, Mandarin and Hindi; instruction translation
 text            numbers and directions in text ('which is larger, 0.045 or 0.023?', '+dy is left')
+pointing        where things are in the image ('Point to the carrot.' -> '(0.41, 0.62)', image
+                coordinates in [0, 1] from the top left), which of two is closer to the gripper
 ==============  ==========================================================================
+
+Pointing answers are scored by distance (``POINT_TOLERANCE`` of the image's side), every other answer by
+exact match (``answer_correct``); pointing is the grounding data real VLMs are pretrained on
+(PaliGemma's location tokens, Molmo's PixMo-Points, Qwen2.5-VL's coordinates).
 
 Robot actions, subtask lists and motion plans are never in this corpus. MiniBench is a held-out
 split: its scene seeds come from a range the training corpus never uses.
@@ -29,7 +35,12 @@ import numpy as np
 from ..sim.scene import CARDS, CONTAINERS, OBJECT_COLOURS, OBJECTS
 from ..sim.tasks import Layout, Task, Trial
 
-CATEGORIES = ("perception", "counting", "spatial", "pictures", "reading", "multilingual", "text")
+CATEGORIES = ("perception", "counting", "spatial", "pictures", "reading", "multilingual", "text", "pointing")
+#: A pointing answer is right when it lies this close to the true point (image coordinates, [0, 1]).
+POINT_TOLERANCE = 0.05
+#: Pointing questions of a scene draw from their own stream, seeded from the scene's seed and this, so
+#: that adding them leaves every other question of a corpus or of MiniBench as it was.
+POINTING_STREAM = 7
 #: Each object's default colour (the robot tasks use it); mini-internet scenes paint each instance
 #: with one of ``OBJECT_COLOURS[name]`` at random, so that a colour question needs the image.
 COLOURS = {name: colours[0] for name, colours in OBJECT_COLOURS.items()}
@@ -129,23 +140,26 @@ class Scene:
     image: np.ndarray
     layout: Layout
     labels: np.ndarray | None = None  # per-pixel indices into sim.env.SEGMENT_CLASSES, when rendered
+    rendering: object = None  # the sim.scene.Rendering it was rendered with (None: the default)
 
 
 def render_scenes(
-    seeds, image_size: int = 96, progress: bool = False, labels: bool = False, jitter: float = 0.012
+    seeds, image_size: int = 96, progress: bool = False, labels: bool = False, jitter: float = 0.012, rendering=None
 ) -> list[Scene]:
     """Render one random scene per seed with the mini-kitchen's robot camera (and, with
     ``labels=True``, what each pixel shows: the dense targets of vision pretraining); ``jitter`` is
-    ``RandomScene``'s."""
+    ``RandomScene``'s, ``rendering`` a ``sim.scene.Rendering`` or its name."""
     from tqdm.auto import tqdm
 
     from ..sim.env import KitchenEnv
 
-    env = KitchenEnv(RandomScene(jitter), image_size=image_size)
+    env = KitchenEnv(RandomScene(jitter), image_size=image_size, rendering=rendering)
     out = []
     for s in tqdm(list(seeds), desc="rendering scenes", disable=not progress):
         obs, info = env.reset(seed=int(s))
-        out.append(Scene(int(s), obs["image"], env.trial.layout, env.render_labels() if labels else None))
+        out.append(
+            Scene(int(s), obs["image"], env.trial.layout, env.render_labels() if labels else None, env.rendering)
+        )
     env.close()
     return out
 
@@ -390,11 +404,84 @@ def exact_match(prediction: str, answer: str) -> bool:
     return normalize_answer(prediction) == normalize_answer(answer)
 
 
+_POINT = re.compile(r"^\s*\(?\s*(-?\d+(?:\.\d+)?)\s*,\s*(-?\d+(?:\.\d+)?)\s*\)?\s*\.?\s*$")
+
+
+def format_point(u: float, v: float) -> str:
+    """A pointing answer: '(0.41, 0.62)', image coordinates rounded to 2 decimals."""
+    return f"({round(float(u), 2)}, {round(float(v), 2)})"
+
+
+def parse_point(text: str) -> tuple[float, float] | None:
+    """(u, v) from a pointing answer ('(0.41, 0.62)', '0.41, 0.62'), or None when it is not one."""
+    m = _POINT.match(str(text))
+    return (float(m.group(1)), float(m.group(2))) if m else None
+
+
+def answer_correct(prediction: str, answer: str, category: str | None = None) -> bool:
+    """MiniBench's scorer: a pointing answer (``category == 'pointing'`` and the answer a point) is
+    right within ``POINT_TOLERANCE`` of the true point; any other by ``exact_match``."""
+    if category == "pointing":
+        truth = parse_point(answer)
+        if truth is not None:
+            got = parse_point(prediction)
+            return got is not None and float(np.hypot(got[0] - truth[0], got[1] - truth[1])) <= POINT_TOLERANCE + 1e-9
+    return exact_match(prediction, answer)
+
+
+def pointing_questions(scene: Scene, rng: np.random.Generator | None = None) -> list[dict]:
+    """The pointing family of a scene (its own stream by default, ``POINTING_STREAM``): 'Point to the
+    <object>.' for one object, 'Point to the gripper.', and 'Which is closer to the gripper, the <a> or
+    the <b>?' when the two differ by more than 4 cm. Points are where the camera shows them
+    (``sim.scene.project_point``): objects at their centre, the gripper at its grasp point."""
+    from ..sim.scene import project_point
+
+    lay, rendering = scene.layout, scene.rendering
+    rng = rng if rng is not None else np.random.default_rng([scene.seed, POINTING_STREAM])
+    objs = sorted(lay.objects)
+    qs = []
+
+    def point(xyz):  # None when the camera does not show it
+        u, v = project_point(xyz, rendering)
+        return format_point(u, v) if 0.0 <= u <= 1.0 and 0.0 <= v <= 1.0 else None
+
+    if objs:
+        o = objs[int(rng.integers(len(objs)))]
+        x, y = lay.objects[o]
+        if (p := point((x, y, OBJECTS[o].rest_z))) is not None:
+            qs.append(_q("pointing", f"Point to the {o}.", p, family="point"))
+    if (p := point(lay.ee_start)) is not None:
+        qs.append(_q("pointing", "Point to the gripper.", p, family="point_gripper"))
+    things = {**{o: np.array(p) for o, p in lay.objects.items()}, **{c: np.array(p) for c, p in lay.containers.items()}}
+    if len(things) > 1:
+        a, b = (sorted(things)[i] for i in rng.permutation(len(things))[:2])
+        ee = np.array(lay.ee_start[:2])
+        da, db = np.linalg.norm(things[a] - ee), np.linalg.norm(things[b] - ee)
+        if abs(da - db) > 0.04:
+            qs.append(
+                _q(
+                    "pointing",
+                    f"Which is closer to the gripper, the {a} or the {b}?",
+                    a if da < db else b,
+                    family="closer",
+                )
+            )
+    return qs
+
+
 def build_items(
-    seeds, image_size: int = 96, text_per_scene: float = 0.5, seed: int = 0, progress: bool = False, scenes=None
+    seeds,
+    image_size: int = 96,
+    text_per_scene: float = 0.5,
+    seed: int = 0,
+    progress: bool = False,
+    scenes=None,
+    pointing: bool = False,
 ) -> list[dict]:
     """Question-answer items for the given scene seeds (or already rendered ``scenes``): rows with
-    ``image`` (uint8 array), ``question``, ``answer``, ``category``, ``family``, ``language``, ``scene_seed``."""
+    ``image`` (uint8 array), ``question``, ``answer``, ``category``, ``family``, ``language``, ``scene_seed``.
+    ``pointing`` appends every scene's ``pointing_questions`` after all the other items (which stay
+    exactly as without them)."""
     scenes = scenes if scenes is not None else render_scenes(seeds, image_size, progress)
     rng = np.random.default_rng(seed)
     items = []
@@ -403,24 +490,38 @@ def build_items(
             items.append({**q, "image": sc.image, "scene_seed": sc.seed})
         for q in text_questions(rng, int(rng.random() < text_per_scene)):
             items.append({**q, "image": sc.image, "scene_seed": sc.seed})
+    if pointing:
+        items += [{**q, "image": sc.image, "scene_seed": sc.seed} for sc in scenes for q in pointing_questions(sc)]
     return items
 
 
-def minibench_items(n_scenes: int = 180, image_size: int = 96, progress: bool = False) -> list[dict]:
-    """The held-out MiniBench items: scene seeds from ``BENCH_SEED_OFFSET``, never used for pretraining."""
+def minibench_items(
+    n_scenes: int = 180, image_size: int = 96, progress: bool = False, pointing: bool = True
+) -> list[dict]:
+    """The held-out MiniBench items: scene seeds from ``BENCH_SEED_OFFSET``, never used for pretraining.
+    With ``pointing`` the pointing items come last, so the items before them are exactly those of the
+    benchmark without them (the MiniBench that the shipped policies were scored on)."""
     return build_items(
-        range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + n_scenes), image_size, seed=BENCH_SEED_OFFSET, progress=progress
+        range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + n_scenes),
+        image_size,
+        seed=BENCH_SEED_OFFSET,
+        progress=progress,
+        pointing=pointing,
     )
 
 
-def corpus_items(n_scenes: int, seed: int = 0, image_size: int = 96, progress: bool = False, scenes=None) -> list[dict]:
+def corpus_items(
+    n_scenes: int, seed: int = 0, image_size: int = 96, progress: bool = False, scenes=None, pointing: bool = False
+) -> list[dict]:
     """Pretraining items from scene seeds ``seed .. seed + n_scenes`` (must stay below ``BENCH_SEED_OFFSET``);
-    pass ``scenes`` (rendered from exactly those seeds) to reuse a rendering."""
+    pass ``scenes`` (rendered from exactly those seeds) to reuse a rendering; ``pointing`` adds the pointing family."""
     if seed + n_scenes > BENCH_SEED_OFFSET:
         raise ValueError(f"pretraining scene seeds must stay below {BENCH_SEED_OFFSET} (MiniBench's range)")
     if scenes is not None and [sc.seed for sc in scenes] != list(range(seed, seed + n_scenes)):
         raise ValueError("scenes must be rendered from the seeds seed .. seed + n_scenes")
-    return build_items(range(seed, seed + n_scenes), image_size, seed=seed, progress=progress, scenes=scenes)
+    return build_items(
+        range(seed, seed + n_scenes), image_size, seed=seed, progress=progress, scenes=scenes, pointing=pointing
+    )
 
 
 #: Text families whose question alone fixes the answer and which test a skill (comparing numbers),

@@ -236,6 +236,25 @@ def get_rendering(rendering) -> Rendering:
     raise TypeError(f"rendering must be a Rendering, a name, a dict or None, got {type(rendering).__name__}")
 
 
+def project_point(xyz, rendering=None) -> tuple[float, float]:
+    """Where a point (metres, base frame) appears in the camera image: (u, v) in [0, 1], u from the
+    left edge, v from the top (a pinhole camera at the rendering's pose with its vertical field of
+    view; the image is square). Points behind the camera raise ``ValueError``."""
+    r = get_rendering(rendering)
+    pos = np.asarray(r.camera_pos, float)
+    f = np.asarray(r.camera_target, float) - pos
+    f /= np.linalg.norm(f)
+    right = np.cross(f, (0.0, 0.0, 1.0))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, f)
+    d = np.asarray(xyz, float) - pos
+    depth = float(d @ f)
+    if depth <= 0:
+        raise ValueError(f"the point {tuple(xyz)} is behind the camera")
+    focal = 0.5 / np.tan(np.radians(r.fovy) / 2)  # in image heights
+    return 0.5 + focal * float(d @ right) / depth, 0.5 - focal * float(d @ up) / depth
+
+
 def build_scene_xml(rendering: Rendering | str | None = None) -> tuple[str, dict]:
     """(MJCF text, assets) of the mini-kitchen with every object, container and card, rendered as
     ``rendering`` says (``Rendering``; None: the default)."""

@@ -1,6 +1,6 @@
 """lmms-eval task helpers for MiniBench (copied next to the generated task YAMLs)."""
 
-from vlm2vla_lab.models.world import normalize_answer
+from vlm2vla_lab.models.world import answer_correct
 
 
 def doc_to_visual(doc):
@@ -12,8 +12,9 @@ def doc_to_text(doc, lmms_eval_specific_kwargs=None):
 
 
 def process_results(doc, results):
+    # the metric keeps its name; pointing answers are scored by distance (world.answer_correct)
     pred = results[0] if results else ""
-    return {"exact_match": float(normalize_answer(pred) == normalize_answer(doc["answer"]))}
+    return {"exact_match": float(answer_correct(pred, doc["answer"], doc.get("category")))}
 
 
 def _category(name):
@@ -30,3 +31,4 @@ process_pictures = _category("pictures")
 process_reading = _category("reading")
 process_multilingual = _category("multilingual")
 process_text = _category("text")
+process_pointing = _category("pointing")

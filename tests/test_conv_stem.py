@@ -1,0 +1,142 @@
+"""The micro's convolutional-stem tower: a transformers model that builds, saves, loads in one call,
+takes LoRA on the language model only and answers through both VQA engines; and the tower search."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vlm2vla_lab.models.conv_stem import ConvStem, ConvStemSiglipVisionConfig, ConvStemSiglipVisionModel
+from vlm2vla_lab.models.loader import load
+from vlm2vla_lab.models.micro import MicroConfig, build_micro, save_micro
+
+TINY_STEM = MicroConfig(
+    hidden_size=64,
+    intermediate_size=128,
+    head_dim=16,
+    num_hidden_layers=2,
+    vision_hidden_size=32,
+    vision_layers=1,
+    vision_intermediate_size=64,
+    stem_channels=(8, 16, 32),
+)
+
+
+@pytest.fixture(scope="module")
+def stem_dir(tmp_path_factory):
+    _, proc = load("micro-untrained")
+    model, processor = build_micro(proc.tokenizer, TINY_STEM, seed=0)
+    return save_micro(model, processor, tmp_path_factory.mktemp("stem"), TINY_STEM)
+
+
+def features(model, pixels):
+    f = model.get_image_features(pixel_values=pixels)
+    return f if torch.is_tensor(f) else f.pooler_output
+
+
+def test_the_stem_replaces_the_patchify_layer_and_keeps_the_token_grid():
+    _, proc = load("micro-untrained")
+    model, _ = build_micro(proc.tokenizer, TINY_STEM, seed=0)
+    tower = model.model.vision_tower
+    assert isinstance(tower, ConvStemSiglipVisionModel)
+    stem = tower.embeddings.patch_embedding
+    assert isinstance(stem, ConvStem)
+    # three stride-2 3x3 convolutions (with GroupNorm and GELU), then a 1x1 projection to the width
+    convs = [m for m in stem.convs if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.out_channels, c.kernel_size, c.stride) for c in convs] == [
+        (8, (3, 3), (2, 2)),
+        (16, (3, 3), (2, 2)),
+        (32, (3, 3), (2, 2)),
+    ]
+    assert stem.proj.out_channels == 32 and stem.proj.kernel_size == (1, 1)
+    pixels = torch.randn(3, 3, 64, 64)
+    # the stem's grid is the 8 x 8 the 8 px patchify layer gives, so the projector pools it to 16 tokens
+    assert stem(pixels).shape == (3, 32, 8, 8)
+    assert tower(pixel_values=pixels).last_hidden_state.shape == (3, 64, 32)
+    assert features(model, pixels).shape == (3, 16, 64)
+    # and the image really moves the tower's tokens (a stem that ignored its input would give equal rows;
+    # the projector of a fresh Gemma-3 starts at zero, so its tokens cannot show it)
+    h = tower(pixel_values=pixels).last_hidden_state
+    assert not torch.allclose(h[0], h[1])
+
+
+def test_a_stem_folder_loads_in_one_call_with_the_same_outputs(stem_dir):
+    config = json.loads((stem_dir / "config.json").read_text())
+    assert config["vision_config"]["model_type"] == "convstem_siglip_vision_model"
+    assert config["vision_config"]["stem_channels"] == [8, 16, 32]
+    _, proc = load("micro-untrained")
+    built, _ = build_micro(proc.tokenizer, TINY_STEM, seed=0)
+    loaded, processor = load(str(stem_dir))
+    assert isinstance(loaded.model.vision_tower, ConvStemSiglipVisionModel)
+    pixels = torch.randn(2, 3, 64, 64)
+    assert torch.allclose(features(built, pixels), features(loaded, pixels), atol=1e-6)
+    # transformers' own loader, once the tower is registered (importing the module registers it)
+    from transformers import AutoModelForImageTextToText
+
+    again = AutoModelForImageTextToText.from_pretrained(stem_dir, local_files_only=True)
+    assert torch.allclose(features(again, pixels), features(loaded, pixels), atol=1e-6)
+
+
+def test_lora_targets_the_language_model_only_with_a_stem_tower(stem_dir):
+    from peft import get_peft_model
+
+    from vlm2vla_lab.training.config import TrainConfig
+    from vlm2vla_lab.training.finetune import lora_config
+
+    model, _ = load(str(stem_dir))
+    peft = get_peft_model(model, lora_config(TrainConfig(), model))
+    adapted = [n for n, m in peft.named_modules() if hasattr(m, "lora_A")]
+    assert adapted and all("language_model" in n for n in adapted)
+    assert not any("vision_tower" in n for n, p in peft.named_parameters() if p.requires_grad)
+
+
+def test_both_vqa_engines_answer_alike_with_a_stem_tower(stem_dir):
+    from vlm2vla_lab.evaluation import vqa
+
+    model, processor = load(str(stem_dir))
+    items = vqa.load_benchmark().select(range(0, 60, 10))
+    a = vqa.evaluate_vqa(model, processor, items, engine="builtin", progress=False)
+    b = vqa.evaluate_vqa(model, processor, items, engine="lmms-eval")
+    assert a["overall"]["n"] == b["overall"]["n"] == 6
+    assert [p["prediction"] for p in a["predictions"]] == [p["prediction"] for p in b["predictions"]]
+
+
+def test_a_stem_needs_the_patch_size_it_gives():
+    with pytest.raises(ValueError, match="patch_size=8"):
+        MicroConfig(stem_channels=(16, 32, 64), patch_size=4)
+    with pytest.raises(ValueError, match="patch_size=4"):
+        ConvStemSiglipVisionConfig(stem_channels=[16, 32], patch_size=8)
+    with pytest.raises(ValueError, match="positive"):
+        ConvStemSiglipVisionConfig(stem_channels=[16, 0, 32])
+
+
+def test_tower_search_rows_and_summary(tmp_path):
+    from vlm2vla_lab.models.tower_search import TowerCandidate, search_summary, tower_search
+
+    tiny = TowerCandidate(
+        "tiny stem",
+        {"stem_channels": (8, 16, 32), "vision_hidden_size": 32, "vision_intermediate_size": 64, "vision_layers": 1},
+        epochs=1,
+    )
+    out = tmp_path / "search.csv"
+    table = tower_search(
+        [tiny], probe_seeds=(7000, 200_000), model_seeds=(0, 1), n_episodes=12, cnn_epochs=1, out=out, progress=False
+    )
+    assert len(table) == 2 * 2 * 2  # (CNN, tower) x probe sets x model seeds
+    assert set(table["tower"]) == {"pixel CNN", "tiny stem"}
+    assert (table["error_cm"] > 0).all() and (table["near_states"] >= 0).all()
+    # the two model seeds of one tower differ (the seed reaches the initialisation and the order)
+    runs = table[(table["tower"] == "tiny stem") & (table["probe_seed"] == 7000)]["error_cm"].to_numpy()
+    assert runs[0] != runs[1]
+    # resumable: a second call measures nothing new and returns the same rows
+    again = tower_search(
+        [tiny], probe_seeds=(7000, 200_000), model_seeds=(0, 1), n_episodes=12, cnn_epochs=1, out=out, progress=False
+    )
+    assert again["error_cm"].tolist() == table["error_cm"].tolist()
+    summary = search_summary(table).set_index("tower")
+    assert summary.loc["tiny stem", "runs"] == 4
+    mean = table[table["tower"] == "tiny stem"]["near_error_cm"].mean()
+    assert np.isclose(summary.loc["tiny stem", "near_error_cm"], mean, equal_nan=True)
+    ratio = summary.loc["tiny stem", "near_error_cm"] / summary.loc["pixel CNN", "near_error_cm"]
+    assert np.isclose(summary.loc["tiny stem", "ratio_to_cnn"], ratio, equal_nan=True)
