@@ -66,6 +66,7 @@ def main():
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--rendering", default="classic", help="a name in sim.scene.RENDERINGS")
     ap.add_argument("--cnn-epochs", type=int, default=15, help="the pixel CNN reference (0: none)")
+    ap.add_argument("--cnn-seeds", nargs="+", type=int, default=None, help="its model seeds (default: --model-seeds)")
     ap.add_argument("--out", default="runs/tower_search.csv")
     args = ap.parse_args()
 
@@ -80,6 +81,7 @@ def main():
         args.rendering,
         args.cnn_epochs,
         out=args.out,
+        cnn_seeds=args.cnn_seeds,
     )
     keep = {c.name for c in candidates} | {"pixel CNN"}
     table = table[

@@ -361,3 +361,73 @@ def test_the_cli_offers_every_pretraining_preset():
     from vlm2vla_lab.cli import PRETRAIN_PRESETS
 
     assert set(PRETRAIN_PRESETS) == set(PRESETS)  # the CLI keeps its list static so that --help stays fast
+
+
+def test_position_targets_say_where_each_object_and_the_gripper_are():
+    from vlm2vla_lab.models.world import POSITION_TARGETS, RandomScene, position_targets, render_scenes
+
+    scenes = render_scenes(range(10), 16, ee_box=RandomScene.WORKSPACE_BOX)
+    for sc in scenes:
+        pos, present = position_targets(sc)
+        assert pos.shape == (len(POSITION_TARGETS), 3) and present[-1]
+        assert set(np.array(POSITION_TARGETS)[present][:-1]) == set(sc.layout.objects)
+        for name, (x, y) in sc.layout.objects.items():
+            assert np.allclose(pos[POSITION_TARGETS.index(name), :2], (x * 100, y * 100), atol=1e-4)
+        assert np.allclose(pos[-1], np.array(sc.layout.ee_start) * 100, atol=1e-4)
+        assert not pos[~present].any()
+    # the workspace box reaches down to the counter, the question scenes' box does not
+    low = [sc.layout.ee_start[2] for sc in render_scenes(range(40), 16, ee_box=RandomScene.WORKSPACE_BOX)]
+    assert min(low) < 0.05 <= min(sc.layout.ee_start[2] for sc in render_scenes(range(40), 16))
+
+
+def test_stage_one_with_position_targets_learns_where_things_are():
+    from vlm2vla_lab.models.micro import MicroConfig, build_micro
+    from vlm2vla_lab.models.pretrain import VisionTargets, position_metrics, pretrain_vision
+    from vlm2vla_lab.models.world import BENCH_SEED_OFFSET, RandomScene, render_scenes
+
+    _, proc = load("micro-untrained")
+    model, _ = build_micro(proc.tokenizer, MicroConfig(**TINY, stem_channels=(8, 16, 32)), 0)
+    box = RandomScene.WORKSPACE_BOX
+    train = VisionTargets(render_scenes(range(300), 64, labels=True, jitter=0.05, ee_box=box), 4, positions=True)
+    held = VisionTargets(
+        render_scenes(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 40), 64, labels=True, jitter=0.05, ee_box=box),
+        4,
+        positions=True,
+    )
+    torch.manual_seed(0)
+    log = []
+    head, pos_head = pretrain_vision(
+        model, train, 300, 32, 3e-3, heldout=held, eval_every=300, log=log.append, progress=False, position_weight=1.0
+    )
+    after = position_metrics(model, pos_head, held)
+    # always answering the training mean
+    g = np.linalg.norm(held.positions[:, -1] - train.positions[:, -1].mean(0), axis=1).mean()
+    assert after["gripper_cm"] < 0.85 * g, (after, g)  # 0.77 when written
+    assert {"carrot_cm", "gripper_cm"} <= set(log[-1])
+    without = VisionTargets(render_scenes(range(3), 64, labels=True), 4)
+    with pytest.raises(ValueError, match="positions=True"):
+        pretrain_vision(model, without, 1, position_weight=1.0, progress=False)
+
+
+def test_stem_preset_is_the_shipped_recipe_with_the_localising_tower_and_data():
+    from vlm2vla_lab.models.micro import MicroConfig, build_micro
+
+    paper, stem = PRESETS["paper"], PRESETS["stem"]
+    changed = {k for k in dataclasses.asdict(paper) if getattr(paper, k) != getattr(stem, k)}
+    assert changed == {
+        "name",
+        "micro",
+        "vision_position_init",
+        "vision_scenes",
+        "vision_jitter",
+        "vision_position_weight",
+        "vision_stage_lr",
+        "rendering",
+        "pointing",
+        "web_items",
+    }
+    _, proc = load("micro-untrained")
+    model, _ = build_micro(proc.tokenizer, MicroConfig(**stem.micro), 0)
+    with torch.no_grad():
+        tokens = model.model.get_image_features(torch.zeros(1, 3, 64, 64)).pooler_output
+    assert tokens.shape[1] == model.config.mm_tokens_per_image == 16

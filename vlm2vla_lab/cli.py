@@ -63,10 +63,10 @@ def _positive(value):
 
 _preset = typer.Option("teach", help="quick | teach | paper", callback=_choice(*PRESETS))
 _seed = typer.Option(0, min=0, help="random seed (an integer >= 0)")
-PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise")
+PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise", "stem")
 _pretrain_preset = typer.Option(
     "teach",
-    help=" | ".join(PRETRAIN_PRESETS) + " (localise: the candidate next base, 4 px patches)",
+    help=" | ".join(PRETRAIN_PRESETS) + " (localise, stem: candidate next bases, 4 px patches or a convolutional stem)",
     callback=_choice(*PRETRAIN_PRESETS),
 )
 

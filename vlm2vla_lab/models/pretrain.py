@@ -77,6 +77,12 @@ class PretrainConfig:
     # object, card and container up to vision_jitter (m) from its cell's centre (0.05: anywhere on the counter)
     vision_scenes: int = 0
     vision_jitter: float = 0.012
+    # stage 1 also regresses where each object and the gripper are (world.position_targets, cm) from
+    # the image tokens, through an attention head (PositionHead), with this weight (0: none); stage 1's
+    # own scenes then put the gripper anywhere in the tasks' reach (RandomScene.WORKSPACE_BOX)
+    vision_position_weight: float = 0.0
+    # how every scene is rendered: a name in sim.scene.RENDERINGS ("classic": the shipped base's)
+    rendering: str = "classic"
     vision_batch_size: int = 64
     vision_stage_lr: float = 1e-3
     # curriculum: ((until_step, families), ...): before until_step only those question families
@@ -171,6 +177,24 @@ PRESETS["localise"] = replace(
     vision_sub_cells=4,
     vision_scenes=24000,
     vision_jitter=0.05,
+)
+#: The base whose vision localises (candidate; its stage 1 is gated on the perception probe before the
+#: long language stage): a convolutional stem in place of the patchify layer (``conv_stem``: 3 stride-2
+#: convolutions to the same 8 x 8 grid, 2 encoder layers, pooled to 16 tokens), shadows on, stage 1 on
+#: its own continuous scenes with the gripper over the tasks' whole reach and each object's and the
+#: gripper's position as regression targets, and the pointing and web families in the corpus.
+PRESETS["stem"] = replace(
+    PRESETS["paper"],
+    name="micro_base_stem",
+    micro={"stem_channels": (32, 64, 128), "patch_size": 8, "vision_layers": 2},
+    vision_position_init="sincos2d",
+    vision_scenes=24000,
+    vision_jitter=0.05,
+    vision_position_weight=1.0,
+    vision_stage_lr=3e-4,
+    rendering="shadows",
+    pointing=True,
+    web_items=16000,
 )
 
 
@@ -286,10 +310,11 @@ def init_vision_positions(model, kind: str = "sincos2d") -> None:
 class VisionTargets:
     """Cached images and per-token multi-hot targets for vision pretraining: what each image token's
     cell shows (``world.token_targets``) and, with ``sub`` > 1, where in the cell (``world.fine_token_targets``,
-    appended after them; ``n_coarse`` says where they start)."""
+    appended after them; ``n_coarse`` says where they start). With ``positions``, also where each
+    object and the gripper are (``world.position_targets``: ``positions`` (N, K, 3) cm, ``present`` (N, K))."""
 
-    def __init__(self, scenes, side: int, sub: int = 1):
-        from .world import fine_token_targets, token_targets
+    def __init__(self, scenes, side: int, sub: int = 1, positions: bool = False):
+        from .world import fine_token_targets, position_targets, token_targets
 
         self.images = np.stack([sc.image for sc in scenes])
         self.targets = np.stack([token_targets(sc, side) for sc in scenes])
@@ -298,6 +323,10 @@ class VisionTargets:
             self.targets = np.concatenate(
                 [self.targets, np.stack([fine_token_targets(sc, side, sub) for sc in scenes])], axis=2
             )
+        self.positions = self.present = None
+        if positions:
+            pos, present = zip(*(position_targets(sc) for sc in scenes))
+            self.positions, self.present = np.stack(pos), np.stack(present)
 
     def __len__(self):
         return len(self.images)
@@ -314,6 +343,65 @@ def vision_head(model, n_targets: int | None = None):
     return torch.nn.Linear(
         model.config.text_config.hidden_size, n_targets or len(SEGMENT_CLASSES) - 1 + len(COLOUR_RGBA)
     )
+
+
+#: Positions are regressed in units of this many cm (about the counter's spread), so the loss is of order 1.
+POSITION_SCALE_CM = 10.0
+
+
+def position_head(model, n_targets: int):
+    """Stage 1's position read-out: one learned query per thing (``world.POSITION_TARGETS``) attends over
+    the image tokens (one cross-attention layer, 4 heads) and a linear map gives its (x, y, z): a
+    read-out shaped like the language model's attention, so what it needs is in the tokens themselves."""
+    import torch
+
+    hidden = model.config.text_config.hidden_size
+
+    class PositionHead(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.queries = torch.nn.Parameter(torch.randn(n_targets, hidden) * hidden**-0.5)
+            self.attend = torch.nn.MultiheadAttention(hidden, 4 if hidden % 4 == 0 else 1, batch_first=True)
+            self.norm = torch.nn.LayerNorm(hidden)
+            self.out = torch.nn.Linear(hidden, 3)
+
+        def forward(self, tokens):  # (B, T, hidden) -> (B, K, 3) in POSITION_SCALE_CM units about the counter's centre
+            q = self.queries.expand(len(tokens), -1, -1)
+            return self.out(self.norm(self.attend(q, tokens, tokens, need_weights=False)[0] + q))
+
+    return PositionHead()
+
+
+#: The counter's centre (cm, base frame): positions are regressed about it.
+POSITION_CENTRE_CM = (35.0, 0.0, 5.0)
+
+
+def position_loss(pred, positions, present):
+    """Mean squared error of the present things' positions, in ``POSITION_SCALE_CM`` units."""
+    import torch
+
+    target = (positions - torch.tensor(POSITION_CENTRE_CM)) / POSITION_SCALE_CM
+    err = ((pred - target) ** 2).sum(-1)
+    return (err * present).sum() / present.sum().clamp(min=1)
+
+
+def position_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> dict:
+    """Held-out error (cm) of the position head: the carrot's (x, y) and the gripper's (x, y, z), mean Euclidean."""
+    import torch
+
+    from .world import POSITION_TARGETS
+
+    preds = []
+    with torch.no_grad():
+        for i in range(0, len(data), batch_size):
+            tokens = model.model.get_image_features(normalise_images(data.images[i : i + batch_size])).pooler_output
+            preds.append(head(tokens).numpy() * POSITION_SCALE_CM + np.array(POSITION_CENTRE_CM))
+    pred = np.concatenate(preds)
+    c, g = POSITION_TARGETS.index("carrot"), len(POSITION_TARGETS) - 1
+    has = data.present[:, c]
+    carrot = np.linalg.norm(pred[has, c, :2] - data.positions[has, c, :2], axis=1)
+    gripper = np.linalg.norm(pred[:, g] - data.positions[:, g], axis=1)
+    return {"carrot_cm": float(carrot.mean()) if has.any() else float("nan"), "gripper_cm": float(gripper.mean())}
 
 
 def vision_loss(logits, targets, n_coarse: int):
@@ -376,18 +464,28 @@ def pretrain_vision(
     log=None,
     progress: bool = True,
     head=None,
+    position_weight: float = 0.0,
+    pos_head=None,
 ):
     """Stage 1: train the SigLIP tower and the multimodal projector (with a linear head) to say,
     for every image token, what its cell shows (classes and colours; binary cross-entropy), and, when
-    ``train`` holds fine targets, where in the cell (``vision_loss``). Returns the head; ``log(record)`` receives train and eval records."""
+    ``train`` holds fine targets, where in the cell (``vision_loss``). With ``position_weight`` > 0 (and
+    ``train`` made with ``positions=True``) a ``position_head`` also regresses where each object and the
+    gripper are (``position_loss``, weighted). Returns the head, or (head, position head) with positions;
+    ``log(record)`` receives train and eval records."""
     import torch
     from tqdm.auto import tqdm
 
     head = head if head is not None else vision_head(model, train.targets.shape[2])
+    if position_weight:
+        if train.positions is None:
+            raise ValueError("position_weight needs VisionTargets(..., positions=True)")
+        pos_head = pos_head if pos_head is not None else position_head(model, train.positions.shape[1])
     params = (
         list(model.model.vision_tower.parameters())
         + list(model.model.multi_modal_projector.parameters())
         + list(head.parameters())
+        + (list(pos_head.parameters()) if position_weight else [])
     )
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -398,8 +496,12 @@ def pretrain_vision(
     losses = []
     for step in tqdm(range(1, steps + 1), desc="stage 1: vision", disable=not progress):
         idx = rng.integers(len(train), size=batch_size)
-        logits = head(model.model.get_image_features(normalise_images(train.images[idx])).pooler_output)
-        loss = vision_loss(logits, torch.from_numpy(train.targets[idx]), train.n_coarse)
+        tokens = model.model.get_image_features(normalise_images(train.images[idx])).pooler_output
+        loss = vision_loss(head(tokens), torch.from_numpy(train.targets[idx]), train.n_coarse)
+        if position_weight:
+            loss = loss + position_weight * position_loss(
+                pos_head(tokens), torch.from_numpy(train.positions[idx]), torch.from_numpy(train.present[idx]).float()
+            )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -410,12 +512,14 @@ def pretrain_vision(
         if heldout is not None and (step % eval_every == 0 or step == steps):
             model.eval()
             rec = {"event": "vision_eval", "step": step, **vision_metrics(model, head, heldout)}
+            if position_weight and heldout.positions is not None:
+                rec.update(position_metrics(model, pos_head, heldout))
             model.train()
             if log:
                 log(rec)
             if progress:
                 tqdm.write(str(rec))
-    return head
+    return (head, pos_head) if position_weight else head
 
 
 # --- the loop ----------------------------------------------------------------------------------
@@ -565,22 +669,30 @@ def vision_stage(cfg: PretrainConfig, model, scenes, seed: int, out: Path, progr
     """Stage 1 (``cfg.vision_steps``): the tower and projector learn what each image token's cell
     shows (``pretrain_vision`` on dense targets), scored on 200 held-out scenes; the result is kept in
     ``<run>/vision_stage.pt``, so that an interrupted run does not repeat it."""
-    from .world import BENCH_SEED_OFFSET, VISION_SEED_OFFSET, render_scenes
+    from .world import BENCH_SEED_OFFSET, VISION_SEED_OFFSET, RandomScene, render_scenes
 
     metrics = out / "metrics.jsonl"
     image_size = model.config.vision_config.image_size
     init_vision_positions(model, cfg.vision_position_init)
     side = int(round(model.config.mm_tokens_per_image**0.5))
-    sub = cfg.vision_sub_cells
+    sub, positions = cfg.vision_sub_cells, bool(cfg.vision_position_weight)
+    # with position targets the gripper is seen over the tasks' whole reach, down to the counter
+    ee_box = RandomScene.WORKSPACE_BOX if positions else RandomScene.EE_BOX
+    heldout_seeds = range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 200)
     heldout = VisionTargets(
-        render_scenes(range(BENCH_SEED_OFFSET, BENCH_SEED_OFFSET + 200), image_size, labels=True), side, sub
+        render_scenes(heldout_seeds, image_size, labels=True, rendering=cfg.rendering, ee_box=ee_box),
+        side,
+        sub,
+        positions,
     )
     if cfg.vision_scenes:
         seeds = range(VISION_SEED_OFFSET, VISION_SEED_OFFSET + cfg.vision_scenes)
-        scenes = render_scenes(seeds, image_size, progress, labels=True, jitter=cfg.vision_jitter)
-    head = pretrain_vision(
+        scenes = render_scenes(
+            seeds, image_size, progress, labels=True, jitter=cfg.vision_jitter, rendering=cfg.rendering, ee_box=ee_box
+        )
+    heads = pretrain_vision(
         model,
-        VisionTargets(scenes, side, sub),
+        VisionTargets(scenes, side, sub, positions),
         cfg.vision_steps,
         cfg.vision_batch_size,
         cfg.vision_stage_lr,
@@ -589,8 +701,13 @@ def vision_stage(cfg: PretrainConfig, model, scenes, seed: int, out: Path, progr
         eval_every=max(1, cfg.vision_steps // 4),
         log=lambda r: _log(metrics, r),
         progress=progress,
+        position_weight=cfg.vision_position_weight,
     )
-    _atomic_torch_save({"model": model.state_dict(), "head": head.state_dict()}, out / "vision_stage.pt")
+    head, pos_head = heads if positions else (heads, None)
+    saved = {"model": model.state_dict(), "head": head.state_dict()}
+    if pos_head is not None:
+        saved["position_head"] = pos_head.state_dict()
+    _atomic_torch_save(saved, out / "vision_stage.pt")
 
 
 def minibench_record(model, processor, bench, step: int) -> dict:
@@ -661,7 +778,9 @@ def pretrain(
     image_size = model.config.vision_config.image_size
     ckpt, vision_ckpt, metrics = out / "checkpoint.pt", out / "vision_stage.pt", out / "metrics.jsonl"
     run_stage1 = bool(cfg.vision_steps) and not ckpt.exists() and not vision_ckpt.exists()
-    scenes = render_scenes(range(cfg.n_scenes), image_size, progress, labels=run_stage1 and not cfg.vision_scenes)
+    scenes = render_scenes(
+        range(cfg.n_scenes), image_size, progress, labels=run_stage1 and not cfg.vision_scenes, rendering=cfg.rendering
+    )
     data = QADataset(pretraining_items(cfg, scenes, image_size) + list(extra_items or ()), processor)
     bench = eval_subset(cfg.eval_items)
     pools = phase_pools(cfg, data)

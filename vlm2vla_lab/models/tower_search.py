@@ -84,10 +84,13 @@ def tower_search(
     cnn_epochs: int = 15,
     out=None,
     progress: bool = True,
+    approach: float = 0.5,
+    cnn_seeds=None,
 ):
     """Each candidate (``TowerCandidate``) trained end to end on each probe set
-    (``random_walk_states(n_episodes, seed)``, the last 20% of episodes held out) with each model seed,
-    and the pixel CNN (``cnn_epochs``; 0: none) with the same seeds as the reference. One row per
+    (``random_walk_states(n_episodes, seed, approach=approach)``: ``approach`` of the episodes end near
+    the carrot; the last 20% of episodes held out) with each model seed,
+    and the pixel CNN (``cnn_epochs``; 0: none) as the reference, with ``cnn_seeds`` (None: the same seeds). One row per
     (tower, probe set, model seed), with ``near_goal_scores``' columns. With ``out`` (CSV) rows are
     appended as they are measured and rows already there are skipped: an interrupted search resumes.
     Returns a ``pandas.DataFrame``."""
@@ -115,12 +118,15 @@ def tower_search(
             and r["episodes"] == n_episodes
             and r["image_size"] == image_size
             and r["rendering"] == rendering_name
+            and r.get("approach", 0.0) == approach
             for r in rows
         )
 
-    jobs = [("pixel CNN", None)] * bool(cnn_epochs) + [(c.name, c) for c in candidates]
+    cnn_seeds = model_seeds if cnn_seeds is None else cnn_seeds
+    jobs = [(c.name, c, m) for c in candidates for m in model_seeds]
+    jobs += [("pixel CNN", None, m) for m in cnn_seeds] * bool(cnn_epochs)
     for probe_seed in probe_seeds:
-        todo = [(name, c, m) for name, c in jobs for m in model_seeds if not done(name, probe_seed, m)]
+        todo = [(name, c, m) for name, c, m in jobs if not done(name, probe_seed, m)]
         if not todo:
             continue
         states = random_walk_states(
@@ -158,6 +164,7 @@ def tower_search(
                     "episodes": n_episodes,
                     "image_size": image_size,
                     "rendering": rendering_name,
+                    "approach": approach,
                     "train_states": int((~test).sum()),
                     **near_goal_scores(pred, y[test]),
                     "fit_s": round(time.perf_counter() - t0, 1),
@@ -198,3 +205,122 @@ def search_summary(table, gate_ratio: float = GATE_RATIO):
 def per_probe_set(table):
     """Mean near-goal error per tower and probe set (a ranking that holds on both sets is the one to trust)."""
     return table.pivot_table(index="tower", columns="probe_seed", values="near_error_cm", aggfunc=np.mean)
+
+
+# --- gate 4: what the frozen tokens say after stage 1 ----------------------------------------------
+
+#: A stage 1 passes when, read by the transformer reader from its frozen tokens, the carrot is within
+#: this many cm of the truth on average near the goal ...
+STAGE1_NEAR_CM = 2.0
+#: ... and within the carrot's capture radius for at least this share of near-goal states.
+STAGE1_WITHIN_SHARE = 0.8
+
+
+def frozen_token_scores(model, states, reader_epochs: int = 30, seed: int = 0, progress: bool = False) -> dict:
+    """``near_goal_scores`` of the perception probe's transformer reader trained on ``model``'s frozen
+    image tokens of ``states`` (the last 20% of episodes held out)."""
+    from .vision_probe import QUANTITIES, held_out_split, image_tokens, near_goal_scores, token_reader_predict
+
+    test = held_out_split(states.episode)
+    y = states.quantity(QUANTITIES[0])
+    tokens = image_tokens(model, states.images)
+    pred = token_reader_predict(
+        tokens[~test], y[~test], tokens[test], epochs=reader_epochs, seed=seed, progress=progress
+    )
+    return near_goal_scores(pred, y[test])
+
+
+def stage1_model(config, seed: int, root="runs/stage1", progress: bool = True):
+    """The model after stage 1 of pretraining ``config`` (a ``PretrainConfig`` with its own stage-1 scenes)
+    from ``seed``: run once into ``<root>/<name>_s<seed>/vision_stage.pt`` and loaded from there after."""
+    from pathlib import Path
+
+    import torch
+
+    from .pretrain import initial_model, pretrain_config, vision_stage
+
+    cfg = pretrain_config(config)
+    if not cfg.vision_steps or not cfg.vision_scenes:
+        raise ValueError("stage1_model needs a config with vision_steps and its own vision_scenes")
+    out = Path(root) / f"{cfg.name}_s{seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    model, _ = initial_model(cfg, seed)
+    if (out / "vision_stage.pt").exists():
+        model.load_state_dict(torch.load(out / "vision_stage.pt", weights_only=False)["model"])
+    else:
+        vision_stage(cfg, model, None, seed, out, progress)
+    model.eval()
+    return model, out
+
+
+def stage1_gate(
+    configs,
+    seeds=(0, 1),
+    probe_seeds=(PROBE_SEEDS[0],),
+    n_episodes: int = 1500,
+    reader_epochs: int = 30,
+    approach: float = 0.5,
+    include_shipped: bool = True,
+    root="runs/stage1",
+    out=None,
+    progress: bool = True,
+):
+    """Gate 4 for each stage-1 config (``PretrainConfig`` or preset name) over ``seeds``: stage 1 run (or
+    reused, ``stage1_model``), then ``frozen_token_scores`` on each probe set (rendered as the config
+    says); with ``include_shipped`` the shipped base's tokens beside them. One row per (tower, seed,
+    probe set), ``passes`` by ``STAGE1_NEAR_CM`` and ``STAGE1_WITHIN_SHARE``; rows are appended to ``out``
+    (CSV) as measured and reused. Returns a ``pandas.DataFrame``."""
+    import pandas as pd
+
+    from ..core.storage import atomic_write_text
+    from .pretrain import pretrain_config
+    from .vision_probe import random_walk_states
+
+    rows = pd.read_csv(out).to_dict("records") if out is not None and os.path.exists(out) else []
+    jobs = [(pretrain_config(c), s) for c in configs for s in seeds]
+    if include_shipped:
+        jobs = [(None, 0)] + jobs
+    states = {}
+    for cfg, seed in jobs:
+        name = "shipped base" if cfg is None else cfg.name
+        rendering = "classic" if cfg is None else cfg.rendering
+        for ps in probe_seeds:
+            if any(r["tower"] == name and r["seed"] == seed and r["probe_seed"] == ps for r in rows):
+                continue
+            key = (ps, rendering)
+            if key not in states:
+                states[key] = random_walk_states(
+                    n_episodes, ps, rendering=rendering, progress=progress, approach=approach
+                )
+            if cfg is None:
+                from .loader import load
+
+                model, _ = load("micro")
+            else:
+                model, _ = stage1_model(cfg, seed, root, progress)
+            t0 = time.perf_counter()
+            scores = frozen_token_scores(model, states[key], reader_epochs, seed=seed, progress=progress)
+            rows.append(
+                {
+                    "tower": name,
+                    "seed": seed,
+                    "probe_seed": ps,
+                    "rendering": rendering,
+                    "approach": approach,
+                    **scores,
+                    "passes": scores["near_error_cm"] <= STAGE1_NEAR_CM
+                    and scores["near_within_capture"] >= STAGE1_WITHIN_SHARE,
+                    "read_s": round(time.perf_counter() - t0, 1),
+                }
+            )
+            if progress:
+                r = rows[-1]
+                print(
+                    f"{name} (seed {seed}, probe {ps}): {r['error_cm']:.2f} cm overall, {r['near_error_cm']:.2f} cm near "
+                    f"the goal, {r['near_within_capture']:.0%} within capture: {'passes' if r['passes'] else 'misses'}",
+                    flush=True,
+                )
+            if out is not None:
+                atomic_write_text(out, pd.DataFrame(rows).to_csv(index=False))
+    return pd.DataFrame(rows)

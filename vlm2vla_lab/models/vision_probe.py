@@ -88,12 +88,18 @@ def random_walk_states(
     max_step: float = 0.03,
     rendering=None,
     progress: bool = False,
+    approach: float = 0.0,
 ) -> ProbeStates:
     """States of the training task's scenes that hold a carrot: the gripper starts where the layout
     puts it and moves by uniform random steps of up to ``max_step`` m per axis (gripper open), so
     that the probe sees it over the workspace. Deterministic in ``seed``; the states (positions,
     episodes) do not depend on ``image_size`` or ``rendering`` (``sim.scene.Rendering`` or its name),
-    only their images do."""
+    only their images do.
+
+    ``approach``: the share of episodes that first move the gripper (unrecorded) to a random point
+    within ``NEAR_GOAL_CM`` of the carrot, between the counter and 10 cm above it, and then walk by
+    steps of a third of ``max_step``: the last chunks of a grasp, which a plain walk seldom reaches
+    (about 3% of its states are near the goal). 0 leaves the walk exactly as before."""
     from tqdm.auto import tqdm
 
     from ..sim import make_env
@@ -106,12 +112,24 @@ def random_walk_states(
             obs, info = env.reset(seed=seed + e)
             if "carrot" not in info["objects"]:
                 continue
+            step = max_step
+            if approach and rng.random() < approach:
+                r, a = NEAR_GOAL_CM / 100 * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+                goal = np.r_[
+                    np.asarray(info["objects"]["carrot"][:2]) + r * np.r_[np.cos(a), np.sin(a)], rng.uniform(0.012, 0.1)
+                ]
+                for _ in range(25):
+                    delta = goal - np.asarray(obs["ee_pos"], float)
+                    if np.abs(delta).max() < 0.003:
+                        break
+                    obs, _, _, _, info = env.step(np.r_[np.clip(delta, -max_step, max_step), 1.0])
+                step = max_step / 3
             for _ in range(steps):
                 images.append(obs["image"])
                 gripper.append(np.asarray(obs["ee_pos"], float) * 100)
                 target.append(np.asarray(info["objects"]["carrot"][:2], float) * 100)
                 episode.append(e)
-                obs, _, terminated, truncated, info = env.step(np.r_[rng.uniform(-max_step, max_step, 3), 1.0])
+                obs, _, terminated, truncated, info = env.step(np.r_[rng.uniform(-step, step, 3), 1.0])
                 if terminated or truncated:
                     break
     finally:
@@ -508,10 +526,11 @@ def rendering_sweep(
     test_fraction: float = 0.2,
     out=None,
     progress: bool = True,
+    approach: float = 0.5,
 ):
     """The image's headroom under each rendering: the pixel CNN (``cnn_predict``) fitted on the same
-    probe states (same seeds, so the same positions) rendered as each option says, scored on the same
-    held-out episodes by ``near_goal_scores``. ``options``: (rendering, image size) pairs. One row per
+    probe states (same seeds, so the same positions; ``approach`` of the episodes end near the carrot,
+    ``random_walk_states``) rendered as each option says, scored on the same held-out episodes by ``near_goal_scores``. ``options``: (rendering, image size) pairs. One row per
     option and model seed; with ``out`` (a CSV path) each row is appended as it is measured and rows
     already there are not measured again, so an interrupted sweep resumes. Returns a ``pandas.DataFrame``."""
     import pandas as pd
@@ -535,7 +554,9 @@ def rendering_sweep(
         if not todo:
             continue
         t0 = time.perf_counter()
-        states = random_walk_states(n_episodes, seed, steps, image_size=size, rendering=rendering, progress=progress)
+        states = random_walk_states(
+            n_episodes, seed, steps, image_size=size, rendering=rendering, progress=progress, approach=approach
+        )
         render_s = time.perf_counter() - t0
         test = held_out_split(states.episode, test_fraction)
         y = states.quantity(QUANTITIES[0])
@@ -550,6 +571,7 @@ def rendering_sweep(
                     "image_size": size,
                     "model_seed": m,
                     "episodes": n_episodes,
+                    "approach": approach,
                     "train_states": int((~test).sum()),
                     "cnn_epochs": cnn_epochs,
                     **near_goal_scores(pred, y[test]),

@@ -86,10 +86,16 @@ class RandomScene(Task):
     name = "world_scene"
     max_steps = 1
 
-    def __init__(self, jitter: float = 0.012):
+    #: where the gripper may start (m, per axis): above the middle of the counter, as in the question scenes
+    EE_BOX = ((0.2, 0.45), (-0.2, 0.2), (0.08, 0.2))
+    #: the whole reach of the robot's tasks, down to the counter (stage 1's position targets use it)
+    WORKSPACE_BOX = ((0.14, 0.6), (-0.28, 0.28), (0.012, 0.25))
+
+    def __init__(self, jitter: float = 0.012, ee_box=EE_BOX):
         #: how far (m) each object, card or container may lie from its cell's centre (the cells are
         #: 10 cm apart): 0.012 for the question scenes, 0.05 covers the counter continuously
         self.jitter = float(jitter)
+        self.ee_box = tuple(tuple(map(float, b)) for b in ee_box)
 
     def sample(self, rng, trial=0):
         names = sorted(OBJECTS)
@@ -124,7 +130,7 @@ class RandomScene(Task):
             spot = free.pop()
             if all(np.linalg.norm(np.array(o) - spot) > 0.1 for o in objects.values()):
                 containers[cont] = tuple(np.round(spot, 4))
-        ee = (float(rng.uniform(0.2, 0.45)), float(rng.uniform(-0.2, 0.2)), float(rng.uniform(0.08, 0.2)))
+        ee = tuple(float(rng.uniform(lo, hi)) for lo, hi in self.ee_box)
         colours = {o: OBJECT_COLOURS[o][int(rng.integers(len(OBJECT_COLOURS[o])))] for o in objects}
         return Trial(Layout(objects, containers, cards, ee, colours), "", (), None, "world")
 
@@ -144,16 +150,22 @@ class Scene:
 
 
 def render_scenes(
-    seeds, image_size: int = 96, progress: bool = False, labels: bool = False, jitter: float = 0.012, rendering=None
+    seeds,
+    image_size: int = 96,
+    progress: bool = False,
+    labels: bool = False,
+    jitter: float = 0.012,
+    rendering=None,
+    ee_box=RandomScene.EE_BOX,
 ) -> list[Scene]:
     """Render one random scene per seed with the mini-kitchen's robot camera (and, with
-    ``labels=True``, what each pixel shows: the dense targets of vision pretraining); ``jitter`` is
-    ``RandomScene``'s, ``rendering`` a ``sim.scene.Rendering`` or its name."""
+    ``labels=True``, what each pixel shows: the dense targets of vision pretraining); ``jitter`` and
+    ``ee_box`` are ``RandomScene``'s, ``rendering`` a ``sim.scene.Rendering`` or its name."""
     from tqdm.auto import tqdm
 
     from ..sim.env import KitchenEnv
 
-    env = KitchenEnv(RandomScene(jitter), image_size=image_size, rendering=rendering)
+    env = KitchenEnv(RandomScene(jitter, ee_box), image_size=image_size, rendering=rendering)
     out = []
     for s in tqdm(list(seeds), desc="rendering scenes", disable=not progress):
         obs, info = env.reset(seed=int(s))
@@ -195,6 +207,23 @@ def token_targets(scene: Scene, side: int) -> np.ndarray:
         if paint[c + 1] >= 0:
             out[cell, n_cls + paint[c + 1]] = 1
     return out
+
+
+#: The things whose positions stage 1 can regress (``position_targets``): every object, then the gripper.
+POSITION_TARGETS = (*sorted(OBJECTS), "gripper")
+
+
+def position_targets(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Where each of ``POSITION_TARGETS`` is in ``scene``: ((K, 3) positions in cm in the robot's base
+    frame, the objects at their resting centre and the gripper at its grasp point; (K,) bool, present)."""
+    pos = np.zeros((len(POSITION_TARGETS), 3), np.float32)
+    present = np.zeros(len(POSITION_TARGETS), bool)
+    for k, name in enumerate(POSITION_TARGETS[:-1]):
+        if name in scene.layout.objects:
+            x, y = scene.layout.objects[name]
+            pos[k], present[k] = (x * 100, y * 100, OBJECTS[name].rest_z * 100), True
+    pos[-1], present[-1] = np.asarray(scene.layout.ee_start, np.float32) * 100, True
+    return pos, present
 
 
 def fine_token_targets(scene: Scene, side: int, sub: int) -> np.ndarray:

@@ -1,0 +1,60 @@
+"""Gate before the long re-pretraining: after stage 1 alone (the tower and projector on their dense
+and position targets), can the transformer reader find the carrot from the frozen image tokens near
+the goal? Runs stage 1 of each pretraining preset over the seeds (once; kept in runs/stage1/), reads
+the frozen tokens on the probe set, and prints one row per (tower, seed) beside the shipped base's
+tokens. Passes: near-goal error <= 2.0 cm and >= 80% of near-goal states within 3.0 cm.
+
+Usage:
+  python benchmarks/stage1_gate.py                       # the 'stem' preset, seeds 0 and 1
+  python benchmarks/stage1_gate.py --presets stem --seeds 0 --vision-steps 1500
+Run it on an otherwise idle machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import replace
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from vlm2vla_lab.models.pretrain import pretrain_config  # noqa: E402
+from vlm2vla_lab.models.tower_search import PROBE_SEEDS, stage1_gate  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--presets", nargs="+", default=["stem"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    ap.add_argument("--probe-seeds", nargs="+", type=int, default=[PROBE_SEEDS[0]])
+    ap.add_argument("--vision-steps", type=int, default=0, help="override the presets' stage-1 steps (0: keep)")
+    ap.add_argument("--vision-scenes", type=int, default=0, help="override the presets' stage-1 scenes (0: keep)")
+    ap.add_argument("--episodes", type=int, default=1500)
+    ap.add_argument("--reader-epochs", type=int, default=30)
+    ap.add_argument("--out", default="runs/stage1_gate.csv")
+    args = ap.parse_args()
+    configs = []
+    for name in args.presets:
+        cfg = pretrain_config(name)
+        if args.vision_steps or args.vision_scenes:
+            cfg = replace(
+                cfg,
+                name=f"{cfg.name}_v{args.vision_steps or cfg.vision_steps}x{args.vision_scenes or cfg.vision_scenes}",
+                vision_steps=args.vision_steps or cfg.vision_steps,
+                vision_scenes=args.vision_scenes or cfg.vision_scenes,
+            )
+        configs.append(cfg)
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    table = stage1_gate(configs, args.seeds, args.probe_seeds, args.episodes, args.reader_epochs, out=args.out)
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    print()
+    print(
+        table.groupby("tower")[["error_cm", "near_error_cm", "near_within_capture", "passes"]]
+        .agg(["mean", "std"])
+        .to_string(float_format=lambda v: f"{v:.2f}")
+    )
+
+
+if __name__ == "__main__":
+    main()
