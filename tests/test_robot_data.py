@@ -245,9 +245,11 @@ def test_the_whole_mini_internet_holds_no_trajectory_step_list_or_plan(dlan24):
         n_scenes=60,
         text_items=3000,
         web_items=400,
+        pointing=True,  # the next base's pointing family is guarded too
     )
     scenes = render_scenes(range(60), 16)
     items = pretraining_items(cfg, scenes, 16)
+    assert sum(it["category"] == "pointing" for it in items) > 100
     texts = [f"{it['question']} {it['answer']}" for it in items] + text_corpus() + web_texts(1000, seed=2)
     assert len(items) > 3000
     read = [f"{it['question']} {it['answer']}" for it in items]

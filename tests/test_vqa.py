@@ -27,7 +27,8 @@ def test_minibench_is_shipped_with_every_category(bench):
     assert bench.num_rows >= 1200
     assert {"image", "question", "answer", "category"} <= set(bench.column_names)
     counts = pd.Series(bench["category"]).value_counts()
-    assert set(counts.index) == set(CATEGORIES) and counts.min() >= 40
+    # the pointing category joins the shipped file with the base that learns it (build_minibench(pointing=True))
+    assert set(counts.index) == set(CATEGORIES) - {"pointing"} and counts.min() >= 40
     assert min(bench["scene_seed"]) >= BENCH_SEED_OFFSET  # held out from the pretraining corpus
     assert bench[0]["image"].size == (96, 96)
 
@@ -266,7 +267,9 @@ def test_the_minibench_group_runs_in_lmms_eval(micro, tmp_path):
         bootstrap_iters=0,
         verbosity="WARNING",
     )
-    assert {f"minibench_{c}" for c in CATEGORIES} <= set(out["results"])
+    held = set(vqa.load_benchmark()["category"])
+    assert {f"minibench_{c}" for c in CATEGORIES if c in held} <= set(out["results"])
+    assert not any(k.startswith("minibench_pointing") for k in out["results"])  # not in the shipped file
 
 
 def test_minibench_report_and_the_eval_vqa_command(tmp_path):

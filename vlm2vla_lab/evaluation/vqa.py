@@ -124,8 +124,8 @@ metadata:
 
 
 def lmms_task_dir(out_dir: str | os.PathLike | None = None, data: str | os.PathLike | None = None) -> Path:
-    """A folder of lmms-eval task YAMLs for MiniBench (one task per category plus the group
-    ``minibench``), pointing at ``data`` (default: the shipped MiniBench). Pass it to lmms-eval
+    """A folder of lmms-eval task YAMLs for MiniBench (one task per category that ``data`` holds, plus
+    the group ``minibench``), pointing at ``data`` (default: the shipped MiniBench). Pass it to lmms-eval
     as ``--include_path`` or ``TaskManager(include_path=...)``."""
     from ..models.loader import cache_dir
 
@@ -134,13 +134,20 @@ def lmms_task_dir(out_dir: str | os.PathLike | None = None, data: str | os.PathL
     data = Path(data).resolve() if data else minibench_path().resolve()
     src = Path(__file__).parent / "lmms_tasks" / "minibench_utils.py"
     (out / "utils.py").write_text(src.read_text())
-    for c in CATEGORIES:
+    import pyarrow.parquet as pq
+
+    # one task per category the data holds (an empty one would break lmms-eval's group)
+    held = set(pq.read_table(data, columns=["category"]).column("category").to_pylist())
+    categories = [c for c in CATEGORIES if c in held]
+    for stale in out.glob("minibench_*.yaml"):
+        stale.unlink()
+    for c in categories:
         (out / f"minibench_{c}.yaml").write_text(
             TASK_TEMPLATE.format(category=c, data=data, max_new_tokens=MAX_NEW_TOKENS)
         )
     (out / "minibench.yaml").write_text(
         "group: minibench\ntask:\n"
-        + "".join(f"  - minibench_{c}\n" for c in CATEGORIES)
+        + "".join(f"  - minibench_{c}\n" for c in categories)
         + "aggregate_metric_list:\n  - metric: exact_match\n    aggregation: mean\n    weight_by_size: true\nmetadata:\n  version: 0.1\n"
     )
     return out
