@@ -184,3 +184,32 @@ def test_regressor_schedule_is_checked_and_cosine_decays_to_zero():
     )  # 1 warm-up step of 20
     assert cosine[-1] < 0.01 and all(a >= b for a, b in zip(cosine, cosine[1:]))
     assert seen == [pytest.approx(0.1)] * 20  # the constant default
+
+
+def test_the_rendering_sweep_scores_each_option_on_the_same_states_and_resumes(tmp_path):
+    from vlm2vla_lab.models.vision_probe import random_walk_states, rendering_sweep, sweep_summary
+
+    out = tmp_path / "sweep.csv"
+    options = [("classic", 32), ("shadows", 32), ("classic", 48)]
+    table = rendering_sweep(options, n_episodes=40, cnn_epochs=1, out=out, progress=False, approach=0.5)
+    assert list(zip(table["rendering"], table["image_size"])) == options
+    assert table["test_states"].nunique() == 1 and table["train_states"].nunique() == 1  # the same states
+    assert (table["error_cm"] > 0).all() and (table["near_states"] > 0).all()
+    # the states are the same under every rendering: only the images differ
+    a = random_walk_states(6, image_size=32, approach=0.5)
+    b = random_walk_states(6, image_size=48, approach=0.5, rendering="shadows")
+    assert np.array_equal(a.gripper, b.gripper) and np.array_equal(a.episode, b.episode)
+    again = rendering_sweep(options, n_episodes=40, cnn_epochs=1, out=out, progress=False, approach=0.5)
+    assert again["error_cm"].tolist() == table["error_cm"].tolist()  # resumed: nothing measured again
+    summary = sweep_summary(table)
+    assert summary["near_error_cm"].is_monotonic_increasing and len(summary) == 3
+
+
+def test_approach_states_end_near_the_carrot_and_leave_the_plain_walk_as_it_was():
+    from vlm2vla_lab.models.vision_probe import NEAR_GOAL_CM, QUANTITIES, random_walk_states
+
+    plain = random_walk_states(40, steps=4, image_size=16)
+    assert np.array_equal(plain.images, random_walk_states(40, steps=4, image_size=16, approach=0.0).images)
+    near = lambda s: (np.linalg.norm(s.quantity(QUANTITIES[0]), axis=1) < NEAR_GOAL_CM).mean()  # noqa: E731
+    mixed = random_walk_states(40, steps=4, image_size=16, approach=0.5)
+    assert near(mixed) > near(plain) + 0.15

@@ -104,6 +104,7 @@ def tower_search(
         held_out_split,
         near_goal_scores,
         random_walk_states,
+        row_approach,
         tower_predict,
     )
 
@@ -118,7 +119,7 @@ def tower_search(
             and r["episodes"] == n_episodes
             and r["image_size"] == image_size
             and r["rendering"] == rendering_name
-            and r.get("approach", 0.0) == approach
+            and row_approach(r) == approach
             for r in rows
         )
 

@@ -505,6 +505,12 @@ def held_out_split(episode: np.ndarray, test_fraction: float = 0.2) -> np.ndarra
     return episode >= first_test
 
 
+def row_approach(row: dict) -> float:
+    """A result row's ``approach`` share (rows written before the option existed: 0, a plain walk)."""
+    value = row.get("approach", 0.0)
+    return 0.0 if value is None or value != value else float(value)
+
+
 #: The headroom sweep's options: (rendering name in ``sim.scene.RENDERINGS``, image size in px).
 SWEEP_OPTIONS = (
     ("classic", 64),
@@ -548,6 +554,7 @@ def rendering_sweep(
                 and r["image_size"] == size
                 and r["model_seed"] == m
                 and r["episodes"] == n_episodes
+                and row_approach(r) == approach
                 for r in rows
             )
         ]
