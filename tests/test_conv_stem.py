@@ -121,17 +121,26 @@ def test_tower_search_rows_and_summary(tmp_path):
     )
     out = tmp_path / "search.csv"
     table = tower_search(
-        [tiny], probe_seeds=(7000, 200_000), model_seeds=(0, 1), n_episodes=12, cnn_epochs=1, out=out, progress=False
+        [tiny], probe_seeds=(7000, 200_000), model_seeds=(0, 1), n_episodes=30, cnn_epochs=1, out=out, progress=False
     )
     assert len(table) == 2 * 2 * 2  # (CNN, tower) x probe sets x model seeds
     assert set(table["tower"]) == {"pixel CNN", "tiny stem"}
-    assert (table["error_cm"] > 0).all() and (table["near_states"] >= 0).all()
+    assert (table["error_cm"] > 0).all()
+    # the rows are scored on the approach states they name (half the episodes end near the carrot)
+    from vlm2vla_lab.models.vision_probe import NEAR_GOAL_CM, QUANTITIES, held_out_split, random_walk_states
+
+    for probe_seed in (7000, 200_000):
+        states = random_walk_states(30, probe_seed, approach=0.5)
+        test = held_out_split(states.episode)
+        near = int((np.linalg.norm(states.quantity(QUANTITIES[0])[test], axis=1) < NEAR_GOAL_CM).sum())
+        rows = table[table["probe_seed"] == probe_seed]
+        assert (rows["test_states"] == test.sum()).all() and (rows["near_states"] == near).all() and near > 0
     # the two model seeds of one tower differ (the seed reaches the initialisation and the order)
     runs = table[(table["tower"] == "tiny stem") & (table["probe_seed"] == 7000)]["error_cm"].to_numpy()
     assert runs[0] != runs[1]
     # resumable: a second call measures nothing new and returns the same rows
     again = tower_search(
-        [tiny], probe_seeds=(7000, 200_000), model_seeds=(0, 1), n_episodes=12, cnn_epochs=1, out=out, progress=False
+        [tiny], probe_seeds=(7000, 200_000), model_seeds=(0, 1), n_episodes=30, cnn_epochs=1, out=out, progress=False
     )
     assert again["error_cm"].tolist() == table["error_cm"].tolist()
     summary = search_summary(table).set_index("tower")

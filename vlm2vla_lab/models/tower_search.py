@@ -131,7 +131,7 @@ def tower_search(
         if not todo:
             continue
         states = random_walk_states(
-            n_episodes, probe_seed, image_size=image_size, rendering=rendering, progress=progress
+            n_episodes, probe_seed, image_size=image_size, rendering=rendering, progress=progress, approach=approach
         )
         test = held_out_split(states.episode)
         y = states.quantity(QUANTITIES[0])
