@@ -35,15 +35,24 @@ def main():
     ap.add_argument("--episodes", type=int, default=1500)
     ap.add_argument("--seed", type=int, default=VISION_PROBE_SEED, help="first episode seed of the probe states")
     ap.add_argument("--cnn-epochs", type=int, default=15)
+    ap.add_argument(
+        "--approach", type=float, default=0.5, help="share of episodes that end near the carrot (0: a plain walk)"
+    )
     ap.add_argument("--model-seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--out", default=None, help="the rows (CSV); default runs/rendering_sweep_<seed>.csv")
     args = ap.parse_args()
     args.out = args.out or f"runs/rendering_sweep_{args.seed}.csv"
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     table = rendering_sweep(
-        args.options, args.episodes, args.seed, cnn_epochs=args.cnn_epochs, model_seeds=args.model_seeds, out=args.out
+        args.options,
+        args.episodes,
+        args.seed,
+        cnn_epochs=args.cnn_epochs,
+        model_seeds=args.model_seeds,
+        out=args.out,
+        approach=args.approach,
     )
-    table = table[table["episodes"] == args.episodes]
+    table = table[(table["episodes"] == args.episodes) & (table["approach"].fillna(0.0) == args.approach)]
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print()
     print(sweep_summary(table).to_string(index=False, float_format=lambda v: f"{v:.2f}"))

@@ -32,6 +32,9 @@ def main():
     ap.add_argument("--vision-scenes", type=int, default=0, help="override the presets' stage-1 scenes (0: keep)")
     ap.add_argument("--episodes", type=int, default=1500)
     ap.add_argument("--reader-epochs", type=int, default=30)
+    ap.add_argument(
+        "--approach", type=float, default=0.5, help="share of episodes that end near the carrot (0: a plain walk)"
+    )
     ap.add_argument("--out", default="runs/stage1_gate.csv")
     args = ap.parse_args()
     configs = []
@@ -46,7 +49,9 @@ def main():
             )
         configs.append(cfg)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    table = stage1_gate(configs, args.seeds, args.probe_seeds, args.episodes, args.reader_epochs, out=args.out)
+    table = stage1_gate(
+        configs, args.seeds, args.probe_seeds, args.episodes, args.reader_epochs, approach=args.approach, out=args.out
+    )
     print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     print()
     print(

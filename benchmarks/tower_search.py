@@ -62,6 +62,9 @@ def main():
     ap.add_argument("--schedule", choices=("constant", "cosine"), default="constant")
     ap.add_argument("--episodes", type=int, default=1500, help="probe episodes per probe set")
     ap.add_argument("--probe-seeds", nargs="+", type=int, default=list(PROBE_SEEDS))
+    ap.add_argument(
+        "--approach", type=float, default=0.5, help="share of episodes that end near the carrot (0: a plain walk)"
+    )
     ap.add_argument("--model-seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--rendering", default="classic", help="a name in sim.scene.RENDERINGS")
@@ -82,6 +85,7 @@ def main():
         args.cnn_epochs,
         out=args.out,
         cnn_seeds=args.cnn_seeds,
+        approach=args.approach,
     )
     keep = {c.name for c in candidates} | {"pixel CNN"}
     table = table[
@@ -90,6 +94,7 @@ def main():
         & (table["episodes"] == args.episodes)
         & (table["image_size"] == args.image_size)
         & (table["rendering"] == args.rendering)
+        & (table["approach"] == args.approach)
     ]
     fmt = {"float_format": lambda v: f"{v:.2f}"}
     print(table.drop(columns=["settings"]).to_string(index=False, **fmt))

@@ -149,3 +149,36 @@ def test_tower_search_rows_and_summary(tmp_path):
     assert np.isclose(summary.loc["tiny stem", "near_error_cm"], mean, equal_nan=True)
     ratio = summary.loc["tiny stem", "near_error_cm"] / summary.loc["pixel CNN", "near_error_cm"]
     assert np.isclose(summary.loc["tiny stem", "ratio_to_cnn"], ratio, equal_nan=True)
+
+
+def test_stage1_gate_runs_stage_one_once_and_reads_its_frozen_tokens(tmp_path):
+    from dataclasses import replace
+
+    from vlm2vla_lab.core.errors import SettingsMismatch
+    from vlm2vla_lab.models.pretrain import PRESETS
+    from vlm2vla_lab.models.tower_search import stage1_gate, stage1_model
+
+    cfg = replace(
+        PRESETS["stem"],
+        name="tiny_stem",
+        micro={**dict(TINY_STEM.__dict__), "stem_channels": (8, 16, 32)},
+        vision_steps=2,
+        vision_scenes=6,
+        vision_batch_size=4,
+    )
+    out = tmp_path / "gate.csv"
+    table = stage1_gate(
+        [cfg], seeds=(0,), n_episodes=24, reader_epochs=1, include_shipped=False, root=tmp_path, out=out, progress=False
+    )
+    assert len(table) == 1 and table.loc[0, "tower"] == "tiny_stem" and table.loc[0, "error_cm"] > 0
+    row = table.loc[0]
+    assert bool(row["passes"]) == bool(row["near_error_cm"] <= 2.0 and row["near_within_capture"] >= 0.8)
+    state = torch.load(tmp_path / "tiny_stem_s0" / "vision_stage.pt", weights_only=False)
+    assert "position_head" in state  # stage 1 regressed the positions
+    # reused, not run again; another config under the same name is refused
+    again = stage1_gate(
+        [cfg], seeds=(0,), n_episodes=24, reader_epochs=1, include_shipped=False, root=tmp_path, out=out, progress=False
+    )
+    assert again["error_cm"].tolist() == table["error_cm"].tolist()
+    with pytest.raises(SettingsMismatch):
+        stage1_model(replace(cfg, rendering="shadows"), 0, root=tmp_path, progress=False)

@@ -422,7 +422,6 @@ def test_stem_preset_is_the_shipped_recipe_with_the_localising_tower_and_data():
         "vision_jitter",
         "vision_position_weight",
         "vision_stage_lr",
-        "rendering",
         "pointing",
         "web_items",
     }

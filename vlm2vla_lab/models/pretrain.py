@@ -180,9 +180,10 @@ PRESETS["localise"] = replace(
 )
 #: The base whose vision localises (candidate; its stage 1 is gated on the perception probe before the
 #: long language stage): a convolutional stem in place of the patchify layer (``conv_stem``: 3 stride-2
-#: convolutions to the same 8 x 8 grid, 2 encoder layers, pooled to 16 tokens), shadows on, stage 1 on
-#: its own continuous scenes with the gripper over the tasks' whole reach and each object's and the
-#: gripper's position as regression targets, and the pointing and web families in the corpus.
+#: convolutions to the same 8 x 8 grid, 2 encoder layers, pooled to 16 tokens), stage 1 on its own
+#: continuous scenes with the gripper over the tasks' whole reach and each object's and the gripper's
+#: position as regression targets, and the pointing and web families in the corpus. The rendering stays
+#: 'classic': in the headroom sweep shadows did not lower the pixel CNN's near-goal error (docs/vision.md).
 PRESETS["stem"] = replace(
     PRESETS["paper"],
     name="micro_base_stem",
@@ -192,7 +193,6 @@ PRESETS["stem"] = replace(
     vision_jitter=0.05,
     vision_position_weight=1.0,
     vision_stage_lr=3e-4,
-    rendering="shadows",
     pointing=True,
     web_items=16000,
 )

@@ -238,6 +238,7 @@ def stage1_model(config, seed: int, root="runs/stage1", progress: bool = True):
 
     import torch
 
+    from ..core.storage import check_settings
     from .pretrain import initial_model, pretrain_config, vision_stage
 
     cfg = pretrain_config(config)
@@ -245,6 +246,8 @@ def stage1_model(config, seed: int, root="runs/stage1", progress: bool = True):
         raise ValueError("stage1_model needs a config with vision_steps and its own vision_scenes")
     out = Path(root) / f"{cfg.name}_s{seed}"
     out.mkdir(parents=True, exist_ok=True)
+    # a folder holds one stage 1: another config under the same name is refused, not reused
+    check_settings(out, {**asdict(cfg), "seed": seed}, name="config.json", what="a stage-1 run")
     torch.manual_seed(seed)
     model, _ = initial_model(cfg, seed)
     if (out / "vision_stage.pt").exists():
@@ -276,7 +279,7 @@ def stage1_gate(
 
     from ..core.storage import atomic_write_text
     from .pretrain import pretrain_config
-    from .vision_probe import random_walk_states
+    from .vision_probe import random_walk_states, row_approach
 
     rows = pd.read_csv(out).to_dict("records") if out is not None and os.path.exists(out) else []
     jobs = [(pretrain_config(c), s) for c in configs for s in seeds]
@@ -287,7 +290,10 @@ def stage1_gate(
         name = "shipped base" if cfg is None else cfg.name
         rendering = "classic" if cfg is None else cfg.rendering
         for ps in probe_seeds:
-            if any(r["tower"] == name and r["seed"] == seed and r["probe_seed"] == ps for r in rows):
+            if any(
+                r["tower"] == name and r["seed"] == seed and r["probe_seed"] == ps and row_approach(r) == approach
+                for r in rows
+            ):
                 continue
             key = (ps, rendering)
             if key not in states:
