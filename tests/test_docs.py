@@ -214,3 +214,28 @@ def test_every_module_the_docs_name_exists(page):
 
     names = sorted(set(re.findall(r"vlm2vla_lab(?:\.\w+)+(?![\w<])", page.read_text())))
     assert [n for n in names if not resolves(n)] == []
+
+
+def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
+    """docs/vision.md's headline numbers are those of figures/data's sweep, search and gate rows."""
+    import pandas as pd
+
+    page = (ROOT / "docs" / "vision.md").read_text()
+    data = ROOT / "figures" / "data"
+    sweep = pd.read_csv(data / "vision_rendering_sweep.csv")
+    approach = (
+        sweep[(sweep["approach"] == 0.5) & (sweep["image_size"] == 64)].groupby("rendering")["near_error_cm"].mean()
+    )
+    assert approach.idxmin() == "classic"  # the rule keeps today's rendering
+    assert f"**{approach['classic']:.2f}**" in page and f"| 3.89 (" in page and round(approach["shadows"], 2) == 3.89
+    search = pd.read_csv(data / "vision_tower_search.csv")
+    stem = search[search["tower"] == "stem 32-64-128, 2 layers"]
+    learned = stem[stem["error_cm"] < 15]["near_error_cm"]
+    assert f"{learned.mean():.2f} ({len(learned)} of {len(stem)} runs learned)" in page
+    cnn = search[(search["tower"] == "pixel CNN") & (search["probe_seed"] == 7000)]["near_error_cm"].iloc[0]
+    ratio = stem[stem["probe_seed"] == 7000]["near_error_cm"].mean() / cnn
+    assert f"{ratio:.1f} times" in page and ratio > 1.25  # gate 2 missed
+    gate = pd.read_csv(data / "vision_stage1_gate.csv")
+    assert not gate["passes"].any()
+    row = gate[(gate["tower"] != "shipped base") & (gate["approach"] == 0.5)].iloc[0]
+    assert f"**{row['near_error_cm']:.2f}**" in page
