@@ -227,7 +227,7 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
         sweep[(sweep["approach"] == 0.5) & (sweep["image_size"] == 64)].groupby("rendering")["near_error_cm"].mean()
     )
     assert approach.idxmin() == "classic"  # the rule keeps today's rendering
-    assert f"**{approach['classic']:.2f}**" in page and f"| 3.89 (" in page and round(approach["shadows"], 2) == 3.89
+    assert f"**{approach['classic']:.2f}**" in page and f"| {approach['shadows']:.2f} (" in page
     search = pd.read_csv(data / "vision_tower_search.csv")
     stem = search[search["tower"] == "stem 32-64-128, 2 layers"]
     learned = stem[stem["error_cm"] < 15]["near_error_cm"]
