@@ -1,6 +1,7 @@
 """The perception probe: states, read-outs and the table they make."""
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from vlm2vla_lab.models.vision_probe import (
@@ -203,6 +204,10 @@ def test_the_rendering_sweep_scores_each_option_on_the_same_states_and_resumes(t
     assert again["error_cm"].tolist() == table["error_cm"].tolist()  # resumed: nothing measured again
     summary = sweep_summary(table)
     assert summary["near_error_cm"].is_monotonic_increasing and len(summary) == 3
+    # rows of other states (a plain walk: approach 0, or rows written before the column) never share a row
+    walk = table.iloc[:1].assign(approach=float("nan"), near_error_cm=99.0)
+    both = sweep_summary(pd.concat([table, walk], ignore_index=True))
+    assert len(both) == 4 and both.iloc[-1]["approach"] == 0.0 and both.iloc[-1]["near_error_cm"] == 99.0
 
 
 def test_approach_states_end_near_the_carrot_and_leave_the_plain_walk_as_it_was():

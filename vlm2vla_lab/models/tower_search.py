@@ -96,7 +96,6 @@ def tower_search(
     Returns a ``pandas.DataFrame``."""
     import pandas as pd
 
-    from ..core.storage import atomic_write_text
     from ..sim.scene import get_rendering
     from .vision_probe import (
         QUANTITIES,
@@ -157,31 +156,38 @@ def tower_search(
                 )
                 settings = {k: v for k, v in asdict(c).items() if k != "name"}
                 settings["parameters"] = sum(p.numel() for p in model.model.vision_tower.parameters())
-            rows.append(
-                {
-                    "tower": name,
-                    "probe_seed": probe_seed,
-                    "model_seed": m,
-                    "episodes": n_episodes,
-                    "image_size": image_size,
-                    "rendering": rendering_name,
-                    "approach": approach,
-                    "train_states": int((~test).sum()),
-                    **near_goal_scores(pred, y[test]),
-                    "fit_s": round(time.perf_counter() - t0, 1),
-                    "settings": str(settings),
-                }
+            row = {
+                "tower": name,
+                "probe_seed": probe_seed,
+                "model_seed": m,
+                "episodes": n_episodes,
+                "image_size": image_size,
+                "rendering": rendering_name,
+                "approach": approach,
+                "train_states": int((~test).sum()),
+                **near_goal_scores(pred, y[test]),
+                "fit_s": round(time.perf_counter() - t0, 1),
+                "settings": str(settings),
+            }
+            line = (
+                f"{name} (probe {probe_seed}, seed {m}): {row['error_cm']:.2f} cm overall, {row['near_error_cm']:.2f} cm "
+                f"near the goal, {row['near_within_capture']:.0%} within capture, {row['fit_s']:.0f} s"
             )
-            if progress:
-                r = rows[-1]
-                print(
-                    f"{name} (probe {probe_seed}, seed {m}): {r['error_cm']:.2f} cm overall, {r['near_error_cm']:.2f} cm "
-                    f"near the goal, {r['near_within_capture']:.0%} within capture, {r['fit_s']:.0f} s",
-                    flush=True,
-                )
-            if out is not None:
-                atomic_write_text(out, pd.DataFrame(rows).to_csv(index=False))
+            keep_row(rows, row, out, line if progress else None)
     return pd.DataFrame(rows)
+
+
+def keep_row(rows: list, row: dict, out, line: str | None) -> None:
+    """Append ``row``, print ``line`` (None: quiet) and rewrite ``out`` (CSV) with every row so far."""
+    import pandas as pd
+
+    from ..core.storage import atomic_write_text
+
+    rows.append(row)
+    if line is not None:
+        print(line, flush=True)
+    if out is not None:
+        atomic_write_text(out, pd.DataFrame(rows).to_csv(index=False))
 
 
 def search_summary(table, gate_ratio: float = GATE_RATIO):
@@ -277,7 +283,6 @@ def stage1_gate(
     (CSV) as measured and reused. Returns a ``pandas.DataFrame``."""
     import pandas as pd
 
-    from ..core.storage import atomic_write_text
     from .pretrain import pretrain_config
     from .vision_probe import random_walk_states, row_approach
 
@@ -289,6 +294,7 @@ def stage1_gate(
     for cfg, seed in jobs:
         name = "shipped base" if cfg is None else cfg.name
         rendering = "classic" if cfg is None else cfg.rendering
+        model = None
         for ps in probe_seeds:
             if any(
                 r["tower"] == name and r["seed"] == seed and r["probe_seed"] == ps and row_approach(r) == approach
@@ -300,34 +306,29 @@ def stage1_gate(
                 states[key] = random_walk_states(
                     n_episodes, ps, rendering=rendering, progress=progress, approach=approach
                 )
-            if cfg is None:
-                from .loader import load
+            if model is None:
+                if cfg is None:
+                    from .loader import load
 
-                model, _ = load("micro")
-            else:
-                model, _ = stage1_model(cfg, seed, root, progress)
+                    model, _ = load("micro")
+                else:
+                    model, _ = stage1_model(cfg, seed, root, progress)
             t0 = time.perf_counter()
             scores = frozen_token_scores(model, states[key], reader_epochs, seed=seed, progress=progress)
-            rows.append(
-                {
-                    "tower": name,
-                    "seed": seed,
-                    "probe_seed": ps,
-                    "rendering": rendering,
-                    "approach": approach,
-                    **scores,
-                    "passes": scores["near_error_cm"] <= STAGE1_NEAR_CM
-                    and scores["near_within_capture"] >= STAGE1_WITHIN_SHARE,
-                    "read_s": round(time.perf_counter() - t0, 1),
-                }
+            row = {
+                "tower": name,
+                "seed": seed,
+                "probe_seed": ps,
+                "rendering": rendering,
+                "approach": approach,
+                **scores,
+                "passes": scores["near_error_cm"] <= STAGE1_NEAR_CM
+                and scores["near_within_capture"] >= STAGE1_WITHIN_SHARE,
+                "read_s": round(time.perf_counter() - t0, 1),
+            }
+            line = (
+                f"{name} (seed {seed}, probe {ps}): {row['error_cm']:.2f} cm overall, {row['near_error_cm']:.2f} cm near "
+                f"the goal, {row['near_within_capture']:.0%} within capture: {'passes' if row['passes'] else 'misses'}"
             )
-            if progress:
-                r = rows[-1]
-                print(
-                    f"{name} (seed {seed}, probe {ps}): {r['error_cm']:.2f} cm overall, {r['near_error_cm']:.2f} cm near "
-                    f"the goal, {r['near_within_capture']:.0%} within capture: {'passes' if r['passes'] else 'misses'}",
-                    flush=True,
-                )
-            if out is not None:
-                atomic_write_text(out, pd.DataFrame(rows).to_csv(index=False))
+            keep_row(rows, row, out, line if progress else None)
     return pd.DataFrame(rows)

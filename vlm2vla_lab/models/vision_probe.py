@@ -592,9 +592,11 @@ def rendering_sweep(
 
 
 def sweep_summary(table):
-    """The sweep's rows per option: mean and spread (standard deviation over model seeds) of the
-    near-goal error, sorted best first; the first row is the rendering to choose."""
-    g = table.groupby(["rendering", "image_size"])
+    """The sweep's rows per option (and per ``approach`` share, so that different states never share a
+    row): mean and spread (standard deviation over model seeds) of the near-goal error, sorted best
+    first; within one set of states the first row is the rendering to choose."""
+    table = table.assign(approach=[row_approach(r) for r in table.to_dict("records")])
+    g = table.groupby(["approach", "rendering", "image_size"])
     out = g.agg(
         error_cm=("error_cm", "mean"),
         near_error_cm=("near_error_cm", "mean"),
