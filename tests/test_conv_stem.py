@@ -102,6 +102,53 @@ def test_both_vqa_engines_answer_alike_with_a_stem_tower(stem_dir):
     assert [p["prediction"] for p in a["predictions"]] == [p["prediction"] for p in b["predictions"]]
 
 
+def test_the_max_pool_stem_keeps_the_grid_and_saves_its_kind(tmp_path):
+    from dataclasses import replace
+
+    cfg = replace(TINY_STEM, stem_downsample="maxpool")
+    _, proc = load("micro-untrained")
+    model, processor = build_micro(proc.tokenizer, cfg, seed=0)
+    stem = model.model.vision_tower.embeddings.patch_embedding
+    # stride-1 3x3 convolutions, each followed by ReLU and 2 x 2 max-pooling: the pixel CNN's layers
+    convs = [m for m in stem.convs if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.out_channels, c.stride) for c in convs] == [(8, (1, 1)), (16, (1, 1)), (32, (1, 1))]
+    assert sum(isinstance(m, torch.nn.MaxPool2d) for m in stem.convs) == 3
+    assert not any(isinstance(m, torch.nn.GroupNorm) for m in stem.convs)
+    pixels = torch.randn(2, 3, 64, 64)
+    assert stem(pixels).shape == (2, 32, 8, 8)
+    folder = save_micro(model, processor, tmp_path / "maxpool", cfg)
+    assert json.loads((folder / "config.json").read_text())["vision_config"]["stem_downsample"] == "maxpool"
+    loaded, _ = load(str(folder))
+    with torch.no_grad():
+        assert torch.allclose(features(loaded, pixels), features(model.eval(), pixels), atol=1e-6)
+    with pytest.raises(ValueError, match="stem_downsample"):
+        ConvStemSiglipVisionConfig(stem_channels=[16, 32], patch_size=4, stem_downsample="avgpool")
+
+
+def test_gemma3s_zero_projector_starves_the_tower_and_projector_init_fixes_it():
+    """Training from scratch: with transformers' zero-initialised projector the first step's loss gives
+    the tower no gradient at all; with ``projector_init_std`` it does (the tower search's finding)."""
+    from dataclasses import replace
+
+    _, proc = load("micro-untrained")
+    pixels = torch.randn(4, 3, 64, 64)
+    target = torch.randn(4, 16, 64)  # a loss whose gradient at the tokens is not zero
+    grads = {}
+    for std in (0.0, 32**-0.5):
+        model, _ = build_micro(proc.tokenizer, replace(TINY_STEM, projector_init_std=std), seed=0)
+        w = model.model.multi_modal_projector.mm_input_projection_weight
+        if std:
+            assert abs(float(w.std()) - std) < 0.2 * std
+        else:
+            assert float(w.abs().max()) == 0.0
+        (features(model.train(), pixels) * target).sum().backward()
+        assert float(w.grad.abs().sum()) > 0.0  # the projector itself always learns
+        tower = model.model.vision_tower.embeddings.patch_embedding
+        grads[std] = sum(float(p.grad.abs().sum()) for p in tower.parameters() if p.grad is not None)
+    assert grads[0.0] == 0.0
+    assert grads[32**-0.5] > 0.0
+
+
 def test_a_stem_needs_the_patch_size_it_gives():
     with pytest.raises(ValueError, match="patch_size=8"):
         MicroConfig(stem_channels=(16, 32, 64), patch_size=4)

@@ -357,6 +357,21 @@ def test_localise_preset_is_the_shipped_recipe_with_the_probed_tower():
     assert tokens.shape[1] == model.config.mm_tokens_per_image == 16
 
 
+def test_pool_preset_is_the_stem_recipe_with_the_searched_tower():
+    from vlm2vla_lab.models.micro import MicroConfig, build_micro
+
+    stem, pool = PRESETS["stem"], PRESETS["pool"]
+    changed = {k for k in dataclasses.asdict(stem) if getattr(stem, k) != getattr(pool, k)}
+    assert changed == {"name", "micro"}
+    assert {k: v for k, v in pool.micro.items() if stem.micro.get(k) != v} == {
+        "stem_downsample": "maxpool",
+        "projector_init_std": 128**-0.5,
+    }
+    _, proc = load("micro-untrained")
+    model, _ = build_micro(proc.tokenizer, MicroConfig(**pool.micro), 0)
+    assert float(model.model.multi_modal_projector.mm_input_projection_weight.abs().mean()) > 0.05
+
+
 def test_the_cli_offers_every_pretraining_preset():
     from vlm2vla_lab.cli import PRETRAIN_PRESETS
 

@@ -63,10 +63,11 @@ def _positive(value):
 
 _preset = typer.Option("teach", help="quick | teach | paper", callback=_choice(*PRESETS))
 _seed = typer.Option(0, min=0, help="random seed (an integer >= 0)")
-PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise", "stem")
+PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise", "stem", "pool")
 _pretrain_preset = typer.Option(
     "teach",
-    help=" | ".join(PRETRAIN_PRESETS) + " (localise, stem: candidate next bases, 4 px patches or a convolutional stem)",
+    help=" | ".join(PRETRAIN_PRESETS)
+    + " (localise, stem, pool: candidate next bases, 4 px patches or a convolutional stem)",
     callback=_choice(*PRETRAIN_PRESETS),
 )
 

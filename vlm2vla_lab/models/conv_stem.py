@@ -11,7 +11,9 @@ convolutions and a 1 x 1 projection, then the same transformer. Here:
       -> 1 x 1 conv to hidden_size                                      # (B, D, H / P, W / P), P = patch_size
       -> flatten, + learned positions, SigLIP encoder layers            # (B, (H / P)^2, D)
 
-so ``patch_size`` must be ``2 ** len(stem_channels)``: the stem's output grid is exactly the grid the
+or, with ``stem_downsample="maxpool"``, each stage is a stride-1 3 x 3 convolution, ReLU and 2 x 2
+max-pooling (the project's pixel CNN's layers): the same grid, with the pooling's tolerance to small
+shifts. So ``patch_size`` must be ``2 ** len(stem_channels)``: the stem's output grid is exactly the grid the
 patchify layer would give, and Gemma-3's projector pools it to ``mm_tokens_per_image`` tokens as
 before. Everything after the stem (positions, encoder, post-layernorm) is SigLIP's own code.
 
@@ -30,6 +32,9 @@ from transformers import AutoConfig, AutoModel, SiglipVisionConfig, SiglipVision
 from transformers.models.siglip.modeling_siglip import SiglipVisionEmbeddings
 
 MODEL_TYPE = "convstem_siglip_vision_model"
+#: How each stem stage halves the grid: "stride" (a stride-2 3 x 3 convolution, GroupNorm, GELU: Xiao et
+#: al.) or "maxpool" (a stride-1 3 x 3 convolution, ReLU, 2 x 2 max-pooling: the pixel CNN's layers).
+STEM_DOWNSAMPLING = ("stride", "maxpool")
 
 
 @strict
@@ -40,6 +45,7 @@ class ConvStemSiglipVisionConfig(SiglipVisionConfig):
     model_type = MODEL_TYPE
     base_config_key = "vision_config"
     stem_channels: list[int] | tuple[int, ...] = (32, 64, 128)
+    stem_downsample: str = "stride"  # or "maxpool" (see STEM_DOWNSAMPLING)
     patch_size: int | list[int] | tuple[int, int] = 8  # = 2 ** len(stem_channels)
 
     def __post_init__(self, **kwargs):
@@ -47,6 +53,8 @@ class ConvStemSiglipVisionConfig(SiglipVisionConfig):
         self.stem_channels = [int(c) for c in self.stem_channels]
         if not self.stem_channels or any(c < 1 for c in self.stem_channels):
             raise ValueError(f"stem_channels must be a non-empty list of positive ints, got {self.stem_channels!r}")
+        if self.stem_downsample not in STEM_DOWNSAMPLING:
+            raise ValueError(f"stem_downsample must be one of {STEM_DOWNSAMPLING}, got {self.stem_downsample!r}")
         if self.patch_size != 2 ** len(self.stem_channels):
             raise ValueError(
                 f"a stem of {len(self.stem_channels)} stride-2 convolutions gives {2 ** len(self.stem_channels)} px "
@@ -62,9 +70,12 @@ class ConvStem(nn.Module):
         super().__init__()
         layers, c_in = [], config.num_channels
         for c in config.stem_channels:
-            # GroupNorm (not BatchNorm): batch-size independent, the same in training and inference
-            groups = next(g for g in (8, 4, 2, 1) if c % g == 0)
-            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(groups, c), nn.GELU()]
+            if config.stem_downsample == "maxpool":
+                layers += [nn.Conv2d(c_in, c, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2)]
+            else:
+                # GroupNorm (not BatchNorm): batch-size independent, the same in training and inference
+                groups = next(g for g in (8, 4, 2, 1) if c % g == 0)
+                layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(groups, c), nn.GELU()]
             c_in = c
         self.convs = nn.Sequential(*layers)
         self.proj = nn.Conv2d(c_in, config.hidden_size, 1)

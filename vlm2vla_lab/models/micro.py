@@ -115,7 +115,12 @@ class MicroConfig:
     64 px images in 8 px patches give 8 x 8 patches, average-pooled to 4 x 4 = 16 image tokens
     (``mm_tokens_per_image`` must be a perfect square). ``stem_channels`` (empty: SigLIP's patchify
     layer) replaces the patch embedding with a convolutional stem of that many stride-2 3 x 3
-    convolutions (``conv_stem``; then ``patch_size`` must be 2 ** len(stem_channels)).
+    convolutions (``conv_stem``; then ``patch_size`` must be 2 ** len(stem_channels)), or with
+    ``stem_downsample="maxpool"`` of stride-1 convolutions each followed by 2 x 2 max-pooling.
+    ``projector_init_std`` > 0 draws the projector's weight from a normal of that spread;
+    0 keeps transformers' Gemma-3 initialisation, which sets it to zero (right for loading a
+    checkpoint, but then nothing below the projector gets a gradient at the first step of training
+    from scratch).
     """
 
     hidden_size: int = 192
@@ -134,6 +139,8 @@ class MicroConfig:
     patch_size: int = 8
     mm_tokens_per_image: int = 16
     stem_channels: tuple = ()
+    stem_downsample: str = "stride"
+    projector_init_std: float = 0.0
 
     def __post_init__(self):
         self.stem_channels = tuple(int(c) for c in self.stem_channels)
@@ -183,7 +190,9 @@ def gemma3_config(cfg: MicroConfig, tokenizer):
     if cfg.stem_channels:
         from .conv_stem import ConvStemSiglipVisionConfig
 
-        vision = ConvStemSiglipVisionConfig(stem_channels=list(cfg.stem_channels), **vision_kwargs)
+        vision = ConvStemSiglipVisionConfig(
+            stem_channels=list(cfg.stem_channels), stem_downsample=cfg.stem_downsample, **vision_kwargs
+        )
     else:
         vision = SiglipVisionConfig(**vision_kwargs)
     return Gemma3Config(
@@ -222,6 +231,9 @@ def build_micro(tokenizer, cfg: MicroConfig | None = None, seed: int = 0):
     cfg = cfg or MicroConfig()
     torch.manual_seed(seed)
     model = Gemma3ForConditionalGeneration(gemma3_config(cfg, tokenizer))
+    if cfg.projector_init_std:
+        with torch.no_grad():
+            model.model.multi_modal_projector.mm_input_projection_weight.normal_(0.0, cfg.projector_init_std)
     model.eval()
     return model, gemma3_processor(tokenizer, cfg)
 

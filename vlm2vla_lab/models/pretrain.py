@@ -196,6 +196,20 @@ PRESETS["stem"] = replace(
     pointing=True,
     web_items=16000,
 )
+#: The 'stem' recipe with the tower that passed the tower search (docs/vision.md): each stem stage a
+#: stride-1 convolution and 2 x 2 max-pooling (the pixel CNN's layers), and the projector drawn from a
+#: normal of spread 1 / sqrt(128) instead of Gemma-3's zeros, which starve the tower trained from scratch.
+PRESETS["pool"] = replace(
+    PRESETS["stem"],
+    name="micro_base_pool",
+    micro={
+        "stem_channels": (32, 64, 128),
+        "stem_downsample": "maxpool",
+        "patch_size": 8,
+        "vision_layers": 2,
+        "projector_init_std": 128**-0.5,
+    },
+)
 
 
 # --- data --------------------------------------------------------------------------------------

@@ -20,6 +20,8 @@ import numpy as np
 
 #: The two probe sets of a search: the perception probe's own seeds and a sibling set.
 PROBE_SEEDS = (7000, 200_000)
+#: The projector's initial spread in the candidates that set it: 1 / sqrt(the tower's width, 128).
+PROJECTOR_INIT_STD = 128**-0.5
 #: A candidate passes when its near-goal error is at most this many times the pixel CNN's.
 GATE_RATIO = 1.25
 
@@ -55,6 +57,21 @@ CANDIDATES = {
     "stem 32-64-128, 2 layers, 64 tokens": TowerCandidate(
         "stem 32-64-128, 2 layers, 64 tokens",
         {"stem_channels": (32, 64, 128), "vision_layers": 2, "mm_tokens_per_image": 64},
+    ),
+    # Gemma-3 initialises the projector's weight to zero (made for loading checkpoints): from scratch
+    # nothing below it gets a gradient at first; these draw it from a normal of spread 1 / sqrt(width).
+    "stem 32-64-128, 2 layers, projector init": TowerCandidate(
+        "stem 32-64-128, 2 layers, projector init",
+        {"stem_channels": (32, 64, 128), "vision_layers": 2, "projector_init_std": PROJECTOR_INIT_STD},
+    ),
+    "max-pool stem 32-64-128, 2 layers, projector init": TowerCandidate(
+        "max-pool stem 32-64-128, 2 layers, projector init",
+        {
+            "stem_channels": (32, 64, 128),
+            "stem_downsample": "maxpool",
+            "vision_layers": 2,
+            "projector_init_std": PROJECTOR_INIT_STD,
+        },
     ),
 }
 
