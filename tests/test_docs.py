@@ -228,13 +228,24 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
     )
     assert approach.idxmin() == "classic"  # the rule keeps today's rendering
     assert f"**{approach['classic']:.2f}**" in page and f"| {approach['shadows']:.2f} (" in page
+    from vlm2vla_lab.models.tower_search import search_summary
+
     search = pd.read_csv(data / "vision_tower_search.csv")
-    stem = search[search["tower"] == "stem 32-64-128, 2 layers"]
+    walk = search[(search["rendering"] == "shadows") & (search["approach"] == 0.0)]
+    stem = walk[walk["tower"] == "stem 32-64-128, 2 layers"]
     learned = stem[stem["error_cm"] < 15]["near_error_cm"]
     assert f"{learned.mean():.2f} ({len(learned)} of {len(stem)} runs learned)" in page
-    cnn = search[(search["tower"] == "pixel CNN") & (search["probe_seed"] == 7000)]["near_error_cm"].iloc[0]
+    cnn = walk[(walk["tower"] == "pixel CNN") & (walk["probe_seed"] == 7000)]["near_error_cm"].iloc[0]
     ratio = stem[stem["probe_seed"] == 7000]["near_error_cm"].mean() / cnn
-    assert f"{ratio:.1f} times" in page and ratio > 1.25  # gate 2 missed
+    assert f"{ratio:.1f} times" in page and ratio > 1.25  # the stride-2 stem missed gate 2
+    # the searched tower on the approach states, with classic frames: the summary's ratio is on the page
+    approach = search[(search["rendering"] == "classic") & (search["approach"] == 0.5)]
+    summary = search_summary(approach).set_index("tower")
+    best = summary.loc["max-pool stem 32-64-128, 2 layers, projector init"]
+    assert best["runs"] >= 6 and set(approach["probe_seed"]) == {7000, 200000}
+    assert f"**{best['near_error_cm']:.2f}** ({best['near_error_sd']:.2f})" in page
+    assert f"{best['ratio_to_cnn']:.2f} times the CNN's" in page
+    assert bool(best["passes"]) == (best["ratio_to_cnn"] <= 1.25)
     gate = pd.read_csv(data / "vision_stage1_gate.csv")
     assert not gate["passes"].any()
     row = gate[(gate["tower"] != "shipped base") & (gate["approach"] == 0.5)].iloc[0]
