@@ -141,6 +141,7 @@ def main():
             )
             keep_row(rows, row, args.out, line)
     table = pd.DataFrame(rows)
+    table["lr"] = table["lr"].map("{:g}".format)
     print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
 
 
