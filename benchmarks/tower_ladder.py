@@ -52,8 +52,9 @@ def fit_variant(name: str, states, test, y, seed: int, epochs: int, lr: float):
     """Held-out predictions, then predictions on the first 500 training states."""
     import torch
 
+    from vlm2vla_lab.models.micro import PROJECTOR_INIT_STD
     from vlm2vla_lab.models.pretrain import normalise_images
-    from vlm2vla_lab.models.tower_search import PROJECTOR_INIT_STD, TowerCandidate, candidate_model
+    from vlm2vla_lab.models.tower_search import TowerCandidate, candidate_model
     from vlm2vla_lab.models.vision_probe import cnn_predict, token_reader, train_regressor
 
     x_train, x_test = states.images[~test], np.concatenate([states.images[test], states.images[~test][:500]])
@@ -68,12 +69,12 @@ def fit_variant(name: str, states, test, y, seed: int, epochs: int, lr: float):
     width, hidden = model.config.vision_config.hidden_size, model.config.text_config.hidden_size
     grid = (states.images.shape[1] // model.config.vision_config.patch_size) ** 2
     torch.manual_seed(seed)
-    head = {
-        "reader": lambda: token_reader(model.config.mm_tokens_per_image, hidden, y.shape[1]),
-        "token mlp": lambda: mlp(model.config.mm_tokens_per_image * hidden, y.shape[1]),
-        "grid mlp": lambda: mlp(grid * width, y.shape[1]),
-        "stem mlp": lambda: mlp(grid * width, y.shape[1]),
-    }[head_kind]()
+    if head_kind == "reader":
+        head = token_reader(model.config.mm_tokens_per_image, hidden, y.shape[1])
+    elif head_kind == "token mlp":
+        head = mlp(model.config.mm_tokens_per_image * hidden, y.shape[1])
+    else:  # "grid mlp" and "stem mlp" both read the 8 x 8 grid of the tower's width
+        head = mlp(grid * width, y.shape[1])
 
     class Net(torch.nn.Module):
         def __init__(self):

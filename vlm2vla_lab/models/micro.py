@@ -108,6 +108,11 @@ def tokenizer_corpus(n_scenes: int = 1500, seed: int = 0) -> list[str]:
 # --- the micro model ------------------------------------------------------------------------------
 
 
+#: A projector's initial spread for a tower trained from scratch (``MicroConfig.projector_init_std``):
+#: 1 / sqrt(the micro tower's width, 128).
+PROJECTOR_INIT_STD = 128**-0.5
+
+
 @dataclass
 class MicroConfig:
     """The micro VLM: a tiny Gemma-3 language model with a tiny SigLIP vision tower.

@@ -48,6 +48,7 @@ import numpy as np
 
 from ..core.errors import lookup
 from ..core.storage import append_jsonl, atomic_dir, atomic_path, check_settings, read_jsonl, rewrite_jsonl
+from .micro import PROJECTOR_INIT_STD
 
 
 @dataclass
@@ -207,7 +208,7 @@ PRESETS["pool"] = replace(
         "stem_downsample": "maxpool",
         "patch_size": 8,
         "vision_layers": 2,
-        "projector_init_std": 128**-0.5,
+        "projector_init_std": PROJECTOR_INIT_STD,
     },
 )
 

@@ -18,10 +18,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .micro import PROJECTOR_INIT_STD  # the candidates' projector spread
+
 #: The two probe sets of a search: the perception probe's own seeds and a sibling set.
 PROBE_SEEDS = (7000, 200_000)
-#: The projector's initial spread in the candidates that set it: 1 / sqrt(the tower's width, 128).
-PROJECTOR_INIT_STD = 128**-0.5
 #: A candidate passes when its near-goal error is at most this many times the pixel CNN's.
 GATE_RATIO = 1.25
 
