@@ -445,3 +445,65 @@ def test_stem_preset_is_the_shipped_recipe_with_the_localising_tower_and_data():
     with torch.no_grad():
         tokens = model.model.get_image_features(torch.zeros(1, 3, 64, 64)).pooler_output
     assert tokens.shape[1] == model.config.mm_tokens_per_image == 16
+
+
+def test_stage_one_cut_off_goes_on_from_its_checkpoint(tmp_path):
+    from vlm2vla_lab.models.micro import MicroConfig, build_micro
+    from vlm2vla_lab.models.pretrain import VisionTargets, pretrain_vision
+    from vlm2vla_lab.models.world import RandomScene, render_scenes
+
+    _, proc = load("micro-untrained")
+    box = RandomScene.WORKSPACE_BOX
+    train = VisionTargets(render_scenes(range(24), 64, labels=True, ee_box=box), 4, positions=True)
+
+    def run(stop_at=None, ckpt=None):
+        torch.manual_seed(0)
+        model, _ = build_micro(proc.tokenizer, MicroConfig(**TINY, stem_channels=(8, 16, 32)), 0)
+        kw = dict(batch_size=8, lr=3e-3, progress=False, position_weight=1.0, checkpoint=ckpt, checkpoint_every=3)
+        return model, pretrain_vision(model, train, 8, stop_at=stop_at, **kw)
+
+    whole, (head, pos_head) = run()
+    ckpt = tmp_path / "stage1.pt"
+    _, cut = run(stop_at=5, ckpt=ckpt)
+    assert cut is None and torch.load(ckpt, weights_only=False)["step"] == 5
+    resumed, (head2, pos_head2) = run(ckpt=ckpt)  # a fresh model, as after a kill: it loads the checkpoint
+    for a, b in [(whole, resumed), (head, head2), (pos_head, pos_head2)]:
+        sa, sb = a.state_dict(), b.state_dict()
+        assert all(torch.allclose(sa[k], sb[k], atol=1e-6) for k in sa)
+    fresh, _ = run(stop_at=0)
+    assert not torch.allclose(  # the tower did train: the comparison above can fail
+        fresh.state_dict()["model.multi_modal_projector.mm_input_projection_weight"],
+        whole.state_dict()["model.multi_modal_projector.mm_input_projection_weight"],
+    )
+
+
+def test_a_run_cut_off_in_stage_one_resumes_it_and_logs_each_step_once(tmp_path):
+    from vlm2vla_lab.models.pretrain import VISION_CHECKPOINT, initial_model, pretrain_config, vision_stage
+
+    cfg = _cfg(
+        tmp_path / "run",
+        steps=2,
+        checkpoint_every=2,
+        eval_every=100,
+        log_every=2,
+        vision_steps=4,
+        vision_batch_size=4,
+        vision_scenes=12,
+        freeze_vision_steps=2,
+    )
+    cfg = pretrain_config(cfg)
+    out = tmp_path / "run" / "piece"
+    out.mkdir(parents=True)
+
+    model, _ = initial_model(cfg, 0)
+    assert vision_stage(cfg, model, None, 0, out, progress=False, stop_at=2) is False
+    assert (out / VISION_CHECKPOINT).exists() and not (out / "vision_stage.pt").exists()
+    # a kill after step 2 logged more than the checkpoint holds: those lines are dropped and logged again
+    with open(out / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({"event": "vision_train", "step": 3, "loss": 9.0}) + "\n")
+    model, _ = initial_model(cfg, 0)
+    assert vision_stage(cfg, model, None, 0, out, progress=False) is True
+    assert (out / "vision_stage.pt").exists() and not (out / VISION_CHECKPOINT).exists()
+    evals = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in evals if r["event"] == "vision_eval"]
+    assert steps == [1, 2, 3, 4] and 9.0 not in [r.get("loss") for r in evals]

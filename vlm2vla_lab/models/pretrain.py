@@ -20,6 +20,8 @@ The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
    start for the patch positions (``vision_position_init``), targets that say where in the cell
    each class is (``vision_sub_cells``), and stage 1's own scenes with objects anywhere on the
    counter (``vision_scenes``, ``vision_jitter``); docs/policy_diagnostic.md has what each bought.
+   Stage 1 is checkpointed every ``checkpoint_every`` steps too, and a run cut off in it goes on
+   from there.
 2. **Language with a frozen tower** (``freeze_vision_steps``): the projector and the language model
    learn the question-answer items, on a curriculum (``phases``): first only the English presence
    questions ('Is there a X?'), then every question family that names what to look for
@@ -481,13 +483,21 @@ def pretrain_vision(
     head=None,
     position_weight: float = 0.0,
     pos_head=None,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_every: int = 500,
+    stop_at: int | None = None,
 ):
     """Stage 1: train the SigLIP tower and the multimodal projector (with a linear head) to say,
     for every image token, what its cell shows (classes and colours; binary cross-entropy), and, when
     ``train`` holds fine targets, where in the cell (``vision_loss``). With ``position_weight`` > 0 (and
     ``train`` made with ``positions=True``) a ``position_head`` also regresses where each object and the
     gripper are (``position_loss``, weighted). Returns the head, or (head, position head) with positions;
-    ``log(record)`` receives train and eval records."""
+    ``log(record)`` receives train and eval records.
+
+    With ``checkpoint`` (a file) the stage saves everything it needs to go on (tower, projector, heads,
+    optimiser, schedule, step, random states) there every ``checkpoint_every`` steps, atomically, and a
+    call that finds the file resumes from it: a stage done in pieces equals one done at once. ``stop_at``
+    ends the call after that many steps in total (checkpointed); it then returns ``None``."""
     import torch
     from tqdm.auto import tqdm
 
@@ -507,9 +517,23 @@ def pretrain_vision(
         opt, lambda s: min(1.0, (s + 1) / 50) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(1.0, s / max(1, steps)))))
     )
     rng = np.random.default_rng(seed)
+    trained = {"model": model, "head": head, **({"position_head": pos_head} if position_weight else {})}
+    start = 0
+    if checkpoint is not None and Path(checkpoint).exists():
+        state = torch.load(checkpoint, weights_only=False)
+        for key, module in trained.items():
+            module.load_state_dict(state[key])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        start = state["step"]
+    end = steps if stop_at is None else min(steps, stop_at)
     model.train()
     losses = []
-    for step in tqdm(range(1, steps + 1), desc="stage 1: vision", disable=not progress):
+    for step in tqdm(
+        range(start + 1, end + 1), desc="stage 1: vision", initial=start, total=steps, disable=not progress
+    ):
         idx = rng.integers(len(train), size=batch_size)
         tokens = model.model.get_image_features(normalise_images(train.images[idx])).pooler_output
         loss = vision_loss(head(tokens), torch.from_numpy(train.targets[idx]), train.n_coarse)
@@ -534,6 +558,18 @@ def pretrain_vision(
                 log(rec)
             if progress:
                 tqdm.write(str(rec))
+        if checkpoint is not None and (step % checkpoint_every == 0 or step == end):
+            state = {key: module.state_dict() for key, module in trained.items()}
+            state.update(
+                optimizer=opt.state_dict(),
+                scheduler=sched.state_dict(),
+                step=step,
+                rng=rng.bit_generator.state,
+                torch_rng=torch.get_rng_state(),
+            )
+            _atomic_torch_save(state, Path(checkpoint))
+    if end < steps:
+        return None
     return (head, pos_head) if position_weight else head
 
 
@@ -680,13 +716,30 @@ def restore_checkpoint(path: Path, model, opt, sched, rng: np.random.Generator, 
     return step
 
 
-def vision_stage(cfg: PretrainConfig, model, scenes, seed: int, out: Path, progress: bool) -> None:
+#: stage 1's resumable state while it runs (``pretrain_vision``'s ``checkpoint``); removed once it is done
+VISION_CHECKPOINT = "vision_checkpoint.pt"
+
+
+def vision_stage(
+    cfg: PretrainConfig, model, scenes, seed: int, out: Path, progress: bool, stop_at: int | None = None
+) -> bool:
     """Stage 1 (``cfg.vision_steps``): the tower and projector learn what each image token's cell
     shows (``pretrain_vision`` on dense targets), scored on 200 held-out scenes; the result is kept in
-    ``<run>/vision_stage.pt``, so that an interrupted run does not repeat it."""
+    ``<run>/vision_stage.pt``, so that an interrupted run does not repeat it. While it runs it is
+    checkpointed every ``cfg.checkpoint_every`` steps (``<run>/vision_checkpoint.pt``), and a stage cut
+    off goes on from there. ``stop_at`` ends the call after that many stage-1 steps; returns whether the
+    stage is done."""
+    import torch
+
     from .world import BENCH_SEED_OFFSET, VISION_SEED_OFFSET, RandomScene, render_scenes
 
     metrics = out / "metrics.jsonl"
+    ckpt = out / VISION_CHECKPOINT
+    if ckpt.exists() and metrics.exists():  # what was logged after the checkpoint is logged again
+        done = torch.load(ckpt, weights_only=False)["step"]
+        rewrite_jsonl(
+            metrics, [r for r in read_jsonl(metrics) if not r["event"].startswith("vision_") or r["step"] <= done]
+        )
     image_size = model.config.vision_config.image_size
     init_vision_positions(model, cfg.vision_position_init)
     side = int(round(model.config.mm_tokens_per_image**0.5))
@@ -717,12 +770,19 @@ def vision_stage(cfg: PretrainConfig, model, scenes, seed: int, out: Path, progr
         log=lambda r: _log(metrics, r),
         progress=progress,
         position_weight=cfg.vision_position_weight,
+        checkpoint=ckpt,
+        checkpoint_every=cfg.checkpoint_every,
+        stop_at=stop_at,
     )
+    if heads is None:
+        return False
     head, pos_head = heads if positions else (heads, None)
     saved = {"model": model.state_dict(), "head": head.state_dict()}
     if pos_head is not None:
         saved["position_head"] = pos_head.state_dict()
     _atomic_torch_save(saved, out / "vision_stage.pt")
+    ckpt.unlink()
+    return True
 
 
 def minibench_record(model, processor, bench, step: int) -> dict:
@@ -808,8 +868,13 @@ def pretrain(
         step = restore_checkpoint(ckpt, model, opt, sched, rng, metrics)
     else:
         keep_stage1 = bool(cfg.vision_steps) and not run_stage1  # stage 1 finished before an interruption
-        if metrics.exists():  # a run that never checkpointed starts over (from stage 1's result if that finished)
-            rewrite_jsonl(metrics, [r for r in read_jsonl(metrics) if keep_stage1 and r["event"].startswith("vision_")])
+        # a run that never checkpointed starts over (from stage 1's result if that finished, or from
+        # stage 1's own checkpoint, which trims its log itself)
+        keep_vision_log = keep_stage1 or (out / VISION_CHECKPOINT).exists()
+        if metrics.exists():
+            rewrite_jsonl(
+                metrics, [r for r in read_jsonl(metrics) if keep_vision_log and r["event"].startswith("vision_")]
+            )
         if cfg.vision_steps:
             if keep_stage1:
                 model.load_state_dict(torch.load(vision_ckpt, weights_only=False)["model"])
