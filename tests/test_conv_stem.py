@@ -125,6 +125,33 @@ def test_the_max_pool_stem_keeps_the_grid_and_saves_its_kind(tmp_path):
         ConvStemSiglipVisionConfig(stem_channels=[16, 32], patch_size=4, stem_downsample="avgpool")
 
 
+def test_the_stem_starts_from_lecun_or_from_pytorchs_conv_default_and_loads_as_saved(tmp_path):
+    from dataclasses import replace
+
+    _, proc = load("micro-untrained")
+    spreads, biases = {}, {}
+    for init in ("lecun", "pytorch"):
+        cfg = replace(TINY_STEM, stem_downsample="maxpool", stem_init=init)
+        model, processor = build_micro(proc.tokenizer, cfg, seed=0)
+        conv = model.model.vision_tower.embeddings.patch_embedding.convs[3]  # the second 3 x 3: 8 -> 16
+        fan_in = 8 * 3 * 3
+        spreads[init] = float(conv.weight.std()) * fan_in**0.5
+        biases[init] = float(conv.bias.abs().max())
+        if init == "pytorch":
+            folder = save_micro(model, processor, tmp_path / init, cfg)
+            assert json.loads((folder / "config.json").read_text())["vision_config"]["stem_init"] == "pytorch"
+            loaded, _ = load(str(folder))
+            got = loaded.model.vision_tower.embeddings.patch_embedding.convs[3]
+            assert torch.equal(got.weight, conv.weight) and torch.equal(got.bias, conv.bias)
+    # SigLIP's LeCun normal: spread about 1 / sqrt(fan_in) (transformers scales it by 1 / 0.88 for a
+    # truncation at 2 sd), zero bias; nn.Conv2d: uniform, spread 1 / sqrt(3 fan_in), a uniform bias
+    assert 0.9 < spreads["lecun"] < 1.3
+    assert abs(spreads["pytorch"] - 3**-0.5) < 0.1
+    assert biases["lecun"] == 0.0 and biases["pytorch"] > 0.0
+    with pytest.raises(ValueError, match="stem_init"):
+        ConvStemSiglipVisionConfig(stem_channels=[16, 32], patch_size=4, stem_init="xavier")
+
+
 def test_gemma3s_zero_projector_starves_the_tower_and_projector_init_fixes_it():
     """Training from scratch: with transformers' zero-initialised projector the first step's loss gives
     the tower no gradient at all; with ``projector_init_std`` it does (the tower search's finding)."""

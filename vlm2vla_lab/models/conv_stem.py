@@ -35,6 +35,10 @@ MODEL_TYPE = "convstem_siglip_vision_model"
 #: How each stem stage halves the grid: "stride" (a stride-2 3 x 3 convolution, GroupNorm, GELU: Xiao et
 #: al.) or "maxpool" (a stride-1 3 x 3 convolution, ReLU, 2 x 2 max-pooling: the pixel CNN's layers).
 STEM_DOWNSAMPLING = ("stride", "maxpool")
+#: How the stem's convolutions start: "lecun" (SigLIP's LeCun normal, zero bias: what ``post_init`` gives
+#: every convolution of the tower) or "pytorch" (``nn.Conv2d``'s own default, Kaiming uniform with
+#: a = sqrt(5) and a uniform bias: the pixel CNN's start).
+STEM_INITS = ("lecun", "pytorch")
 
 
 @strict
@@ -46,6 +50,7 @@ class ConvStemSiglipVisionConfig(SiglipVisionConfig):
     base_config_key = "vision_config"
     stem_channels: list[int] | tuple[int, ...] = (32, 64, 128)
     stem_downsample: str = "stride"  # or "maxpool" (see STEM_DOWNSAMPLING)
+    stem_init: str = "lecun"  # or "pytorch" (see STEM_INITS)
     patch_size: int | list[int] | tuple[int, int] = 8  # = 2 ** len(stem_channels)
 
     def __post_init__(self, **kwargs):
@@ -55,6 +60,8 @@ class ConvStemSiglipVisionConfig(SiglipVisionConfig):
             raise ValueError(f"stem_channels must be a non-empty list of positive ints, got {self.stem_channels!r}")
         if self.stem_downsample not in STEM_DOWNSAMPLING:
             raise ValueError(f"stem_downsample must be one of {STEM_DOWNSAMPLING}, got {self.stem_downsample!r}")
+        if self.stem_init not in STEM_INITS:
+            raise ValueError(f"stem_init must be one of {STEM_INITS}, got {self.stem_init!r}")
         if self.patch_size != 2 ** len(self.stem_channels):
             raise ValueError(
                 f"a stem of {len(self.stem_channels)} stride-2 convolutions gives {2 ** len(self.stem_channels)} px "
@@ -78,6 +85,10 @@ class ConvStem(nn.Module):
                 layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(groups, c), nn.GELU()]
             c_in = c
         self.convs = nn.Sequential(*layers)
+        if config.stem_init == "pytorch":
+            for layer in self.convs:
+                if isinstance(layer, nn.Conv2d):
+                    layer._keep_default_init = True  # read by ConvStemSiglipVisionModel._init_weights
         self.proj = nn.Conv2d(c_in, config.hidden_size, 1)
 
     @property
@@ -99,6 +110,12 @@ class ConvStemSiglipVisionModel(SiglipVisionModel):
         embeddings: SiglipVisionEmbeddings = self.embeddings
         embeddings.patch_embedding = ConvStem(config)
         self.post_init()
+
+    def _init_weights(self, module: nn.Module) -> None:
+        # stem_init="pytorch": the stem's 3 x 3 convolutions keep the initialisation nn.Conv2d drew
+        if getattr(module, "_keep_default_init", False):
+            return
+        super()._init_weights(module)
 
 
 def register() -> None:

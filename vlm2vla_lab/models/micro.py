@@ -121,7 +121,8 @@ class MicroConfig:
     (``mm_tokens_per_image`` must be a perfect square). ``stem_channels`` (empty: SigLIP's patchify
     layer) replaces the patch embedding with a convolutional stem of that many stride-2 3 x 3
     convolutions (``conv_stem``; then ``patch_size`` must be 2 ** len(stem_channels)), or with
-    ``stem_downsample="maxpool"`` of stride-1 convolutions each followed by 2 x 2 max-pooling.
+    ``stem_downsample="maxpool"`` of stride-1 convolutions each followed by 2 x 2 max-pooling;
+    ``stem_init`` is how those convolutions start ("lecun", SigLIP's, or "pytorch", nn.Conv2d's).
     ``projector_init_std`` > 0 draws the projector's weight from a normal of that spread;
     0 keeps transformers' Gemma-3 initialisation, which sets it to zero (right for loading a
     checkpoint, but then nothing below the projector gets a gradient at the first step of training
@@ -145,6 +146,7 @@ class MicroConfig:
     mm_tokens_per_image: int = 16
     stem_channels: tuple = ()
     stem_downsample: str = "stride"
+    stem_init: str = "lecun"
     projector_init_std: float = 0.0
 
     def __post_init__(self):
@@ -196,7 +198,10 @@ def gemma3_config(cfg: MicroConfig, tokenizer):
         from .conv_stem import ConvStemSiglipVisionConfig
 
         vision = ConvStemSiglipVisionConfig(
-            stem_channels=list(cfg.stem_channels), stem_downsample=cfg.stem_downsample, **vision_kwargs
+            stem_channels=list(cfg.stem_channels),
+            stem_downsample=cfg.stem_downsample,
+            stem_init=cfg.stem_init,
+            **vision_kwargs,
         )
     else:
         vision = SiglipVisionConfig(**vision_kwargs)

@@ -73,6 +73,17 @@ CANDIDATES = {
             "projector_init_std": PROJECTOR_INIT_STD,
         },
     ),
+    # the same, its stem starting where nn.Conv2d starts (the pixel CNN's, and the ladder's first version)
+    "max-pool stem 32-64-128, 2 layers, projector init, pytorch stem init": TowerCandidate(
+        "max-pool stem 32-64-128, 2 layers, projector init, pytorch stem init",
+        {
+            "stem_channels": (32, 64, 128),
+            "stem_downsample": "maxpool",
+            "stem_init": "pytorch",
+            "vision_layers": 2,
+            "projector_init_std": PROJECTOR_INIT_STD,
+        },
+    ),
 }
 
 
