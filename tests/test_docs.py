@@ -250,3 +250,106 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
     assert not gate["passes"].any()
     row = gate[(gate["tower"] != "shipped base") & (gate["approach"] == 0.5)].iloc[0]
     assert f"**{row['near_error_cm']:.2f}**" in page
+
+
+def _api_faults(source: str) -> list[str]:
+    """What a Python block gets wrong about the package's API, parsed rather than run: an imported
+    name that ``vlm2vla_lab`` does not define, an attribute of one of its modules or classes that is
+    not there, and a call whose arguments its signature refuses (a missing or unknown keyword)."""
+    import ast
+    import importlib
+    import inspect
+
+    tree = ast.parse(source)
+    bound: dict = {}
+    faults = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] == "vlm2vla_lab":
+                    try:
+                        module = importlib.import_module(alias.name)
+                    except ImportError:
+                        faults.append(f"import {alias.name}: no such module")
+                        continue
+                    bound[alias.asname or alias.name.split(".")[0]] = (
+                        module if alias.asname else importlib.import_module("vlm2vla_lab")
+                    )
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "vlm2vla_lab":
+            try:
+                module = importlib.import_module(node.module)
+            except ImportError:
+                faults.append(f"from {node.module} import ...: no such module")
+                continue
+            for alias in node.names:
+                if hasattr(module, alias.name):
+                    bound[alias.asname or alias.name] = getattr(module, alias.name)
+                    continue
+                try:
+                    bound[alias.asname or alias.name] = importlib.import_module(f"{node.module}.{alias.name}")
+                except ImportError:
+                    faults.append(f"from {node.module} import {alias.name}: {node.module} has no {alias.name}")
+
+    def resolve(expr):
+        """The object ``expr`` (a name or a dotted attribute of one) names in the package, or None."""
+        if isinstance(expr, ast.Name):
+            return bound.get(expr.id)
+        if isinstance(expr, ast.Attribute):
+            owner = resolve(expr.value)
+            if owner is None:
+                return None
+            if not hasattr(owner, expr.attr):
+                faults.append(f"{ast.unparse(expr)}: {getattr(owner, '__name__', owner)} has no {expr.attr}")
+                return None
+            return getattr(owner, expr.attr)
+        return None
+
+    seen = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            func = resolve(node.func)
+            seen.add(id(node.func))
+            if func is None or not callable(func) or any(isinstance(a, ast.Starred) for a in node.args):
+                continue
+            if any(k.arg is None for k in node.keywords):  # **kwargs: not checkable
+                continue
+            try:
+                signature = inspect.signature(func)
+            except (TypeError, ValueError):
+                continue
+            try:
+                signature.bind(*node.args, **{k.arg: k.value for k in node.keywords})
+            except TypeError as exc:
+                faults.append(f"{ast.unparse(node)[:80]}: {exc}")
+        elif isinstance(node, ast.Attribute) and id(node) not in seen and isinstance(node.value, ast.Name):
+            resolve(node)
+    return faults
+
+
+def _python_blocks(page) -> str:
+    """A page's Python blocks joined in order (a later block may use what an earlier one defined)."""
+    return "\n".join(_code_blocks(page.read_text(), "python"))
+
+
+@pytest.mark.parametrize("page", [p for p in DOCS if "```python" in p.read_text()], ids=lambda p: p.name)
+def test_every_python_block_of_the_docs_uses_the_api_as_it_is(page):
+    """Each block parses; what it imports from the package exists; the attributes it takes of the
+    package's modules and classes exist; its calls bind to their signatures (blocks that need a real
+    checkpoint, a GPU or a long run are checked this way; the README's is also run, above)."""
+    assert _api_faults(_python_blocks(page)) == []
+
+
+def test_the_api_check_refuses_a_moved_function_a_wrong_import_and_an_unknown_keyword():
+    faults = _api_faults(
+        "from vlm2vla_lab.evaluation import closed_loop\n"
+        "from vlm2vla_lab.data.relabel import annotator_prompt\n"
+        "from vlm2vla_lab.evaluation.vqa import retention_table\n"
+        "closed_loop.fisher_comparisons(episodes, 'a', ['b'])\n"
+        "retention_table(scores, baseline='x')\n"
+        "retention_table()\n"
+    )
+    assert len(faults) == 4, faults
+    assert any("closed_loop.fisher_comparisons" in f for f in faults)
+    assert any("has no annotator_prompt" in f for f in faults)
+    assert any("baseline" in f for f in faults)
+    assert _api_faults("from vlm2vla_lab.evaluation import tables\ntables.fisher_comparisons(e, 'a', ['b'])\n") == []
