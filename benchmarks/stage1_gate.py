@@ -7,18 +7,21 @@ tokens. Passes: near-goal error <= 2.0 cm and >= 80% of near-goal states within 
 Usage:
   python benchmarks/stage1_gate.py                       # the 'stem' preset, seeds 0 and 1
   python benchmarks/stage1_gate.py --presets stem --seeds 0 --vision-steps 1500
+  python benchmarks/stage1_gate.py --presets pool --seeds 0 --micro stem_init=pytorch   # a tower setting changed
 Run it on an otherwise idle machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import os
 from dataclasses import replace
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from vlm2vla_lab.models.micro import MicroConfig  # noqa: E402
 from vlm2vla_lab.models.pretrain import pretrain_config  # noqa: E402
 from vlm2vla_lab.models.tower_search import PROBE_SEEDS, stage1_gate  # noqa: E402
 
@@ -35,11 +38,30 @@ def main():
     ap.add_argument(
         "--approach", type=float, default=0.5, help="share of episodes that end near the carrot (0: a plain walk)"
     )
+    ap.add_argument(
+        "--micro",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="MicroConfig settings over the presets' (e.g. stem_init=pytorch); the run's name says them",
+    )
     ap.add_argument("--out", default="runs/stage1_gate.csv")
     args = ap.parse_args()
+    overrides = {}
+    for item in args.micro:
+        key, sep, value = item.partition("=")
+        if not sep or key not in MicroConfig.__dataclass_fields__:
+            ap.error(f"--micro {item!r}: write KEY=VALUE with KEY a MicroConfig field")
+        try:
+            overrides[key] = ast.literal_eval(value)  # numbers and tuples as such, names as text
+        except (ValueError, SyntaxError):
+            overrides[key] = value
     configs = []
     for name in args.presets:
         cfg = pretrain_config(name)
+        if overrides:
+            suffix = "_".join(f"{k}-{v}" for k, v in overrides.items())
+            cfg = replace(cfg, name=f"{cfg.name}_{suffix}", micro={**cfg.micro, **overrides})
         if args.vision_steps or args.vision_scenes:
             cfg = replace(
                 cfg,
