@@ -223,7 +223,52 @@ def test_token_codec_accepts_correct_answers_and_rejects_wrong_ones():
                 break
         return kept, ids
 
-    fails(exercises.check_token_codec(no_atomic_check), "walk")
+    fails(exercises.check_token_codec(no_atomic_check), "cannot stand for a digit", "multi-byte")
+
+
+def codec_leaving_out(rule):
+    """``codec_from_text`` with one of the exercise's rules left out (or made too strict)."""
+    from vlm2vla_lab.models.logprobs import atomic_in_actions
+
+    def codec(tokenizer, order):
+        special = set(tokenizer.all_special_ids)
+        if rule != "added control tokens":
+            for i, added in tokenizer.added_tokens_decoder.items():
+                if added.special and (rule == "reserved dropped" or not re.fullmatch(r"<unused\d+>", str(added))):
+                    special.add(i)
+        kept, kept_ids = [], []
+        for i in map(int, order):
+            t = tokenizer.decode([i])
+            body = t if rule == "leading space dropped" else t.removeprefix(" ")
+            if i in special or body == "" or (rule != "numbers" and body.isdigit()):
+                continue
+            if any(ch in body for ch in "[]-., \t\n") or (rule != "printable" and not t.isprintable()):
+                continue
+            if "\ufffd" in t or (rule != "overlap" and any(t in k or k in t for k in kept)):
+                continue
+            if tokenizer.encode(t, add_special_tokens=False) != [i] or not atomic_in_actions(
+                tokenizer, kept + [t], kept_ids + [i]
+            ):
+                continue
+            kept.append(t)
+            kept_ids.append(i)
+            if len(kept) == 10:
+                break
+        return kept, kept_ids
+
+    return codec
+
+
+def test_token_codec_refuses_each_rule_left_out_and_names_it():
+    for rule, words in {
+        "added control tokens": ("control tokens beyond all_special_ids", "a control token"),
+        "reserved dropped": ("you skipped id", "'<unused"),
+        "leading space dropped": ("you skipped id", "(' "),
+        "numbers": ("numbers", "a number"),
+        "printable": ("printability", "not printable"),
+        "overlap": ("overlap", "overlaps"),
+    }.items():
+        fails(exercises.check_token_codec(codec_leaving_out(rule)), *words)
 
 
 # --- 02 ---------------------------------------------------------------------------------------------
@@ -237,12 +282,12 @@ def merge_by_hand(raw, cap):
         if run is not None and (
             g != grip or np.any(np.sign(d) * np.sign(run) < 0) or np.any(np.abs(run + d) > cap + 1e-12)
         ):
-            out.append([*np.round(run, 3).tolist(), grip])
+            out.append([*run.tolist(), grip])
             run = None
         run = d.copy() if run is None else run + d
         grip = g
     if run is not None:
-        out.append([*np.round(run, 3).tolist(), grip])
+        out.append([*run.tolist(), grip])
     return out
 
 
@@ -258,12 +303,18 @@ def test_merge_chunk_and_merge_counts_accept_correct_answers_and_reject_wrong_on
     fails(exercises.check_merge_chunk(no_sign), "expected")
     fails(exercises.check_merge_chunk(lambda raw, cap: merge_by_hand(raw, 10.0)), "expected")
     fails(exercises.check_merge_chunk(lambda raw, cap: [[NAN, NAN, NAN, 1.0]]), "expected")
+    rounded = lambda raw, cap: [[*np.round(a[:3], 3).tolist(), a[3]] for a in merge_by_hand(raw, cap)]
+    fails(exercises.check_merge_chunk(rounded), "rounded", "more than 3 decimals")  # the old exercise text
+    no_gripper_rule = lambda raw, cap: merge_by_hand([[*a[:3], 1.0] for a in raw], cap)
+    fails(exercises.check_merge_chunk(no_gripper_rule), "merged actions, got", "a rule to close one was missed")
+    fails(exercises.check_merge_chunk(lambda raw, cap: [a for a in raw]), "too many")
     want = {cap: len(merge_chunk(PEPPER_RAW, cap=cap)) for cap in exercises.MERGE_CAPS}
     passes(exercises.check_merge_counts({0.02: np.int64(want[0.02]), 0.05: want[0.05], 0.1: want[0.10]}))
     passes(exercises.check_merge_counts({cap: len(merge_by_hand(PEPPER_RAW, cap)) for cap in (0.02, 0.05, 0.10)}))
     fails(exercises.check_merge_counts({0.02: NAN, 0.05: want[0.05], 0.10: want[0.10]}), "cap 0.02")
     fails(exercises.check_merge_counts({0.02: 10, 0.05: 10, 0.10: 10}), "running sum")
     fails(exercises.check_merge_counts({2: want[0.02], 5: want[0.05], 10: want[0.10]}), "keys")
+    fails(exercises.check_merge_counts({0.02: "4", 0.05: want[0.05], 0.1: want[0.10]}), "not a number")
 
 
 # --- 03 ---------------------------------------------------------------------------------------------
@@ -277,6 +328,7 @@ def test_grad_accumulation_and_lora_params_accept_correct_answers_and_reject_wro
     fails(exercises.check_grad_accumulation({1: 8, 2: 4, 4: 2, 8: NAN}), "8 GPU")
     fails(exercises.check_grad_accumulation({1: 1, 2: 2, 4: 4, 8: 8}), "not 8")
     fails(exercises.check_grad_accumulation({1: 8, 2: 4, 4: 2}), "keys")
+    fails(exercises.check_grad_accumulation({1: "8", 2: "4", 4: "2", 8: "1"}), "not a number", "1 gpu")
     model, _ = load("micro")
     shapes = [
         (m.in_features, m.out_features)
@@ -287,7 +339,9 @@ def test_grad_accumulation_and_lora_params_accept_correct_answers_and_reject_wro
     passes(exercises.check_lora_params(int(8.0 * sum(i for i, _ in shapes) + 8.0 * sum(o for _, o in shapes))))
     fails(exercises.check_lora_params(sum(8 * i * o for i, o in shapes)), "r x d_in")
     fails(exercises.check_lora_params(sum(8 * (i + o) for i, o in shapes) // 2), "0.50x")
-    fails(exercises.check_lora_params(NAN), "not nan")
+    fails(exercises.check_lora_params(NAN), "whole number")
+    fails(exercises.check_lora_params(str(sum(8 * (i + o) for i, o in shapes))), "is str, not a number")
+    fails(exercises.check_lora_params(True), "not a number")
 
 
 # --- 04 ---------------------------------------------------------------------------------------------
@@ -308,14 +362,18 @@ def test_retention_accepts_correct_answers_and_rejects_wrong_ones():
         return out
 
     fails(exercises.check_retention(one_row_lost), "VLM2VLA")
+    fixed_base = lambda scores, base: scores / scores.loc["Gemma-3-12B-IT"]  # ignores its argument
+    fails(exercises.check_retention(fixed_base), "against base 'Prismatic VLM'")
     table = exercises._paper_table()
     want = (table / table.loc["Gemma-3-12B-IT"]).loc["VLM2VLA"].idxmin()
     passes(exercises.check_lowest_retention(want))
     passes(exercises.check_lowest_retention(f"  {want.lower()} "))
     other = next(c for c in table.columns if c != want)
     fails(exercises.check_lowest_retention(other), "one benchmark is lower")
-    fails(exercises.check_lowest_retention(NAN), "not a column")
-    fails(exercises.check_lowest_retention(0.85), "not a column")
+    fails(exercises.check_lowest_retention(f"  {other.upper()}"), "one benchmark is lower")
+    fails(exercises.check_lowest_retention("MMBench"), "not a column")
+    fails(exercises.check_lowest_retention(NAN), "as text")
+    fails(exercises.check_lowest_retention([want]), "as text", "list")
 
 
 # --- 05 ---------------------------------------------------------------------------------------------
@@ -336,9 +394,19 @@ def test_wilson_and_decomposition_rule_accept_correct_answers_and_reject_wrong_o
 
     passes(exercises.check_wilson(wilson_quadratic))
     passes(
-        exercises.check_wilson(lambda k, n: tuple(np.asarray(wilson_interval(k, n), dtype=np.float32).astype(float)))
+        exercises.check_wilson(
+            lambda k, n, z=1.96: tuple(np.asarray(wilson_interval(k, n, z), dtype=np.float32).astype(float))
+        )
     )
     fails(exercises.check_wilson(lambda k, n: (NAN, NAN)), "expected")
+    fails(exercises.check_wilson(lambda k, n: wilson_quadratic(k, n)), "takes no z")
+    fails(exercises.check_wilson(lambda k, n, z=1.96: wilson_quadratic(k, n)), "with z=2.576", "use the z")
+
+    def wald(k, n, z=1.96):
+        half = z * math.sqrt(k / n * (1 - k / n) / n)
+        return max(0.0, k / n - half), min(1.0, k / n + half)
+
+    fails(exercises.check_wilson(wald), "Wald")
     fails(exercises.check_wilson(lambda k, n: wilson_quadratic(k, n)[::-1]), "expected")
     fails(exercises.check_wilson(lambda k, n: wilson_quadratic(k, n, z=1.0)), "expected")
 
@@ -355,32 +423,51 @@ def test_wilson_and_decomposition_rule_accept_correct_answers_and_reject_wrong_o
     whole_words_no_none = lambda t: bool(re.search(r"(?i)\bbanana\b", t)) and bool(re.search(r"(?i)\bpot\b", t))
     fails(exercises.check_decomposition_rule(whole_words_no_none), "missing plan (None)")  # crashes on the missing plan
     fails(exercises.check_decomposition_rule(lambda t: bool(t) and "Banana" in t and "Pot" in t), "case")
+    fails(exercises.check_decomposition_rule(lambda t: bool(t) and "banana" in t and "pot" in t), "case")
     fails(
         exercises.check_decomposition_rule(lambda t: bool(t) and "banana" in t.lower() and "pot" in t.lower()),
+        "'teapot'",
         "whole words",
     )
-    fails(exercises.check_decomposition_rule(lambda t: NAN), "should")
+    prefix = lambda t: bool(t and re.search(r"(?i)\bbanana", t) and re.search(r"(?i)\bpot", t))
+    fails(exercises.check_decomposition_rule(prefix), "'potato'")
+    same_subtask = lambda t: (
+        bool(t)
+        and any(re.search(r"(?i)\bbanana\b", s) and re.search(r"(?i)\bpot\b", s) for s in re.split(r"',\s*'", t))
+    )
+    fails(exercises.check_decomposition_rule(same_subtask), "different subtasks")
+    ordered = lambda t: bool(t and re.search(r"(?i)\bbanana\b.*\bpot\b", t))
+    fails(exercises.check_decomposition_rule(ordered), "the pot first")
+    fails(exercises.check_decomposition_rule(lambda t: bool(t and re.search(r"(?i)\bbanana\b", t))), "no pot")
+    fails(exercises.check_decomposition_rule(lambda t: bool(t and re.search(r"(?i)\bpot\b", t))), "no banana")
+    fails(exercises.check_decomposition_rule(lambda t: t and re.search(r"(?i)\bbanana\b", t)), "true or false")
+    fails(exercises.check_decomposition_rule(lambda t: NAN), "true or false")
 
 
 # --- 05a --------------------------------------------------------------------------------------------
 
 
-def test_expert_failures_accepts_the_count_and_rejects_others():
+def test_expert_successes_accepts_the_count_and_rejects_others():
     from vlm2vla_lab.sim import KitchenEnv, run_expert
 
     env = KitchenEnv("eggplant_in_pan_then_fish", image_size=32, render=False)
     outcomes = [bool(run_expert(env, seed=s).metadata["success"]) for s in range(10)]
-    passes(exercises.check_expert_failures(outcomes.count(True)))
-    passes(exercises.check_expert_failures(np.int64(sum(outcomes))))
-    fails(
-        exercises.check_expert_failures(outcomes.count(False) if outcomes.count(False) != outcomes.count(True) else 11),
-        "run_expert",
-    )
-    fails(exercises.check_expert_failures(NAN), "run_expert")
-    fails(exercises.check_expert_failures(-1), "run_expert")
+    passes(exercises.check_expert_successes(outcomes.count(True)))
+    passes(exercises.check_expert_successes(np.int64(sum(outcomes))))
+    assert outcomes.count(False) != outcomes.count(True)  # else the next line tests nothing
+    fails(exercises.check_expert_successes(outcomes.count(False)), "run_expert", "counts the successes")
+    fails(exercises.check_expert_successes(NAN), "whole number")
+    fails(exercises.check_expert_successes(str(outcomes.count(True))), "not a number")
+    fails(exercises.check_expert_successes(-1), "run_expert")
 
 
-def _banana_task(score=None, layout=None, plan=(("pick", "banana"), ("place", "banana", "pot"))):
+def _banana_task(
+    score=None,
+    layout=None,
+    plan=(("pick", "banana"), ("place", "banana", "pot")),
+    instruction="put the banana in the pot",
+    takes_plan=True,
+):
     from vlm2vla_lab.sim.tasks import Layout, Task, Trial
 
     class Banana(Task):
@@ -391,13 +478,15 @@ def _banana_task(score=None, layout=None, plan=(("pick", "banana"), ("place", "b
             objects, containers = (
                 layout(rng) if layout else ({"banana": (0.30, 0.10 + rng.uniform(-0.02, 0.02))}, {"pot": (0.44, -0.10)})
             )
-            return Trial(Layout(objects, containers), "put the banana in the pot", plan, "banana")
+            return Trial(Layout(objects, containers), instruction, plan, "banana")
 
         def score(self, episode, plan_text=None):
             if score is not None:
                 return score(episode)
             return 1.0 if episode.placed_in.get("banana") == "pot" else 0.0
 
+    if not takes_plan:
+        Banana.score = lambda self, episode: 1.0 if episode.placed_in.get("banana") == "pot" else 0.0
     return Banana()
 
 
@@ -422,3 +511,10 @@ def test_new_task_accepts_correct_tasks_and_steps_the_simulator_to_reject_wrong_
     fails(exercises.check_new_task(_banana_task(layout=in_pot)), "waits")  # the banana starts in the pot
     fails(exercises.check_new_task(_banana_task(score=lambda ep: NAN)), "expert")
     fails(exercises.check_new_task(_banana_task(plan=(("pick", "banana"),))), "plan")
+    any_container = lambda ep: 1.0 if "banana" in ep.placed_in else 0.0
+    fails(exercises.check_new_task(_banana_task(score=any_container)), "another container")
+    anything_in_pot = lambda ep: 1.0 if "pot" in ep.placed_in.values() else 0.0
+    fails(exercises.check_new_task(_banana_task(score=anything_in_pot)), "another object")
+    fails(exercises.check_new_task(_banana_task(takes_plan=False)), "plan_text=None", "closed loop")
+    copied = _banana_task(instruction="put the carrot on the yellow plate")
+    fails(exercises.check_new_task(copied), "instruction", "does not ask for the banana")

@@ -362,29 +362,51 @@ def atomic_in_actions(tokenizer, tokens: Sequence[str], token_ids: Sequence[int]
     return True
 
 
+def skip_reason(
+    tokenizer, i: int, tokens: Sequence[str] = (), ids: Sequence[int] = (), special: set | None = None
+) -> str | None:
+    """Why id ``i`` cannot stand for a digit beside the codec tokens ``tokens`` (ids ``ids``) already
+    kept, or None when it can (App. A.3's choice of tokens, made explicit for a new tokenizer).
+    ``special``: the tokenizer's control-token ids, when the caller has them already."""
+    tok = tokenizer_of(tokenizer)
+    i = int(i)
+    if i in (_special_ids(tok) if special is None else special):
+        return "a control token"
+    if i >= len(tok):
+        return "beyond the vocabulary"
+    s = tok.decode([i])
+    core = s[1:] if s.startswith(" ") else s  # a word-initial token (' the') may stand for a digit too
+    if not core:
+        return "empty (or a lone space)"
+    if core.isdigit():
+        return "a number"
+    if not s.isprintable():
+        return "not printable"
+    if "\ufffd" in s:
+        return "a piece of a multi-byte character (it decodes to '\ufffd')"
+    if _STRUCTURE_CHARS & set(core):
+        return "holds a character of the action format, a space inside it, a tab or a newline"
+    overlap = next((t for t in tokens if s in t or t in s), None)
+    if overlap is not None:
+        return f"overlaps {overlap!r}, already kept"
+    if tok(s, add_special_tokens=False)["input_ids"] != [i]:
+        return "not one id when tokenized alone"
+    if not atomic_in_actions(tok, list(tokens) + [s], list(ids) + [i]):
+        return "splits or merges inside a chunk beside the kept tokens"
+    return None
+
+
 def pick_tokens(tokenizer, order: Sequence[int], k: int, vocab: int) -> tuple[list[str], list[int]]:
-    """The first ``k`` ids of ``order`` whose strings can serve as codec tokens together."""
+    """The first ``k`` ids of ``order`` whose strings can serve as codec tokens together (``skip_reason``
+    says why each other id is skipped); ids at or beyond ``vocab`` are skipped too."""
     tok = tokenizer_of(tokenizer)
     special = _special_ids(tok)
     tokens, ids = [], []
     for i in order:
         i = int(i)
-        if i in special or i >= vocab:
+        if i >= vocab or skip_reason(tok, i, tokens, ids, special) is not None:
             continue
-        s = tok.decode([i])
-        core = s[1:] if s.startswith(" ") else s  # a word-initial token (' the') may stand for a digit too
-        if (
-            not core
-            or core.isdigit()
-            or not s.isprintable()
-            or _STRUCTURE_CHARS & set(core)
-            or "\ufffd" in s
-            or any(s in t or t in s for t in tokens)
-        ):
-            continue
-        if tok(s, add_special_tokens=False)["input_ids"] != [i] or not atomic_in_actions(tok, tokens + [s], ids + [i]):
-            continue
-        tokens.append(s)
+        tokens.append(tok.decode([i]))
         ids.append(i)
         if len(tokens) == k:
             return tokens, ids

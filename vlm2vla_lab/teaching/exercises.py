@@ -89,6 +89,18 @@ def _missing(name, answer) -> CheckResult | None:
     return None
 
 
+def _not_a_count(name, answer, what: str = "a number") -> CheckResult | None:
+    """A count given as text (``'4'``), a bool or a NaN fails as the type fault it is, never as a wrong
+    value: the learner may have the right number written the wrong way."""
+    if isinstance(answer, bool) or not isinstance(answer, (int, float, np.integer, np.floating)):
+        return _result(
+            name, False, f"{answer!r} is {type(answer).__name__}, not a number: answer with {what} (an int, unquoted)"
+        )
+    if isinstance(answer, (float, np.floating)) and (math.isnan(answer) or not float(answer).is_integer()):
+        return _result(name, False, f"{answer!r} is not a whole number: answer with {what} (an int)")
+    return None
+
+
 def _close(a, b, tol=1e-6) -> bool:
     return a is not None and b is not None and math.isclose(float(a), float(b), rel_tol=tol, abs_tol=tol)
 
@@ -222,49 +234,78 @@ def check_mean_logprob(fn) -> CheckResult:
     return _result(name, True, "matches log_softmax -> gather -> mean")
 
 
+#: Ids of the micro tokenizer put first in the check's orders, one order per rule of the exercise
+#: (each is skipped, or kept, by that rule alone): control tokens that ``all_special_ids`` leaves out
+#: ('<start_of_turn>', '<end_of_turn>'), reserved placeholders and a word-initial token that are fine
+#: ('<unused0>', ' the'), a digit and the format's characters ('0', ',', ' -'), non-printable bytes
+#: ('\\x00', '\\t'), and tokens that overlap ('D' then 'Do'; 'Do' then 'D').
+TOKEN_CODEC_TRAPS = {
+    "control tokens beyond all_special_ids": (4, 5),
+    "reserved placeholders and a leading space": (9, 395),
+    "numbers and the format's characters": (152, 148, 430),
+    "printability": (325, 334),
+    "overlap with a kept token": (172, 1154),
+    "overlap, the longer kept first": (1154, 172),
+}
+
+
 @_safe
 def check_token_codec(fn) -> CheckResult:
     """Exercise 01.2: ``fn(tokenizer, order) -> (tokens, ids)``: the first ten ids of ``order`` (least
-    likely first) whose tokens can stand for the digits 0-9 (App. A.3 for a new tokenizer)."""
+    likely first) whose tokens can stand for the digits 0-9 (App. A.3 for a new tokenizer). Checked on
+    a random order and on one order per rule (``TOKEN_CODEC_TRAPS`` first, then the rest)."""
     from ..core.actions import TokenActionCodec
     from ..core.paper_examples import PEPPER_MERGED_TEXT
     from ..models.loader import tokenizer_of
-    from ..models.logprobs import pick_tokens
+    from ..models.logprobs import pick_tokens, skip_reason
 
     name = "token_codec"
     tok = _micro_tokenizer()
-    order = list(np.random.default_rng(0).permutation(len(tok)))
-    got, failed = _call(name, fn, tok, list(order))
-    if failed is not None:
-        return failed
-    try:
-        tokens, ids = [list(x) for x in got]
-    except (TypeError, ValueError):
-        return _result(name, False, f"return two lists (tokens, ids), got {got!r}")
-    if len(tokens) != 10 or len(ids) != 10:
-        return _result(name, False, f"a digit codec needs 10 tokens and 10 ids, got {len(tokens)} and {len(ids)}")
-    for t, i in zip(tokens, ids):
-        if tokenizer_of(tok).decode([int(i)]) != t:
-            return _result(name, False, f"id {i} decodes to {tokenizer_of(tok).decode([int(i)])!r}, not {t!r}")
-    try:
-        codec = TokenActionCodec(tuple(tokens), tuple(int(i) for i in ids))
-    except ValueError as exc:
-        return _result(name, False, f"these tokens cannot form a codec: {exc}")
-    encoded = codec.encode(PEPPER_MERGED_TEXT)
-    if codec.decode(encoded) != PEPPER_MERGED_TEXT:
-        return _result(name, False, "decode(encode(chunk)) does not give the chunk back")
-    want_tokens, want_ids = pick_tokens(tok, order, 10, len(tokenizer_of(tok)))
-    if [int(i) for i in ids] != want_ids:
-        first = next(k for k, (a, b) in enumerate(zip([int(i) for i in ids], want_ids)) if a != b)
-        return _result(
-            name,
-            False,
-            f"digit {first}: expected id {want_ids[first]} ({want_tokens[first]!r}), got {ids[first]}. Walk "
-            "`order` from the start and keep a token unless it is a control token (reserved '<unusedN>' placeholders are "
-            "fine, the paper uses them), is a number, holds one of '[]-.,', a space (but a leading one), a tab or a newline, is not printable, "
-            "overlaps a token already kept, or re-tokenizes into other ids inside a chunk",
-        )
-    return _result(name, True, f"the same ten tokens as logprobs.least_likely_tokens would pick: {want_tokens}")
+    base = [int(i) for i in np.random.default_rng(0).permutation(len(tok))]
+    orders = {"a random order": base}
+    for rule, first in TOKEN_CODEC_TRAPS.items():
+        orders[f"an order that tests {rule}"] = [*first, *(i for i in base if i not in first)]
+    for what, order in orders.items():
+        got, failed = _call(name, fn, tok, list(order))
+        if failed is not None:
+            return failed
+        try:
+            tokens, ids = [list(x) for x in got]
+            ids = [int(i) for i in ids]
+        except (TypeError, ValueError):
+            return _result(name, False, f"return two lists (tokens, ids), got {got!r:.120}")
+        if len(tokens) != 10 or len(ids) != 10:
+            return _result(name, False, f"a digit codec needs 10 tokens and 10 ids, got {len(tokens)} and {len(ids)}")
+        for t, i in zip(tokens, ids):
+            if tokenizer_of(tok).decode([i]) != t:
+                return _result(name, False, f"id {i} decodes to {tokenizer_of(tok).decode([i])!r}, not {t!r}")
+        want_tokens, want_ids = pick_tokens(tok, order, 10, len(tokenizer_of(tok)))
+        if ids == want_ids:
+            continue
+        first = next(k for k, (a, b) in enumerate(zip(ids, want_ids)) if a != b)
+        why = skip_reason(tok, ids[first], want_tokens[:first], want_ids[:first])
+        if why is not None:
+            fault = f"id {ids[first]} ({tokens[first]!r}) cannot stand for a digit: it is {why}"
+        else:
+            fault = (
+                f"you skipped id {want_ids[first]} ({want_tokens[first]!r}), which can stand for a digit "
+                "(reserved '<unusedN>' placeholders and a leading space are fine)"
+            )
+        try:
+            codec = TokenActionCodec(tuple(tokens), tuple(ids))
+            roundtrip = codec.decode(codec.encode(PEPPER_MERGED_TEXT)) == PEPPER_MERGED_TEXT
+        except ValueError as exc:
+            fault += f"; these ten cannot even form a codec: {exc}"
+        else:
+            if not roundtrip:
+                fault += "; decode(encode(chunk)) does not give the chunk back"
+        return _result(name, False, f"on {what}, digit {first}: {fault}")
+    return _result(
+        name,
+        True,
+        f"the same ten tokens as logprobs.pick_tokens on {len(orders)} orders, one per rule; "
+        f"on the random one: {pick_tokens(tok, base, 10, len(tokenizer_of(tok)))[0]}",
+    )
 
 
 def _micro_tokenizer():
@@ -293,6 +334,10 @@ def check_merge_counts(answer) -> CheckResult:
         return missing
     if not isinstance(answer, dict) or set(answer) != set(MERGE_CAPS):
         return _result(name, False, f"answer with a dict whose keys are the caps {MERGE_CAPS}")
+    for cap in MERGE_CAPS:
+        fault = _not_a_count(name, answer[cap], f"the number of merged actions at cap {cap}")
+        if fault is not None:
+            return fault
     want = {cap: len(merge_chunk(PEPPER_RAW, cap=cap)) for cap in MERGE_CAPS}
     wrong = [cap for cap in MERGE_CAPS if answer[cap] != want[cap]]
     if wrong:
@@ -310,33 +355,53 @@ def check_merge_counts(answer) -> CheckResult:
 
 @_safe
 def check_merge_chunk(fn) -> CheckResult:
-    """Exercise 02.2: ``fn(raw_actions, cap) -> merged actions``, App. A.2's merge (``actions.merge_chunk``)."""
+    """Exercise 02.2: ``fn(raw_actions, cap) -> merged actions``, App. A.2's merge (``actions.merge_chunk``).
+    The cases: the paper's pepper example, random sub-trajectories of steps at 3 decimals (as the
+    paper's), and some at full float precision, as a robot's logged actions are (a merge that rounds
+    its sums to 3 decimals fails those: rounding is the chunk text's job, ``format_actions``)."""
     from ..core.actions import merge_chunk
     from ..core.paper_examples import PEPPER_RAW
 
     name = "merge_chunk"
     rng = np.random.default_rng(0)
     cases = [(PEPPER_RAW, 0.05)]
-    for _ in range(40):
+    for k in range(48):
         n = int(rng.integers(1, 25))
-        steps = np.round(rng.normal(0, 0.012, (n, 3)), 3)
+        steps = rng.normal(0, 0.012, (n, 3))
+        steps = np.round(steps, 3) if k < 40 else steps
         grip = np.where(np.arange(n) < rng.integers(0, n + 1), 1.0, 0.0)
         cases.append(([[*map(float, s), float(g)] for s, g in zip(steps, grip)], float(rng.choice([0.02, 0.05]))))
     for k, (raw, cap) in enumerate(cases):
         got, failed = _call(name, fn, [list(r) for r in raw], cap)
         if failed is not None:
             return failed
-        want = merge_chunk(raw, cap=cap)
+        want = np.asarray(merge_chunk(raw, cap=cap))
+        what = "the paper's pepper example" if k == 0 else f"random case {k} ({len(raw)} raw actions, cap {cap})"
         try:
-            ok = len(got) == len(want) and np.allclose(np.asarray(got, dtype=float), np.asarray(want), atol=1e-9)
+            got = np.asarray(got, dtype=float).reshape(-1, 4)
         except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            what = "the paper's pepper example" if k == 0 else f"random case {k} ({len(raw)} raw actions, cap {cap})"
+            return _result(name, False, f"{what}: return a list of [dx, dy, dz, gripper] rows, got {got!r:.80}")
+        if len(got) != len(want):
             return _result(
                 name,
                 False,
-                f"{what}: expected {len(want)} merged actions {want[:3]}..., got {got if got is None else list(got)[:3]}...",
+                f"{what}: expected {len(want)} merged actions, got {len(got)} "
+                f"({'too many: a merge closed early' if len(got) > len(want) else 'too few: a rule to close one was missed'})",
+            )
+        close = np.isclose(got, want, atol=1e-9).all(axis=1)
+        if not close.all():
+            i = int(np.argmin(close))
+            rounded = np.allclose(got, np.c_[np.round(want[:, :3], 3), want[:, 3]], atol=1e-9)
+            hint = (
+                ": these sums are rounded; keep them exact (the raw steps here have more than 3 decimals)"
+                if rounded
+                else ""
+            )
+            return _result(
+                name,
+                False,
+                f"{what}: {len(want)} merged actions as expected, but merged action {i} is "
+                f"{[round(float(v), 6) for v in got[i]]}, expected {[round(float(v), 6) for v in want[i]]}{hint}",
             )
     return _result(
         name, True, f"matches actions.merge_chunk on the pepper example and {len(cases) - 1} random sub-trajectories"
@@ -354,9 +419,15 @@ def check_grad_accumulation(answer) -> CheckResult:
     missing = _missing(name, answer)
     if missing is not None:
         return missing
-    want = {n: 8 // n for n in (1, 2, 4, 8)}
+    from ..training.finetune import PRESETS, gradient_accumulation
+
+    want = {n: gradient_accumulation(PRESETS["paper"], n) for n in (1, 2, 4, 8)}
     if not isinstance(answer, dict) or set(answer) != set(want):
         return _result(name, False, f"answer with a dict whose keys are {sorted(want)}")
+    for n in want:
+        fault = _not_a_count(name, answer[n], f"the accumulation steps on {n} GPU(s)")
+        if fault is not None:
+            return fault
     wrong = [n for n in want if answer[n] != want[n]]
     if wrong:
         return _result(
@@ -364,7 +435,12 @@ def check_grad_accumulation(answer) -> CheckResult:
             False,
             f"with {wrong[0]} GPU(s) the effective batch would be 1 x {wrong[0]} x {answer[wrong[0]]}, not 8",
         )
-    return _result(name, True, "effective batch = per-device batch x GPUs x accumulation = 8 in every row")
+    return _result(
+        name,
+        True,
+        "effective batch = per-device batch x GPUs x accumulation = 8 in every row, as "
+        "finetune.gradient_accumulation sets it",
+    )
 
 
 def lora_parameter_count(r: int = 8, targets=("q_proj", "v_proj")) -> int:
@@ -387,6 +463,9 @@ def check_lora_params(answer) -> CheckResult:
     missing = _missing(name, answer)
     if missing is not None:
         return missing
+    fault = _not_a_count(name, answer, "the number of trainable parameters")
+    if fault is not None:
+        return fault
     want = lora_parameter_count(8, ("q_proj", "v_proj"))
     if answer == want:
         return _result(name, True, f"{want:,} parameters: r x (d_in + d_out) per adapted matrix, summed over layers")
@@ -418,10 +497,18 @@ def check_retention(fn) -> CheckResult:
 
     name = "retention"
     scores = _paper_table()
-    got, failed = _call(name, fn, scores.copy(), "Gemma-3-12B-IT")
+    for base in ("Gemma-3-12B-IT", "Prismatic VLM"):  # VLM2VLA's base, then OpenVLA's: the base is an argument
+        fault = _retention_against(name, fn, scores, base, retention_table)
+        if fault is not None:
+            return fault
+    return _result(name, True, "matches vqa.retention_table on the paper's Table 1, against two bases")
+
+
+def _retention_against(name, fn, scores, base, retention_table) -> CheckResult | None:
+    got, failed = _call(name, fn, scores.copy(), base)
     if failed is not None:
         return failed
-    want = retention_table(scores, base="Gemma-3-12B-IT").retention
+    want = retention_table(scores, base=base).retention
     try:
         got = got.loc[want.index, want.columns].astype(float)
     except Exception:
@@ -444,10 +531,10 @@ def check_retention(fn) -> CheckResult:
         return _result(
             name,
             False,
-            f"{row}, {col}: expected {want.loc[row, col]:.3f}, got {got.loc[row, col]:.3f} "
+            f"against base {base!r}: {row}, {col}: expected {want.loc[row, col]:.3f}, got {got.loc[row, col]:.3f} "
             "(divide every row by the base row, column by column)",
         )
-    return _result(name, True, "matches vqa.retention_table on the paper's Table 1")
+    return None
 
 
 @_safe
@@ -460,13 +547,18 @@ def check_lowest_retention(answer) -> CheckResult:
     missing = _missing(name, answer)
     if missing is not None:
         return missing
+    if not isinstance(answer, str):
+        return _result(
+            name, False, f'answer with the column\'s name as text (a str, e.g. "MMMU"), got {type(answer).__name__}'
+        )
     table = retention_table(_paper_table(), base="Gemma-3-12B-IT")
     row = table.retention.loc["VLM2VLA"]
     want = row.idxmin()
-    if str(answer).strip().lower() == want.lower():
+    if answer.strip().lower() == want.lower():
         return _result(name, True, f"{want}: {row.min():.1%} of the base, the paper's 'over 85%' everywhere")
-    if str(answer) in row.index:
-        return _result(name, False, f"VLM2VLA keeps {row[str(answer)]:.1%} on {answer}; one benchmark is lower")
+    named = {c.lower(): c for c in row.index}.get(answer.strip().lower())
+    if named is not None:
+        return _result(name, False, f"VLM2VLA keeps {row[named]:.1%} on {named}; one benchmark is lower")
     return _result(name, False, f"{answer!r} is not a column of Table 1: {list(row.index)}")
 
 
@@ -475,40 +567,86 @@ def check_lowest_retention(answer) -> CheckResult:
 
 @_safe
 def check_wilson(fn) -> CheckResult:
-    """Exercise 05.1: ``fn(successes, n) -> (low, high)``, the 95% Wilson score interval."""
+    """Exercise 05.1: ``fn(successes, n, z=1.96) -> (low, high)``, the Wilson score interval (95% at
+    the default ``z``; the check also asks for 90%, 99% and one-sigma intervals)."""
+    import functools
+
     from ..evaluation.tables import wilson_interval
 
     name = "wilson"
-    for k, n in ((0, 30), (3, 30), (15, 30), (30, 30), (1, 90), (7, 10)):
-        got, failed = _call(name, fn, k, n)
+    cases = [(k, n, None) for k, n in ((0, 30), (3, 30), (15, 30), (30, 30), (1, 90), (7, 10))]
+    cases += [(3, 30, 2.576), (0, 30, 1.645), (12, 20, 1.0)]  # 99%, 90%, one sigma: z must be used
+    for k, n, z in cases:
+        got, failed = _call(name, fn if z is None else functools.partial(fn, z=z), k, n)
         if failed is not None:
+            if z is not None and "unexpected keyword argument 'z'" in failed.message:
+                RESULTS.pop()
+                return _result(name, False, "your function takes no z: keep the signature wilson(k, n, z=1.96)")
             return failed
-        lo, hi = wilson_interval(k, n)
+        z_used = 1.96 if z is None else z
+        lo, hi = wilson_interval(k, n, z=z_used)
         try:
             glo, ghi = (float(x) for x in got)
         except (TypeError, ValueError):
             return _result(name, False, f"return (low, high), got {got!r}")
-        if not (_close(glo, lo, 1e-4) and _close(ghi, hi, 1e-4)):
-            p = k / n
-            half = 1.96 * math.sqrt(p * (1 - p) / n)
+        if _close(glo, lo, 1e-4) and _close(ghi, hi, 1e-4):
+            continue
+        p = k / n
+        half = z_used * math.sqrt(p * (1 - p) / n)
+        hint = ""
+        if _close(glo, max(0, p - half), 1e-4) and _close(ghi, min(1, p + half), 1e-4):
             hint = (
                 " That is the normal (Wald) interval, which collapses to a point at 0 or n successes; "
                 "Wilson's centre is pulled toward 1/2."
-                if _close(glo, max(0, p - half), 1e-4) and _close(ghi, min(1, p + half), 1e-4)
-                else ""
             )
-            return _result(name, False, f"{k}/{n}: expected ({lo:.4f}, {hi:.4f}), got ({glo:.4f}, {ghi:.4f}).{hint}")
-    return _result(name, True, "matches evaluate.wilson_interval, including 0/30 -> (0, 0.114)")
+        elif z is not None and all(_close(g, w, 1e-4) for g, w in zip((glo, ghi), wilson_interval(k, n))):
+            hint = " That is the 95% interval: use the z you are given, not 1.96."
+        at = "" if z is None else f" with z={z}"
+        return _result(name, False, f"{k}/{n}{at}: expected ({lo:.4f}, {hi:.4f}), got ({glo:.4f}, {ghi:.4f}).{hint}")
+    return _result(name, True, "matches tables.wilson_interval at four z values, including 0/30 -> (0, 0.114)")
 
 
+#: (plan text, passes?, what the case tests), in an order where a rule that leaves out one of the
+#: exercise's conditions first goes wrong on a case that tests that condition: case first (capitalised,
+#: upper and lower), then the whole plan (both named, in different subtasks, in either order), then
+#: both needed, then whole words, then the missing plan.
 DECOMPOSITION_CASES = [
-    ("['Move to the Banana', 'Grasp the Banana', 'Move the Banana to the Pot', 'Release the Banana']", True),
-    ("['Move to the banana', 'Grasp the banana', 'Lift the banana']", False),
-    ("put the BANANA in the POT", True),
-    ("['Grasp the Banana', 'Move the Banana to the Teapot']", False),
-    ("['Move to the Carrot', 'Move the Carrot to the Pot']", False),
-    ("", False),
-    (None, False),
+    (
+        "['Move to the Banana', 'Grasp the Banana', 'Move the Banana to the Pot', 'Release the Banana']",
+        True,
+        "it names both, capitalised: match case-insensitively",
+    ),
+    ("PUT THE BANANA IN THE POT", True, "it names both, in capitals: match case-insensitively"),
+    ("put the banana in the pot", True, "it names both, in lower case: match case-insensitively"),
+    (
+        "['Grasp the banana', 'Lift the banana', 'Move to the pot', 'Open the gripper']",
+        True,
+        "it names both, in different subtasks: the rule reads the whole plan, not one subtask",
+    ),
+    (
+        "['Move to the pot', 'Move to the banana', 'Grasp the banana']",
+        True,
+        "it names both, the pot first: the rule asks what is named, not in which order",
+    ),
+    ("['Move to the banana', 'Grasp the banana', 'Lift the banana']", False, "it names no pot: both must be named"),
+    ("['Move to the carrot', 'Move the carrot to the pot']", False, "it names no banana: both must be named"),
+    (
+        "['Grasp the banana', 'Move the banana to the teapot']",
+        False,
+        "'teapot' holds 'pot' but is another word: match whole words",
+    ),
+    (
+        "['Grasp the banana', 'Put it in the potato bag']",
+        False,
+        "'potato' starts with 'pot' but is another word: match whole words",
+    ),
+    (
+        "['Grasp the bananas', 'Move them to the pot']",
+        False,
+        "'bananas' is not the word 'banana': match whole words",
+    ),
+    ("", False, "an empty plan names nothing"),
+    (None, False, "a missing plan (None) names nothing"),
 ]
 
 
@@ -517,7 +655,7 @@ def check_decomposition_rule(fn) -> CheckResult:
     """Exercise 05.2: ``fn(plan_text) -> bool``, App. C.3's rule for a new task, 'put the banana in
     the pot': the plan passes when it names both the banana and the pot (case-insensitive, whole words)."""
     name = "decomposition_rule"
-    for text, want in DECOMPOSITION_CASES:
+    for text, want, why in DECOMPOSITION_CASES:
         got, failed = _call(name, fn, text)
         if failed is not None and text is None and "raised" in failed.message:
             RESULTS.pop()
@@ -529,16 +667,9 @@ def check_decomposition_rule(fn) -> CheckResult:
             )
         if failed is not None:
             return failed
+        if not isinstance(got, (bool, np.bool_)):
+            return _result(name, False, f"return True or False, got {type(got).__name__} {got!r} for {text!r}")
         if bool(got) != want:
-            why = (
-                "'Teapot' is not the pot: match whole words"
-                if text and "Teapot" in text
-                else "a missing plan (None) or an empty one names nothing"
-                if not text
-                else "match case-insensitively"
-                if text.isupper() or "BANANA" in (text or "")
-                else "both the banana and the pot must be named"
-            )
             return _result(name, False, f"{text!r} should {'pass' if want else 'fail'}: {why}")
     return _result(name, True, f"right on all {len(DECOMPOSITION_CASES)} plans")
 
@@ -547,21 +678,27 @@ def check_decomposition_rule(fn) -> CheckResult:
 
 
 @_safe
-def check_expert_failures(answer) -> CheckResult:
+def check_expert_successes(answer) -> CheckResult:
     """Exercise 05a.1: of the expert's first 10 episodes (seeds 0-9) of ``eggplant_in_pan_then_fish``,
     how many end in full success? Predict, then count by running them."""
     from ..sim import KitchenEnv, run_expert
 
-    name = "expert_failures"
+    name = "expert_successes"
     missing = _missing(name, answer)
     if missing is not None:
         return missing
+    fault = _not_a_count(name, answer, "the number of successful episodes")
+    if fault is not None:
+        return fault
     env = KitchenEnv("eggplant_in_pan_then_fish", image_size=32, render=False)
     want = sum(bool(run_expert(env, seed=s).metadata["success"]) for s in range(10))
     if answer == want:
-        return _result(name, True, f"{want}/10")
+        return _result(name, True, f"{want}/10 episodes end in full success")
+    hint = " (that many fail: the question counts the successes)" if answer == 10 - want else ""
     return _result(
-        name, False, f"not {answer}: run `run_expert(env, seed=s)` for s in range(10) and count metadata['success']"
+        name,
+        False,
+        f"not {answer}{hint}: run `run_expert(env, seed=s)` for s in range(10) and count metadata['success']",
     )
 
 
@@ -582,7 +719,7 @@ def check_new_task(task) -> CheckResult:
     than 1 (a rubric that pays for the lift alone, or a layout with the banana already in the pot,
     fails here)."""
     from ..sim import KitchenEnv, run_expert
-    from ..sim.tasks import Task
+    from ..sim.tasks import Episode, Task, mentions
 
     name = "new_task"
     if task is None:
@@ -602,6 +739,44 @@ def check_new_task(task) -> CheckResult:
                     False,
                     f"trial {s}: the plan should be (('pick', 'banana'), ('place', 'banana', 'pot')), got {trial.plan}",
                 )
+            if not (mentions(trial.instruction, "banana") and mentions(trial.instruction, "pot")):
+                return _result(
+                    name,
+                    False,
+                    f"trial {s}: the instruction {trial.instruction!r} does not ask for the banana in the pot; "
+                    "the policy reads only the instruction, so it must say what to do",
+                )
+        # the rubric alone, on hand-made outcomes: only the banana in the pot is full success
+        import inspect
+
+        try:
+            inspect.signature(task.score).bind(Episode(task.name, ""), None)
+        except TypeError:
+            return _result(
+                name,
+                False,
+                "score() must take (episode, plan_text=None): the closed loop calls score(episode, plan_text) "
+                "for a policy that plans (plan_text is its subtask list as text)",
+            )
+        outcome = dict(contacted={"banana"}, lifted={"banana"})
+        for placed, why in (
+            ({}, "the banana lifted and never placed"),
+            ({"banana": "pan"}, "the banana in another container (the pan)"),
+            ({"carrot": "pot"}, "another object (a carrot) in the pot and the banana not"),
+        ):
+            episode = Episode(task.name, "put the banana in the pot", placed_in=placed, **outcome)
+            for plan in (None, "['Grasp the banana', 'Move the banana to the pot']"):
+                if float(task.score(episode, plan)) >= 1:
+                    return _result(
+                        name,
+                        False,
+                        f"score() gives full credit to {why}; the task asks for the banana in the pot"
+                        + (
+                            ""
+                            if plan is None
+                            else " (scored as the closed loop scores a planning policy, with its plan)"
+                        ),
+                    )
         env = KitchenEnv(task, image_size=32, render=False)
         for seed in (0, 1):
             done = run_expert(env, seed=seed)
@@ -611,6 +786,15 @@ def check_new_task(task) -> CheckResult:
                     False,
                     f"seed {seed}: the expert does not succeed on your task (score {done.metadata.get('score')}); "
                     "is the banana reachable and the pot free, and does score() give 1 when the banana is in the pot?",
+                )
+            plan = "['Move to the banana', 'Grasp the banana', 'Move the banana to the pot', 'Release the banana']"
+            if float(task.score(env.episode, plan)) != 1.0:
+                return _result(
+                    name,
+                    False,
+                    f"seed {seed}: scored as the closed loop scores a planning policy, score(episode, plan_text) "
+                    f"gives {task.score(env.episode, plan)} for the expert's episode and a plan naming both; "
+                    "it should give 1",
                 )
             idle = _replay(env, seed, [[0.0, 0.0, 0.0, 1.0]] * 10)
             if idle != 0:
@@ -634,7 +818,12 @@ def check_new_task(task) -> CheckResult:
         return _result(name, False, "not implemented yet: replace the `raise NotImplementedError` with your code")
     except Exception as exc:
         return _result(name, False, f"running your task raised {type(exc).__name__}: {exc}")
-    return _result(name, True, "the expert solves it, waiting scores 0 and lifting the banana alone is not success")
+    return _result(
+        name,
+        True,
+        "the expert solves it (with and without a plan), waiting scores 0, and neither the lift alone, "
+        "the banana in another container nor another object in the pot is success",
+    )
 
 
 #: Every exercise: name -> (notebook, level, check).
@@ -651,6 +840,6 @@ EXERCISES = {
     "lowest_retention": ("04_vqa_retention", "easy", check_lowest_retention),
     "wilson": ("05_simulated_manipulation", "medium", check_wilson),
     "decomposition_rule": ("05_simulated_manipulation", "medium", check_decomposition_rule),
-    "expert_failures": ("05a_mini_kitchen_tour", "easy", check_expert_failures),
+    "expert_successes": ("05a_mini_kitchen_tour", "easy", check_expert_successes),
     "new_task": ("05a_mini_kitchen_tour", "hard", check_new_task),
 }
