@@ -460,3 +460,49 @@ def test_moving_toward_the_fish_counts_only_after_the_eggplant_is_released():
     run_expert(env, seed=0)
     assert env.episode.placed_in == {"eggplant": "pan"} and "fish" not in env.episode.approached
     assert TASKS["eggplant_in_pan_then_fish"].score(env.episode) == pytest.approx(0.4)
+
+
+def test_the_gymnasium_specs_follow_its_conventions():
+    """Each spec's max_episode_steps is the task's own limit, and info['success'] is full success
+    (False at reset, True on the step that terminates an expert's episode)."""
+    import gymnasium as gym
+
+    from vlm2vla_lab.sim import ENV_IDS, get_task
+
+    for name, env_id in ENV_IDS.items():
+        assert gym.spec(env_id).max_episode_steps == get_task(name).max_steps, name
+    env = gym.make(ENV_IDS["pick_up_carrot"], image_size=32, render_mode=None)
+    _, info = env.reset(seed=0)
+    assert info["success"] is False
+    traj = run_expert(env.unwrapped, seed=0)
+    assert traj.metadata["success"] and env.unwrapped._observe()[1]["success"] is True
+
+
+def test_every_image_size_default_is_the_cameras():
+    """One default image size (sim.IMAGE_SIZE, what the policies see) across the env, the expert's
+    demonstrations, the closed loop, the diagnostic, transfer, the recipes and the CLI."""
+    import inspect
+
+    import typer
+
+    from vlm2vla_lab import cli
+    from vlm2vla_lab.evaluation import closed_loop, diagnose, transfer
+    from vlm2vla_lab.sim import IMAGE_SIZE, generate_demonstrations
+    from vlm2vla_lab.training import recipes
+
+    assert IMAGE_SIZE == 64
+    found = {}
+    for module in (closed_loop, diagnose, transfer, recipes):
+        for name, fn in vars(module).items():
+            if inspect.isfunction(fn) and fn.__module__ == module.__name__:
+                p = inspect.signature(fn).parameters.get("image_size")
+                if p is not None and p.default is not inspect.Parameter.empty:
+                    found[f"{module.__name__}.{name}"] = p.default
+    for fn in (KitchenEnv.__init__, make_env, generate_demonstrations):
+        found[fn.__qualname__] = inspect.signature(fn).parameters["image_size"].default
+    found["PolicyRecipe.image_size"] = recipes.PolicyRecipe.image_size
+    for name, command in typer.main.get_command(cli.app).commands.items():
+        for param in command.params:
+            if param.name == "image_size":
+                found[f"vlm2vla-lab {name}"] = param.default
+    assert len(found) >= 15 and {k: v for k, v in found.items() if v != IMAGE_SIZE} == {}

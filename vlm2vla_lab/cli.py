@@ -157,7 +157,7 @@ def demos(
     ),
     n: int = typer.Option(100, min=1, help="episodes per task"),
     seed: int = _seed,
-    image_size: int = typer.Option(128, min=8, max=512, help="camera resolution in pixels"),
+    image_size: int = typer.Option(64, min=8, max=512, help="camera resolution in pixels (the policies see 64)"),
     shard_size: int = typer.Option(100, min=1, help="episodes per parquet shard"),
 ):
     """Record scripted expert demonstrations in the MuJoCo mini-kitchen (episode i uses seed SEED+i)."""

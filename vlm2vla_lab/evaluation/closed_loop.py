@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ..core.errors import SettingsMismatch
 from ..core.storage import append_jsonl, read_jsonl, rewrite_jsonl
+from ..sim.scene import IMAGE_SIZE
 from ..sim.tasks import TASKS, get_task
 from ..training.recipes import is_run_folder, shipped_policies
 
@@ -218,7 +219,13 @@ def _episode_row(policy, env, log, seed: int, trial: int, image_size: int, max_s
 
 
 def run_episode(
-    policy, task: str, trial: int, seed: int, image_size: int = 64, record: bool = False, max_steps: int | None = None
+    policy,
+    task: str,
+    trial: int,
+    seed: int,
+    image_size: int = IMAGE_SIZE,
+    record: bool = False,
+    max_steps: int | None = None,
 ) -> dict:
     """One episode of ``policy`` on ``task`` (episode ``trial``, seeded ``seed``): its row, and with
     ``record`` the frames and overlays under ``'frames'`` / ``'overlays'``. ``max_steps`` overrides
@@ -232,7 +239,12 @@ def run_episode(
 
 
 def run_lockstep(
-    policy, jobs, image_size: int = 64, max_steps: int | None = None, record: bool = False, width: int | None = None
+    policy,
+    jobs,
+    image_size: int = IMAGE_SIZE,
+    max_steps: int | None = None,
+    record: bool = False,
+    width: int | None = None,
 ):
     """Episodes of one policy stepped together: ``jobs`` is a list of ``(task, trial, seed)``; at most
     ``width`` run at once (None: all), and a finished episode's place goes to the next job. Each
@@ -324,7 +336,7 @@ def run_suite(
     seed: int = 0,
     workers: int = 1,
     out: str | os.PathLike | None = None,
-    image_size: int = 64,
+    image_size: int = IMAGE_SIZE,
     max_steps: int | None = None,
     progress: bool = True,
     batch_size: int = 1,
@@ -449,7 +461,7 @@ def lockstep_speed(
     batch_sizes=(1, 4, 8, 16),
     name: str = "policy",
     max_steps: int | None = None,
-    image_size: int = 64,
+    image_size: int = IMAGE_SIZE,
 ):
     """Episodes per second of ``policy`` (a ``Policy``) one at a time and in lockstep: the same tasks,
     trials and seeds at every batch size (``run_suite(batch_size=...)``), timed after a warm-up

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.actions import AXES, DIRECTION_THRESHOLD, direction_label
+from ..sim.scene import IMAGE_SIZE
 from ..sim.tasks import TASKS, get_task
 
 #: First episode seed of the diagnostic: disjoint from training (100,000+) and from notebook 05's
@@ -112,7 +113,7 @@ def english_instruction(trial) -> str:
     return trial.instruction if same else text
 
 
-def expert_demo(task, seed: int, trial: int, image_size: int = 64, annotator=None):
+def expert_demo(task, seed: int, trial: int, image_size: int = IMAGE_SIZE, annotator=None):
     """``(trajectory, annotated)``: the expert's episode of ``task`` (seed, trial) and its relabeling
     by ``annotator`` (default: rules) with the English instruction (``english_instruction``)."""
     import dataclasses
@@ -512,7 +513,7 @@ def policy_diagnostic(
     tasks: Iterable[str] = tuple(TASKS),
     episodes: int = 8,
     seed: int = DIAGNOSTIC_SEED,
-    image_size: int = 64,
+    image_size: int = IMAGE_SIZE,
     constrained: bool = True,
     sampling=None,
     rungs: Iterable[str] = RUNGS,

@@ -30,6 +30,7 @@ import os
 from collections.abc import Sequence
 
 from ..policy.generation import PAPER_SAMPLING, Sampling
+from ..sim.scene import IMAGE_SIZE
 from ..sim.tasks import OOD_TASKS
 from .closed_loop import trials_for
 from .tables import decomposition_success, wilson_interval
@@ -42,7 +43,7 @@ OWN_ANSWER = "decomposes from its own answer"
 DECOMPOSITION_TEMPERATURES = {"T = 1.0 (paper)": 1.0, "T = 0.5": 0.5, "greedy": 0.0}
 
 
-def knowledge_items(task: str, trials: int = 30, seed: int = 0, image_size: int = 64) -> list[dict]:
+def knowledge_items(task: str, trials: int = 30, seed: int = 0, image_size: int = IMAGE_SIZE) -> list[dict]:
     """The mini-internet question each trial of ``task`` needs answered, with the trial's first
     frame: ``{'question', 'answer', 'image', 'seed', 'trial', 'instruction', 'target', 'language'}``.
 
@@ -141,7 +142,7 @@ def own_answer_decompositions(
     name: str = "VLM2VLA",
     sampling: Sampling = PAPER_SAMPLING,
     constrained: bool = True,
-    image_size: int = 64,
+    image_size: int = IMAGE_SIZE,
     per_trial: bool = False,
 ):
     """Link 3 with the knowledge made explicit by the policy itself: its model answers each trial's
@@ -230,7 +231,7 @@ def decomposition_sweep(
     name: str = "VLM2VLA",
     temperatures: dict | None = None,
     constrained: bool = True,
-    image_size: int = 64,
+    image_size: int = IMAGE_SIZE,
 ):
     """App. C.3's decomposition success and the share of well-formed lists per task and subtask
     temperature (``DECOMPOSITION_TEMPERATURES``), for the policy of fine-tuning run ``run``: a
@@ -260,7 +261,7 @@ def transfer_ladder(
     episodes=None,
     closed_loop_trials: int | None = None,
     batch_size: int = 16,
-    image_size: int = 64,
+    image_size: int = IMAGE_SIZE,
     max_steps: int | None = None,
     sampling: Sampling = PAPER_SAMPLING,
     samplings: dict | None = None,

@@ -34,6 +34,7 @@ from .scene import (
     COLOUR_RGBA,
     CONTAINERS,
     FINGER_OPEN,
+    IMAGE_SIZE,
     OBJECT_COLOURS,
     OBJECTS,
     WORKSPACE,
@@ -76,7 +77,8 @@ class KitchenEnv(gym.Env):
     ``objects`` (name -> position), ``object_poses`` (name -> [x, y, z, qw, qx, qy, qz]),
     ``containers``, ``cards``, ``contacts`` (objects a finger touches now),
     ``grasped`` (name or None), ``touching_counter``, ``touching_wall``, ``episode`` (the
-    ``Episode`` record so far), ``trial`` (layout and plan).
+    ``Episode`` record so far), ``trial`` (layout and plan), ``score`` and ``success`` (full task
+    success so far, what ``terminated`` reports).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -84,7 +86,7 @@ class KitchenEnv(gym.Env):
     def __init__(
         self,
         task="pick_up_carrot",
-        image_size: int = 128,
+        image_size: int = IMAGE_SIZE,
         safety_filter: bool = True,
         max_steps: int | None = None,
         render: bool = True,
@@ -405,6 +407,7 @@ class KitchenEnv(gym.Env):
             "trial": self.trial,
             "target_pos": self._target.copy(),
             "score": self._score,
+            "success": bool(self.task.success(self.episode)),
         }
         return obs, info
 
@@ -421,7 +424,7 @@ def check_seed(seed) -> None:
 
 
 def make_env(
-    task="pick_up_carrot", seed: int = 0, image_size: int = 128, safety_filter: bool = True, **kwargs
+    task="pick_up_carrot", seed: int = 0, image_size: int = IMAGE_SIZE, safety_filter: bool = True, **kwargs
 ) -> KitchenEnv:
     """A mini-kitchen env for one of ``TASKS`` (or 'training'), reset with ``seed``.
 

@@ -27,7 +27,7 @@ from ..core.errors import SettingsMismatch, UserInputError
 from ..core.progress import BAR_DELAY
 from ..core.storage import check_settings, read_pickle, write_pickle
 from ..data.trajectories import Trajectory
-from .scene import CONTAINERS, OBJECTS
+from .scene import CONTAINERS, IMAGE_SIZE, OBJECTS
 
 HOVER = 0.09  # grasp-point height while moving above objects (metres)
 CARRY = 0.12  # height while carrying
@@ -370,7 +370,7 @@ def generate_demonstrations(
     n: int = 100,
     seed: int = 0,
     out_dir: str | os.PathLike | None = None,
-    image_size: int = 128,
+    image_size: int = IMAGE_SIZE,
     only_successful: bool = True,
     shard_size: int = 100,
     progress: bool = True,

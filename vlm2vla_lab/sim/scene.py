@@ -173,6 +173,9 @@ def _lookat_xyaxes(pos, target, up=(0, 0, 1)):
 
 #: The third-person camera on the robot's right side (App. C.2): behind and to the right, looking
 #: across the counter so that +x (forward) recedes upward in the image and +y (left) goes left.
+#: Camera pixels (square) that the policies see: the default image size of the env, the expert's
+#: demonstrations, the closed loop and the micro base.
+IMAGE_SIZE = 64
 CAMERA_POS = (-0.10, -0.30, 0.46)
 CAMERA_TARGET = (0.38, 0.0, 0.0)
 CAMERA_FOVY = 50.0

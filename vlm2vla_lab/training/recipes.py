@@ -16,6 +16,7 @@ from pathlib import Path
 
 from ..core.errors import UserInputError, lookup
 from ..core.storage import atomic_dir
+from ..sim.scene import IMAGE_SIZE
 from .config import PRESETS, TrainConfig, train_config
 from .finetune import finetune, run_dir, sweep_lr
 
@@ -29,7 +30,7 @@ VARIANTS = {
 
 
 def simulated_dlan(
-    n_demos: int, seed: int = 0, out_dir: str | os.PathLike | None = None, image_size: int = 64, annotator=None
+    n_demos: int, seed: int = 0, out_dir: str | os.PathLike | None = None, image_size: int = IMAGE_SIZE, annotator=None
 ):
     """D_lan from ``n_demos`` expert demonstrations of the training tasks (episode seeds from
     100,000 + ``seed``, never an evaluation seed), relabeled by ``annotator`` (default: rules).
@@ -167,7 +168,7 @@ class PolicyRecipe:
     # added the rule picks 1e-4 (no rate keeps the text category), not reshipped yet
     lr: float = 3e-4
     seed: int = 0
-    image_size: int = 64
+    image_size: int = IMAGE_SIZE
     kinds: tuple = ("subtask", "motion", "action", "completion", "direction")
     new_token_rows: bool = True  # train the rows of the tokens the micro base never saw (``new_token_ids``)
     # the policy's own stages (subtask, motion and action rows; the reactive rows) this many times per
