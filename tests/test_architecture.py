@@ -165,15 +165,74 @@ def test_the_page_check_catches_a_wrong_name(bad):
     assert not resolves(bad)
 
 
-def test_the_old_flat_module_names_still_resolve_and_say_where_they_went():
+def test_the_old_flat_modules_are_gone_and_the_history_table_says_where_each_name_went():
+    """docs/history.md's table: each old flat module is no attribute of the package any more, its
+    module now exists, and every name the table sends elsewhere is defined where it says."""
     import importlib
+    import re
 
     import vlm2vla_lab
 
-    for old, new in vlm2vla_lab.MOVED.items():
+    page = (PKG.parent / "docs" / "history.md").read_text()
+    rows = re.findall(r"^\| `(\w+)` \| `(vlm2vla_lab[\w.]+)` \| (.*) \|$", page, re.M)
+    assert len(rows) == 26
+    checked = 0
+    for old, new, elsewhere in rows:
         assert not (PKG / f"{old}.py").exists()
-        with pytest.warns(DeprecationWarning, match=f"vlm2vla_lab.{new}"):
-            module = getattr(vlm2vla_lab, old)
-        assert module is importlib.import_module(f"vlm2vla_lab.{new}")
-    with pytest.raises(AttributeError):
-        vlm2vla_lab.no_such_module  # noqa: B018
+        with pytest.raises(AttributeError):
+            getattr(vlm2vla_lab, old)
+        importlib.import_module(new)
+        for part in elsewhere.split("; "):
+            if part == "none":
+                continue
+            names, home = part.split(": ", 1)
+            home = re.match(r"`([\w.]+)`", home).group(1)
+            for name in re.findall(r"`(\w+)`", names):
+                try:  # a module that defines the name, or (a renamed name) the new name itself
+                    assert hasattr(importlib.import_module(home), name), (old, name, home)
+                except ModuleNotFoundError:
+                    assert resolves(home), (old, name, home)
+                checked += 1
+    assert checked >= 50
+
+
+def test_the_packages_messages_and_help_name_modules_and_names_where_they_are():
+    """Every ``module.name`` that a string of the package writes (error messages, CLI help, docstrings),
+    where ``module`` is one of its modules' short names or an old flat module's, names something that
+    module defines (or a submodule): no message sends a user to a name that moved."""
+    import ast
+    import importlib
+    import re
+
+    modules: dict = {}
+    for path in PKG.rglob("*.py"):
+        parts = path.relative_to(PKG).with_suffix("").parts
+        parts = parts[:-1] if parts[-1] == "__init__" else parts
+        if parts:
+            modules.setdefault(parts[-1], []).append("vlm2vla_lab." + ".".join(parts))
+    heads = set(modules) | {"train", "evaluate"}  # the old flat modules without a namesake now
+    files = {"json", "jsonl", "pt", "csv", "parquet", "html", "md", "yaml", "txt", "png", "gif", "py", "ipynb", "tmp"}
+
+    def defines(module: str, name: str) -> bool:
+        try:
+            m = importlib.import_module(module)
+        except ImportError:
+            return False
+        if hasattr(m, name):
+            return True
+        try:
+            importlib.import_module(f"{module}.{name}")
+            return True
+        except ImportError:
+            return False
+
+    wrong = []
+    for path in sorted(PKG.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not (isinstance(node, ast.Constant) and isinstance(node.value, str)):
+                continue
+            for head, name in re.findall(r"(?<![\w.])([a-z_]+)\.([A-Za-z_]\w*)\b", node.value):
+                if head in heads and name not in files and not name.endswith("_"):
+                    if not any(defines(m, name) for m in modules.get(head, [])):
+                        wrong.append(f"{path.relative_to(PKG)}:{node.lineno}: {head}.{name}")
+    assert wrong == []

@@ -378,7 +378,9 @@ def finetune(
 
 @app.command()
 def policies(
-    name: list[str] = typer.Option(None, help="which shipped policies to train (default: all of train.POLICY_RECIPES)"),
+    name: list[str] = typer.Option(
+        None, help="which shipped policies to train (default: all of training.recipes.POLICY_RECIPES)"
+    ),
     root: Path = typer.Option(Path("runs/policies"), help="working folder: demonstrations and run folders (resumable)"),
     ship: Optional[Path] = typer.Option(
         Path("data_samples/policies"), help="where the finished policies are copied (none: --ship '')"
@@ -402,7 +404,9 @@ def policies(
 
 @app.command()
 def tradeoff(
-    name: str = typer.Option("vlm2vla", help="the policy recipe (train.POLICY_RECIPES) whose learning rate is varied"),
+    name: str = typer.Option(
+        "vlm2vla", help="the policy recipe (training.recipes.POLICY_RECIPES) whose learning rate is varied"
+    ),
     lr: list[float] = typer.Option([3e-3, 3e-4, 1e-4], help="learning rates, one trade-off point each"),
     root: Path = typer.Option(Path("runs/policies"), help="working folder: demonstrations and run folders (resumable)"),
     trials: int = typer.Option(30, min=1, help="closed-loop episodes per in-distribution task"),
@@ -416,7 +420,7 @@ def tradeoff(
 ):
     """The retention-success trade-off of a policy recipe over learning rates: trains each setting
     (resumable), scores it on MiniBench and in closed loop, writes one row per setting and names
-    the one the stated rule picks (evaluate.choose_setting). Rows already in OUT for other rates
+    the one the stated rule picks (evaluation.tradeoff.choose_setting). Rows already in OUT for other rates
     are kept, so `--lr R` adds one point without retraining the others."""
     import pandas as pd
 

@@ -115,7 +115,7 @@ class Trajectory:
             i = int(np.argmax(bad_grip))
             raise TrajectoryError(
                 f"trajectory {tid!r}: gripper of action {i} is {grip[i]}; it must be 0 (closed) or 1 (open) "
-                f"(binarise a continuous log with data.binarise_gripper)"
+                f"(binarise a continuous log with data.trajectories.binarise_gripper)"
             )
         big = np.abs(self.actions[:, :3]) > MAX_DISPLACEMENT
         if big.any():

@@ -51,7 +51,7 @@ def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
     if kind not in ("hierarchical", "reactive"):
         raise ValueError(f"kind must be hierarchical, reactive, expert or random, got {kind!r}")
     if run is None:
-        raise ValueError(f"a {kind} policy needs a fine-tuning run folder (train.finetune's result)")
+        raise ValueError(f"a {kind} policy needs a fine-tuning run folder (training.finetune.finetune's result)")
     from ..training.finetune import load_run
 
     model, processor, codec = load_run(

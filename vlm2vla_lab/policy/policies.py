@@ -175,7 +175,7 @@ class _ModelPolicy(Policy):
         if representation not in ("language", "tokens"):
             raise ValueError(f"representation must be 'language' or 'tokens', got {representation!r}")
         if representation == "tokens" and codec is None:
-            raise ValueError("representation='tokens' needs the run's codec (train.load_run returns it)")
+            raise ValueError("representation='tokens' needs the run's codec (training.finetune.load_run returns it)")
         self.generate = Generator(model, processor)
         self.representation, self.codec = representation, codec if representation == "tokens" else None
         self.sampling, self.constrained, self.max_retries, self.reuse_prefix = (

@@ -164,7 +164,7 @@ class PolicyRecipe:
     representation: str
     n_demos: int = 512  # training-family demonstrations (continuous layouts, teleoperation style)
     epochs: float = 1.0
-    # picked by evaluate.choose_setting over 3e-3 and 3e-4 (figures/data/04_tradeoff.csv); with 1e-4
+    # picked by evaluation.tradeoff.choose_setting over 3e-3 and 3e-4 (figures/data/04_tradeoff.csv); with 1e-4
     # added the rule picks 1e-4 (no rate keeps the text category), not reshipped yet
     lr: float = 3e-4
     seed: int = 0
