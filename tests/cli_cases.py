@@ -68,6 +68,9 @@ CASES = [
     ("ladder", "ladder --families bar", "bar given"),
     ("ladder", "ladder --steps 0", "'--steps'"),
     ("build-micro", "build-micro {d}/m --seed -1", "'--seed'"),
+    ("evaluate", "evaluate {d}/nobase --task pick_up_carrot --trials 1", "names no base model ('base')"),
+    ("retention", "retention {d}/nobase", "names no base model ('base')"),
+    ("evaluate", "evaluate {d}/badjson --task pick_up_carrot --trials 1", "config.json is not valid JSON"),
     ("any", "bogus-command", "No such command 'bogus-command'"),
     ("any", "demos {d}/new --nn 3", "No such option: --nn"),
 ]
@@ -103,3 +106,6 @@ def make_fixtures(d: Path) -> None:
     (d / "notparquet.parquet").write_text("hello")
     (d / "run").mkdir()
     (d / "run" / "config.json").write_text(json.dumps({"lr": float(np.float64(0.5)), "method": "lora"}))
+    for name, config in (("nobase", json.dumps({"method": "lora", "kinds": ["hierarchical"]})), ("badjson", "{")):
+        (d / name / "adapter").mkdir(parents=True)  # a run folder as a LoRA run leaves it, its config faulty
+        (d / name / "config.json").write_text(config)

@@ -22,6 +22,7 @@ from ..core.errors import SettingsMismatch
 from ..core.storage import append_jsonl, read_jsonl, rewrite_jsonl
 from ..sim.scene import IMAGE_SIZE
 from ..sim.tasks import TASKS, get_task
+from ..training.finetune import run_config
 from ..training.recipes import is_run_folder, shipped_policies
 
 TASK_NAMES = tuple(TASKS)
@@ -97,7 +98,6 @@ def resolve_policy(
         UnknownName: neither a known name nor a run folder.
     """
     import functools
-    import json
 
     from ..policy.verifiers import OracleVerifier
 
@@ -106,8 +106,9 @@ def resolve_policy(
         return spec, functools.partial(make_policy, spec)
     shipped = shipped_policies(root)
     run = policy_run(spec, root, extra=("expert", "random"))
+    config = run_config(run, needs_base=(run / "adapter").exists())  # a faulty run fails before any episode
     if kind is None:
-        kinds = json.loads((run / "config.json").read_text()).get("kinds", ())
+        kinds = config.get("kinds", ())
         kind = "reactive" if list(kinds) == ["reactive"] else "hierarchical"
     extra = {"verifier": OracleVerifier()} if kind == "hierarchical" else {}
     if POLICY_SAMPLING.get(run.name) == "greedy":

@@ -190,7 +190,10 @@ def policy_retention(
     import pandas as pd
 
     from ..models.loader import load
-    from ..training.finetune import load_run
+    from ..training.finetune import load_run, run_config
+
+    for run in policies.values():  # a faulty run folder fails now, not after the base has been scored
+        run_config(run, needs_base=(Path(run) / "adapter").exists())
 
     def run_model(run):
         model, processor, _ = load_run(run, merge=merge)

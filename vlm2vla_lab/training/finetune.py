@@ -682,12 +682,32 @@ def adapter_bytes(run: str | os.PathLike) -> int:
     return path.stat().st_size
 
 
+def run_config(run: str | os.PathLike, needs_base: bool = False) -> dict:
+    """A fine-tuning run folder's ``config.json``; a missing or unreadable file, or (``needs_base``,
+    for a LoRA adapter) one that names no base model, is a ``UserInputError`` that says which."""
+    path = Path(run) / "config.json"
+    if not path.is_file():
+        raise UserInputError(f"{run} is not a fine-tuning run folder: it has no config.json")
+    try:
+        cfg = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise UserInputError(f"{path} is not valid JSON ({exc.msg}, line {exc.lineno})") from exc
+    if not isinstance(cfg, dict):
+        raise UserInputError(f"{path} holds {type(cfg).__name__}, not the run's settings (a JSON object)")
+    if needs_base and not cfg.get("base"):
+        raise UserInputError(
+            f"{path} names no base model ('base'): a LoRA adapter loads only onto the base it was "
+            'trained from; add it, e.g. "base": "micro"'
+        )
+    return cfg
+
+
 def load_run(run: str | os.PathLike, merge: bool = False):
     """``(model, processor, codec)`` of a finished run (LoRA: base + adapter, merged if ``merge``)."""
     from ..models.loader import load
 
     run = Path(run)
-    cfg = json.loads((run / "config.json").read_text())
+    cfg = run_config(run, needs_base=(run / "adapter").exists())
     codec = TokenActionCodec.from_json((run / "codec.json").read_text()) if (run / "codec.json").exists() else None
     if (run / "adapter").exists():
         model, processor = load(cfg["base"], adapter=run / "adapter")
@@ -818,7 +838,7 @@ def load_checkpoint(run: str | os.PathLike, checkpoint: str | os.PathLike, merge
     from ..models.loader import load
 
     run, checkpoint = Path(run), Path(checkpoint)
-    cfg = json.loads((run / "config.json").read_text())
+    cfg = run_config(run, needs_base=(checkpoint / "adapter_config.json").exists())
     if (checkpoint / "adapter_config.json").exists():
         model, processor = load(cfg["base"], adapter=checkpoint)
         return (model.merge_and_unload(), processor) if merge else (model, processor)

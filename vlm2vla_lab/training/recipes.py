@@ -18,7 +18,7 @@ from ..core.errors import UserInputError, lookup
 from ..core.storage import atomic_dir
 from ..sim.scene import IMAGE_SIZE
 from .config import PRESETS, TrainConfig, train_config
-from .finetune import finetune, run_dir, sweep_lr
+from .finetune import finetune, run_config, run_dir, sweep_lr
 
 #: The four variants of the paper's comparison and their names in tables and plots.
 VARIANTS = {
@@ -259,7 +259,7 @@ def ship_run(run: str | os.PathLike, out: str | os.PathLike, command: str = POLI
         conf = tmp / "adapter" / "adapter_config.json"
         if conf.exists():  # PEFT records the base's absolute path; the run's config names it ('micro')
             data = json.loads(conf.read_text())
-            data["base_model_name_or_path"] = json.loads((run / "config.json").read_text())["base"]
+            data["base_model_name_or_path"] = run_config(run, needs_base=True)["base"]
             conf.write_text(json.dumps(data, indent=2))
         (tmp / "COMMAND").write_text(f"{command}\n")
     return out
@@ -357,11 +357,11 @@ def run_summary(runs: dict):
     training demonstrations, and the held-out chunks' quality at the end of training."""
     import pandas as pd
 
-    from .finetune import read_run_metrics
+    from .finetune import read_run_metrics, run_config
 
     rows = []
     for name, run in runs.items():
-        config = json.loads((Path(run) / "config.json").read_text())
+        config = run_config(run)
         _, quality = read_run_metrics(run)
         last = quality.iloc[-1] if len(quality) else {}
         rows.append(
