@@ -68,3 +68,23 @@ def test_version_and_module_entry_point():
         [sys.executable, "-m", "vlm2vla_lab", "demos", "x", "--n", "-5"], capture_output=True, text=True
     )
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "'--n'" in bad.stderr
+
+
+def test_no_command_writes_a_committed_file_unless_told_to():
+    """Every default output path of the CLI is under runs/ or build/ (both ignored by git): shipping
+    to data_samples/ or figures/ is asked for by name (the Makefile's targets do)."""
+    from pathlib import Path
+
+    import typer
+
+    from vlm2vla_lab.cli import app
+
+    outputs = {}
+    for name, command in typer.main.get_command(app).commands.items():
+        for param in command.params:
+            writes = param.name in ("ship", "out", "out_dir", "site_dir")
+            if writes or (isinstance(param.default, Path) and str(param.default) != "."):  # '.': figures reads it
+                outputs[f"{name} --{param.name}"] = param.default
+    assert len(outputs) >= 8
+    committed = {k: v for k, v in outputs.items() if v is not None and Path(v).parts[0] not in ("runs", "build")}
+    assert committed == {}

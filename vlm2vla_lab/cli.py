@@ -264,7 +264,10 @@ def ladder_cmd(
     tower: str = typer.Option(
         "micro", help="model (or a run's vision_stage.pt) whose vision tower the 'tower' rung uses"
     ),
-    out: Path = typer.Option(Path("data_samples/ladder.csv"), help="CSV of the results"),
+    out: Path = typer.Option(
+        Path("runs/ladder.csv"),
+        help="CSV of the results (the shipped run, notebook 00's, is data_samples/ladder.csv: pass it to remake that)",
+    ),
 ):
     """The diagnostic ladder: can a fresh language model bind question words to (text | oracle |
     tower | pixel) image tokens? Writes one row per rung, step and family."""
@@ -383,11 +386,12 @@ def policies(
     ),
     root: Path = typer.Option(Path("runs/policies"), help="working folder: demonstrations and run folders (resumable)"),
     ship: Optional[Path] = typer.Option(
-        Path("data_samples/policies"), help="where the finished policies are copied (none: --ship '')"
+        None, help="where to copy the finished policies (make policies: data_samples/policies; default: nowhere)"
     ),
 ):
     """Train every policy notebook 05 evaluates from nothing (demonstrations, relabeling, fine-tuning;
-    hours on a CPU, resumable), then ship each to data_samples/policies/<name>."""
+    hours on a CPU, resumable); with --ship, copy each to SHIP/<name> (``make policies`` ships them to
+    data_samples/policies, the folder notebook 05 reads)."""
     from .training.recipes import POLICY_RECIPES, ship_run, train_policy
 
     names = list(name or POLICY_RECIPES)
@@ -415,7 +419,9 @@ def tradeoff(
         list(ID_TASKS), help="the tasks whose success is pooled", callback=_choice(*TASK_CHOICES[1:])
     ),
     out: Path = typer.Option(
-        Path("figures/data/04_tradeoff.csv"), help="the points (CSV): setting, retention, success, Wilson interval"
+        Path("runs/tradeoff.csv"),
+        help="the points (CSV): setting, retention, success, Wilson interval (notebook 04's are "
+        "figures/data/04_tradeoff.csv: pass it to add to them)",
     ),
 ):
     """The retention-success trade-off of a policy recipe over learning rates: trains each setting
