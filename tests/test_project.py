@@ -5,6 +5,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -88,6 +89,32 @@ def test_papermill_sets_a_notebooks_preset_and_seed(tmp_path, monkeypatch):
     assert "over 20 trajectories" in text  # the quick preset's N_SCORED
     scores = pd.read_csv(tmp_path / "figures" / "data" / "02_segmentation_scores.csv")
     assert len(scores) == 20
+
+
+@pytest.mark.notebook
+def test_papermill_from_the_repository_root_writes_the_presets_figures_beside_the_gallery(tmp_path, monkeypatch):
+    """``papermill notebooks/02_... build/02.ipynb -p PRESET quick`` run from the repository root (as
+    docs/library.md writes it): the notebook finds its files, and its figures go to
+    build/figures-quick, never over the committed teach figures in figures/."""
+    import papermill
+
+    monkeypatch.delenv("VLM2VLA_FIGURES_DIR", raising=False)
+    monkeypatch.delenv("VLM2VLA_PRESET", raising=False)
+    monkeypatch.setenv("VLM2VLA_RUNS_DIR", str(tmp_path / "runs"))
+    committed = {p: p.read_bytes() for p in (ROOT / "figures").rglob("02_*") if p.is_file()}
+    assert committed
+    started = time.time()
+    papermill.execute_notebook(
+        str(ROOT / "notebooks" / "02_relabeling_walkthrough.ipynb"),
+        str(tmp_path / "02.ipynb"),
+        parameters={"PRESET": "quick"},
+        cwd=str(ROOT),
+        kernel_name="python3",
+        progress_bar=False,
+    )
+    assert {p: p.read_bytes() for p in committed} == committed
+    written = ROOT / "build" / "figures-quick" / "data" / "02_segmentation_scores.csv"
+    assert written.exists() and written.stat().st_mtime >= started - 1
 
 
 def _environment_yml():

@@ -161,6 +161,20 @@ def figures_dir_for(preset: str, root: str | os.PathLike = ".") -> Path:
     return Path(root) / ("figures" if preset == "teach" else f"build/figures-{preset}")
 
 
+def repo_root(start: str | os.PathLike | None = None) -> Path:
+    """The repository a notebook runs in, found from the working folder ``start`` (default: the
+    current one): the first of it and its parents that holds ``notebooks/`` and ``pyproject.toml``.
+    So a notebook's paths hold whether it runs from ``notebooks/`` (Jupyter, ``make figures``) or from
+    the repository root (``papermill notebooks/00_....ipynb out.ipynb``)."""
+    here = Path(start if start is not None else os.getcwd()).resolve()
+    for folder in (here, *here.parents):
+        if (folder / "notebooks").is_dir() and (folder / "pyproject.toml").is_file():
+            return folder
+    raise FileNotFoundError(
+        f"{here} is not inside a vlm2vla-lab checkout (no folder above it holds notebooks/ and pyproject.toml)"
+    )
+
+
 def preset() -> str:
     """The preset a notebook should run: ``$VLM2VLA_PRESET`` or 'teach'."""
     value = os.environ.get("VLM2VLA_PRESET", "teach")

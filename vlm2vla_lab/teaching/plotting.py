@@ -18,20 +18,23 @@ _SHORT_LABELS = ("dx [cm]", "dy [cm]", "dz [cm]", "gripper")
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#7f7f7f")
 
 
-def figures_dir(default: str | os.PathLike = "figures") -> Path:
+def figures_dir(default: str | os.PathLike = "figures", preset: str | None = None) -> Path:
     """Where figures go: ``$VLM2VLA_FIGURES_DIR`` if set (tests point it at a temporary folder), else ``default``.
 
     A ``default`` named ``figures`` is the gallery's folder, which holds the ``teach`` preset's
-    figures: in any other preset (``$VLM2VLA_PRESET``, as in a notebook opened with ``make lab
-    PRESET=quick``) they go to ``build/figures-<preset>`` beside it instead, as ``make figures`` does.
+    figures: in any other preset they go to ``build/figures-<preset>`` beside it instead, as ``make
+    figures`` does. The preset is ``preset`` (a notebook passes its ``PRESET``, which papermill's
+    ``-p PRESET`` may have set), else ``$VLM2VLA_PRESET`` (as in a notebook opened with ``make lab
+    PRESET=quick``), else ``teach``.
     """
     env = os.environ.get("VLM2VLA_FIGURES_DIR")
     if env:
         path = Path(env)
     elif Path(default).name == "figures":
-        from .notebooks import figures_dir_for, preset
+        from .notebooks import check_preset, figures_dir_for
+        from .notebooks import preset as preset_from_env
 
-        path = figures_dir_for(preset(), Path(default).parent)
+        path = figures_dir_for(check_preset(preset) if preset is not None else preset_from_env(), Path(default).parent)
     else:
         path = Path(default)
     path.mkdir(parents=True, exist_ok=True)

@@ -322,28 +322,31 @@ def policy_runs(
 ) -> dict[str, Path]:
     """The run folder of each of ``POLICY_RECIPES``, as notebook 05 evaluates them: in the ``quick``
     preset a few optimiser steps of each recipe on ``n_demos`` demonstrations (the code path, not a
-    policy); otherwise the shipped policies (``shipped_policies``), trained here from nothing under
-    ``root/policies`` when ``retrain`` or when one is not shipped (hours on a CPU, resumable)."""
+    policy; its runs under ``root/variants``, where notebooks 03 and 04 keep theirs, so that the CLI's
+    ``runs/finetune`` is never one of them); otherwise the shipped policies (``shipped_policies``),
+    trained here from nothing under ``root/policies`` when ``retrain`` or when one is not shipped
+    (hours on a CPU, resumable)."""
     root = Path(root)
     shipped = shipped_policies()
     if preset == "quick":
         cfg = PRESETS["quick"]
         dlan = simulated_dlan(n_demos, seed, out_dir=root / "demos_quick")
+        work = root / "variants"  # notebooks 03 and 04's folder, never the CLI's runs/finetune
         variants, _, _ = compare_variants(
             "micro",
             dlan,
             cfg,
             seed,
-            root=root,
+            root=work,
             variants=[("lora", "language"), ("lora", "tokens"), ("full", "tokens")],
             progress=progress,
         )
         return {
             "vlm2vla": variants["lora", "language"],
             "vlm2vla-at": variants["lora", "tokens"],
-            "reactive": train_reactive("micro", dlan, cfg, seed, root=root, progress=progress),
+            "reactive": train_reactive("micro", dlan, cfg, seed, root=work, progress=progress),
             "openvla-style": train_reactive(
-                "micro", dlan, cfg, seed, root=root, progress=progress, representation="tokens"
+                "micro", dlan, cfg, seed, root=work, progress=progress, representation="tokens"
             ),
             "ecot-style": variants["full", "tokens"],
         }
