@@ -353,3 +353,31 @@ def test_the_api_check_refuses_a_moved_function_a_wrong_import_and_an_unknown_ke
     assert any("has no annotator_prompt" in f for f in faults)
     assert any("baseline" in f for f in faults)
     assert _api_faults("from vlm2vla_lab.evaluation import tables\ntables.fisher_comparisons(e, 'a', ['b'])\n") == []
+
+
+def _blocks_that_run() -> list[tuple[str, str]]:
+    """(page, code) of every Python block whose page says, just before it, that it runs in the tests."""
+    found = []
+    for page in DOCS:
+        for code in re.findall(r"this block runs in the tests\)?:\s*\n\n```python\n(.*?)```", page.read_text(), re.S):
+            found.append((page.name, code))
+    return found
+
+
+def test_the_fast_python_blocks_of_the_docs_run_from_the_repository_root(monkeypatch):
+    """Blocks marked as running (fast, offline, on shipped files) execute as written, from the
+    repository root, and their last expression gives a non-empty result; the README's block is run
+    by its own test above, line by line against its comments."""
+    import ast
+
+    monkeypatch.chdir(ROOT)
+    blocks = _blocks_that_run()
+    assert len(blocks) >= 1
+    for where, code in blocks:
+        tree = ast.parse(code)
+        last = tree.body.pop() if isinstance(tree.body[-1], ast.Expr) else None
+        env: dict = {}
+        exec(compile(tree, where, "exec"), env)
+        if last is not None:
+            value = eval(compile(ast.Expression(last.value), where, "eval"), env)
+            assert value is not None and len(value) > 0, where
