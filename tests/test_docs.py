@@ -381,3 +381,20 @@ def test_the_fast_python_blocks_of_the_docs_run_from_the_repository_root(monkeyp
         if last is not None:
             value = eval(compile(ast.Expression(last.value), where, "eval"), env)
             assert value is not None and len(value) > 0, where
+
+
+def test_the_readmes_perception_numbers_are_the_probes_rows():
+    """The README's frozen-token and pixel-CNN errors are figures/data/05_vision_probe.csv's (the probe's
+    held-out states), and its capture radius is the library's measured one."""
+    import pandas as pd
+
+    from vlm2vla_lab.models.vision_probe import CAPTURE_RADIUS_CM
+
+    readme = (ROOT / "README.md").read_text()
+    probe = pd.read_csv(ROOT / "figures" / "data" / "05_vision_probe.csv")
+    rows = probe[probe["quantity"] == "carrot - gripper (x, y)"].set_index("reader")["error_cm"]
+    tokens, cnn = rows["frozen image tokens, transformer"], rows["pixels, small CNN"]
+    text = " ".join(readme.split())
+    assert f"tokens place the carrot {tokens:.1f} cm off" in text
+    assert f"same pixels gets within {cnn:.1f} cm" in text
+    assert f"measured {CAPTURE_RADIUS_CM:.1f} cm capture radius" in text
