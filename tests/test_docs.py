@@ -398,3 +398,20 @@ def test_the_readmes_perception_numbers_are_the_probes_rows():
     assert f"tokens place the carrot {tokens:.1f} cm off" in text
     assert f"same pixels gets within {cnn:.1f} cm" in text
     assert f"measured {CAPTURE_RADIUS_CM:.1f} cm capture radius" in text
+
+
+def test_the_readmes_retention_and_transfer_sentences_are_the_data():
+    """'keeps 86%' is the table's VLM2VLA retention; '90 of 90 ... 1 of 90' are the transfer ladder's
+    'decomposes from its own answer' and 'acts' rows for VLM2VLA on the multilingual task."""
+    import pandas as pd
+
+    text = " ".join((ROOT / "README.md").read_text().split())
+    points = pd.read_csv(ROOT / "figures" / "data" / "05_retention_vs_success.csv").set_index("policy")
+    kept = points.loc["VLM2VLA (constrained)", "retention"].iloc[0]
+    assert f"LoRA with actions as language keeps {kept:.0%} of the base's MiniBench score" in text
+    ladder = pd.read_csv(ROOT / "figures" / "data" / "05_transfer_ladder.csv")
+    rows = ladder[(ladder["task"] == "pick_up_carrot_multilingual") & (ladder["policy"] == "VLM2VLA (constrained)")]
+    rows = rows.set_index("stage")
+    own, acts = rows.loc["decomposes from its own answer"], rows.loc["acts"]
+    assert f"names the carrot in {own.successes} of {own.n} multilingual subtask lists" in text
+    assert f"but acts on {acts.successes} of {acts.n}" in text
