@@ -5,7 +5,7 @@ the frozen tokens on the probe set, and prints one row per (tower, seed) beside 
 tokens. Passes: near-goal error <= 2.0 cm and >= 80% of near-goal states within 3.0 cm.
 
 Usage:
-  python benchmarks/stage1_gate.py                       # the 'stem' preset, seeds 0 and 1
+  python benchmarks/stage1_gate.py                       # the 'pool' preset, seeds 0 and 1
   python benchmarks/stage1_gate.py --presets stem --seeds 0 --vision-steps 1500
   python benchmarks/stage1_gate.py --presets pool --seeds 0 --micro stem_init=pytorch   # a tower setting changed
 Run it on an otherwise idle machine.
@@ -23,12 +23,12 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from vlm2vla_lab.models.micro import MicroConfig  # noqa: E402
 from vlm2vla_lab.models.pretrain import pretrain_config  # noqa: E402
-from vlm2vla_lab.models.tower_search import PROBE_SEEDS, stage1_gate  # noqa: E402
+from vlm2vla_lab.models.tower_search import PROBE_SEEDS, stage1_gate, stage1_heads  # noqa: E402
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--presets", nargs="+", default=["stem"])
+    ap.add_argument("--presets", nargs="+", default=["pool"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     ap.add_argument("--probe-seeds", nargs="+", type=int, default=[PROBE_SEEDS[0]])
     ap.add_argument("--vision-steps", type=int, default=0, help="override the presets' stage-1 steps (0: keep)")
@@ -46,6 +46,9 @@ def main():
         help="MicroConfig settings over the presets' (e.g. stem_init=pytorch); the run's name says them",
     )
     ap.add_argument("--out", default="runs/stage1_gate.csv")
+    ap.add_argument(
+        "--heads-out", default="runs/stage1_heads.csv", help="stage 1's position-head errors per run and step (CSV)"
+    )
     args = ap.parse_args()
     overrides = {}
     for item in args.micro:
@@ -75,6 +78,13 @@ def main():
         configs, args.seeds, args.probe_seeds, args.episodes, args.reader_epochs, approach=args.approach, out=args.out
     )
     print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    heads = stage1_heads()
+    if len(heads):
+        heads.to_csv(args.heads_out, index=False)
+        print(f"\nstage 1's position head (held-out scenes), per run and step -> {args.heads_out}")
+        print(
+            heads[["run", "step", "carrot_cm", "gripper_cm"]].to_string(index=False, float_format=lambda v: f"{v:.2f}")
+        )
     print()
     print(
         table.groupby("tower")[["error_cm", "near_error_cm", "near_within_capture", "passes"]]

@@ -230,7 +230,7 @@ def test_stage1_gate_runs_stage_one_once_and_reads_its_frozen_tokens(tmp_path):
 
     from vlm2vla_lab.core.errors import SettingsMismatch
     from vlm2vla_lab.models.pretrain import PRESETS
-    from vlm2vla_lab.models.tower_search import stage1_gate, stage1_model
+    from vlm2vla_lab.models.tower_search import stage1_gate, stage1_heads, stage1_model
 
     cfg = replace(
         PRESETS["stem"],
@@ -249,6 +249,9 @@ def test_stage1_gate_runs_stage_one_once_and_reads_its_frozen_tokens(tmp_path):
     assert bool(row["passes"]) == bool(row["near_error_cm"] <= 2.0 and row["near_within_capture"] >= 0.8)
     state = torch.load(tmp_path / "tiny_stem_s0" / "vision_stage.pt", weights_only=False)
     assert "position_head" in state  # stage 1 regressed the positions
+    heads = stage1_heads(tmp_path)  # its held-out evaluations, one row per run and step
+    assert set(heads["run"]) == {"tiny_stem_s0"} and heads["step"].tolist() == [1, 2]
+    assert (heads[["carrot_cm", "gripper_cm"]] > 0).all().all()
     # reused, not run again; another config under the same name is refused
     again = stage1_gate(
         [cfg], seeds=(0,), n_episodes=24, reader_epochs=1, include_shipped=False, root=tmp_path, out=out, progress=False

@@ -292,6 +292,24 @@ def stage1_model(config, seed: int, root="runs/stage1", progress: bool = True):
     return model, out
 
 
+def stage1_heads(root="runs/stage1"):
+    """Stage 1's own position head over its steps, for every stage-1 run under ``root``: one row per
+    (run, step) of its held-out evaluations (``token_f1``, ``carrot_cm``, ``gripper_cm``: the head's
+    errors on stage 1's 200 held-out scenes). A ``pandas.DataFrame`` (empty when no run has evaluated)."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    from ..core.storage import read_jsonl
+
+    rows = []
+    for metrics in sorted(Path(root).glob("*/metrics.jsonl")):
+        for r in read_jsonl(metrics):
+            if r.get("event") == "vision_eval":
+                rows.append({"run": metrics.parent.name, **{k: v for k, v in r.items() if k != "event"}})
+    return pd.DataFrame(rows)
+
+
 def stage1_gate(
     configs,
     seeds=(0, 1),
