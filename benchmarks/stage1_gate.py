@@ -23,7 +23,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from vlm2vla_lab.models.micro import MicroConfig  # noqa: E402
 from vlm2vla_lab.models.pretrain import pretrain_config  # noqa: E402
-from vlm2vla_lab.models.tower_search import PROBE_SEEDS, stage1_gate, stage1_heads  # noqa: E402
+from vlm2vla_lab.models.tower_search import PROBE_SEEDS, stage1_gate, stage1_head_reader, stage1_heads  # noqa: E402
 
 
 def main():
@@ -44,6 +44,12 @@ def main():
         default=[],
         metavar="KEY=VALUE",
         help="MicroConfig settings over the presets' (e.g. stem_init=pytorch); the run's name says them",
+    )
+    ap.add_argument(
+        "--head-reader",
+        action="store_true",
+        help="read the offset with stage 1's own position head instead of a reader fitted on the probe "
+        "(a diagnostic: do the tokens hold it?); rows go to --out",
     )
     ap.add_argument("--out", default="runs/stage1_gate.csv")
     ap.add_argument(
@@ -74,6 +80,12 @@ def main():
             )
         configs.append(cfg)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    if args.head_reader:
+        table = stage1_head_reader(
+            configs, args.seeds, args.probe_seeds, args.episodes, approach=args.approach, out=args.out
+        )
+        print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+        return
     table = stage1_gate(
         configs, args.seeds, args.probe_seeds, args.episodes, args.reader_epochs, approach=args.approach, out=args.out
     )

@@ -230,7 +230,7 @@ def test_stage1_gate_runs_stage_one_once_and_reads_its_frozen_tokens(tmp_path):
 
     from vlm2vla_lab.core.errors import SettingsMismatch
     from vlm2vla_lab.models.pretrain import PRESETS
-    from vlm2vla_lab.models.tower_search import stage1_gate, stage1_heads, stage1_model
+    from vlm2vla_lab.models.tower_search import stage1_gate, stage1_head_reader, stage1_heads, stage1_model
 
     cfg = replace(
         PRESETS["stem"],
@@ -249,6 +249,12 @@ def test_stage1_gate_runs_stage_one_once_and_reads_its_frozen_tokens(tmp_path):
     assert bool(row["passes"]) == bool(row["near_error_cm"] <= 2.0 and row["near_within_capture"] >= 0.8)
     state = torch.load(tmp_path / "tiny_stem_s0" / "vision_stage.pt", weights_only=False)
     assert "position_head" in state  # stage 1 regressed the positions
+    # the diagnostic reader: stage 1's own position head on the probe's held-out states, nothing fitted
+    read = stage1_head_reader([cfg], seeds=(0,), n_episodes=24, root=tmp_path, out=tmp_path / "h.csv", progress=False)
+    assert len(read) == 1 and read.loc[0, "reader"] == "stage 1's position head"
+    assert read.loc[0, "test_states"] == row["test_states"] and read.loc[0, "error_cm"] > 0
+    again = stage1_head_reader([cfg], seeds=(0,), n_episodes=24, root=tmp_path, out=tmp_path / "h.csv", progress=False)
+    assert again["error_cm"].tolist() == read["error_cm"].tolist()  # reused from the CSV
     heads = stage1_heads(tmp_path)  # its held-out evaluations, one row per run and step
     assert set(heads["run"]) == {"tiny_stem_s0"} and heads["step"].tolist() == [1, 2]
     assert (heads[["carrot_cm", "gripper_cm"]] > 0).all().all()
@@ -259,3 +265,11 @@ def test_stage1_gate_runs_stage_one_once_and_reads_its_frozen_tokens(tmp_path):
     assert again["error_cm"].tolist() == table["error_cm"].tolist()
     with pytest.raises(SettingsMismatch):
         stage1_model(replace(cfg, rendering="shadows"), 0, root=tmp_path, progress=False)
+
+
+def test_a_stage_one_without_position_targets_has_no_head_to_read_with(tmp_path):
+    from vlm2vla_lab.models.tower_search import stage1_position_head
+
+    torch.save({"model": {}}, tmp_path / "vision_stage.pt")
+    with pytest.raises(ValueError, match="no position targets"):
+        stage1_position_head(tmp_path, model=None)

@@ -292,6 +292,110 @@ def stage1_model(config, seed: int, root="runs/stage1", progress: bool = True):
     return model, out
 
 
+def position_head_scores(model, head, states) -> dict:
+    """``near_goal_scores`` of stage 1's own position head as the reader: the gripper-to-carrot offset
+    taken from where the head places the carrot and the gripper on the held-out states (the last 20%
+    of episodes, as ``frozen_token_scores`` holds out), with nothing trained on the probe. Beside
+    ``frozen_token_scores`` it says whether the frozen tokens hold the offset (the head finds it) and
+    a reader fitted on a few thousand probe states does not get it out, or the tokens do not hold it."""
+    import torch
+
+    from .pretrain import POSITION_CENTRE_CM, POSITION_SCALE_CM, normalise_images
+    from .vision_probe import QUANTITIES, held_out_split, near_goal_scores
+    from .world import POSITION_TARGETS
+
+    test = held_out_split(states.episode)
+    images = states.images[test]
+    preds = []
+    was_training = model.training
+    model.eval()
+    head.eval()
+    with torch.no_grad():
+        for i in range(0, len(images), 128):
+            tokens = model.model.get_image_features(normalise_images(images[i : i + 128])).pooler_output
+            preds.append(head(tokens).numpy() * POSITION_SCALE_CM + np.array(POSITION_CENTRE_CM))
+    model.train(was_training)
+    pred = np.concatenate(preds)
+    c, g = POSITION_TARGETS.index("carrot"), len(POSITION_TARGETS) - 1
+    offset = pred[:, c, :2] - pred[:, g, :2]
+    return near_goal_scores(offset, states.quantity(QUANTITIES[0])[test])
+
+
+def stage1_position_head(run_dir, model):
+    """The position head a stage-1 run saved (``<run_dir>/vision_stage.pt``), loaded for ``model``."""
+    from pathlib import Path
+
+    import torch
+
+    from .pretrain import position_head
+    from .world import POSITION_TARGETS
+
+    saved = torch.load(Path(run_dir) / "vision_stage.pt", weights_only=False)
+    if "position_head" not in saved:
+        raise ValueError(f"{run_dir}: this stage 1 had no position targets (vision_position_weight 0)")
+    head = position_head(model, len(POSITION_TARGETS))
+    head.load_state_dict(saved["position_head"])
+    return head
+
+
+def stage1_head_reader(
+    configs,
+    seeds=(0, 1),
+    probe_seeds=(PROBE_SEEDS[0],),
+    n_episodes: int = 1500,
+    approach: float = 0.5,
+    root="runs/stage1",
+    out=None,
+    progress: bool = True,
+):
+    """``position_head_scores`` for each finished stage-1 run of ``configs`` x ``seeds`` (run or reused by
+    ``stage1_model``) on each probe set: one row per (tower, seed, probe set), with ``reader`` 'stage 1's
+    position head'; rows appended to ``out`` (CSV) as measured and reused. A ``pandas.DataFrame``."""
+    import pandas as pd
+
+    from .pretrain import pretrain_config
+    from .vision_probe import random_walk_states, row_approach
+
+    rows = pd.read_csv(out).to_dict("records") if out is not None and os.path.exists(out) else []
+    states = {}
+    for config in configs:
+        cfg = pretrain_config(config)
+        for seed in seeds:
+            model = head = None
+            for ps in probe_seeds:
+                if any(
+                    r["tower"] == cfg.name
+                    and r["seed"] == seed
+                    and r["probe_seed"] == ps
+                    and row_approach(r) == approach
+                    for r in rows
+                ):
+                    continue
+                key = (ps, cfg.rendering)
+                if key not in states:
+                    states[key] = random_walk_states(
+                        n_episodes, ps, rendering=cfg.rendering, progress=progress, approach=approach
+                    )
+                if model is None:
+                    model, run_dir = stage1_model(cfg, seed, root, progress)
+                    head = stage1_position_head(run_dir, model)
+                row = {
+                    "tower": cfg.name,
+                    "reader": "stage 1's position head",
+                    "seed": seed,
+                    "probe_seed": ps,
+                    "rendering": cfg.rendering,
+                    "approach": approach,
+                    **position_head_scores(model, head, states[key]),
+                }
+                line = (
+                    f"{cfg.name} (seed {seed}, probe {ps}), its position head: {row['error_cm']:.2f} cm overall, "
+                    f"{row['near_error_cm']:.2f} cm near the goal, {row['near_within_capture']:.0%} within capture"
+                )
+                keep_row(rows, row, out, line if progress else None)
+    return pd.DataFrame(rows)
+
+
 def stage1_heads(root="runs/stage1"):
     """Stage 1's own position head over its steps, for every stage-1 run under ``root``: one row per
     (run, step) of its held-out evaluations (``token_f1``, ``carrot_cm``, ``gripper_cm``: the head's
