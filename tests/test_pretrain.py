@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from vlm2vla_lab.core.storage import read_jsonl
 from vlm2vla_lab.models.loader import chat_prompt, load
 from vlm2vla_lab.models.pretrain import PRESETS, QADataset, pretrain, read_metrics
 from vlm2vla_lab.models.world import corpus_items
@@ -507,3 +508,32 @@ def test_a_run_cut_off_in_stage_one_resumes_it_and_logs_each_step_once(tmp_path)
     evals = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in evals if r["event"] == "vision_eval"]
     assert steps == [1, 2, 3, 4] and 9.0 not in [r.get("loss") for r in evals]
+
+
+def test_grasp_preset_is_the_pool_recipe_with_pytorchs_stem_init_and_a_longer_stage_one():
+    pool, grasp = PRESETS["pool"], PRESETS["grasp"]
+    changed = {k for k in dataclasses.asdict(pool) if getattr(pool, k) != getattr(grasp, k)}
+    assert changed == {"name", "micro", "vision_steps"} and grasp.vision_steps == 5000
+    assert {k: v for k, v in grasp.micro.items() if pool.micro.get(k) != v} == {"stem_init": "pytorch"}
+
+
+def test_a_run_started_from_a_finished_stage_one_goes_on_as_if_it_had_run_it(tmp_path):
+    """pretrain(stage1=...) takes a finished stage 1 of the same settings (its name aside) instead of
+    repeating it: the language stage then gives the same losses as the run that made it; a stage 1
+    of other settings, or one not finished, is refused before anything is written."""
+    from vlm2vla_lab.core.errors import SettingsMismatch, UserInputError
+
+    cfg = dict(steps=4, checkpoint_every=4, eval_every=100, log_every=2, vision_steps=4, vision_batch_size=8)
+    whole = pretrain(_cfg(tmp_path / "a", **cfg), seed=3, progress=False)
+    started = pretrain(_cfg(tmp_path / "b", name="renamed", **cfg), seed=3, progress=False, stage1=whole)
+    a, b = read_metrics(whole)[0], read_metrics(started)[0]
+    assert np.allclose(a.loss, b.loss, rtol=1e-5) and a.step.tolist() == b.step.tolist()
+    vision = [r for r in read_jsonl(started / "metrics.jsonl") if r["event"].startswith("vision_")]
+    assert vision == [r for r in read_jsonl(whole / "metrics.jsonl") if r["event"].startswith("vision_")]
+    with pytest.raises(SettingsMismatch, match="vision_steps"):
+        pretrain(_cfg(tmp_path / "c", **{**cfg, "vision_steps": 6}), seed=3, progress=False, stage1=whole)
+    with pytest.raises(SettingsMismatch, match="seed"):
+        pretrain(_cfg(tmp_path / "d", **cfg), seed=4, progress=False, stage1=whole)
+    with pytest.raises(UserInputError, match="not a finished stage-1 run"):
+        pretrain(_cfg(tmp_path / "e", **cfg), seed=3, progress=False, stage1=tmp_path / "a")
+    assert not (tmp_path / "c" / "quick_s3" / "vision_stage.pt").exists()

@@ -63,11 +63,11 @@ def _positive(value):
 
 _preset = typer.Option("teach", help="quick | teach | paper", callback=_choice(*PRESETS))
 _seed = typer.Option(0, min=0, help="random seed (an integer >= 0)")
-PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise", "stem", "pool")
+PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise", "stem", "pool", "grasp")
 _pretrain_preset = typer.Option(
     "teach",
     help=" | ".join(PRETRAIN_PRESETS)
-    + " (localise, stem, pool: candidate next bases, 4 px patches or a convolutional stem)",
+    + " (localise, stem, pool, grasp: candidate next bases, 4 px patches or a convolutional stem)",
     callback=_choice(*PRETRAIN_PRESETS),
 )
 
@@ -233,11 +233,16 @@ def pretrain_cmd(
     preset: str = _pretrain_preset,
     seed: int = _seed,
     ship: Optional[Path] = typer.Option(None, help="copy the finished model here (e.g. data_samples/micro_base)"),
+    stage1: Optional[Path] = typer.Option(
+        None,
+        help="start from this finished stage-1 run folder made with the same preset and seed "
+        "(e.g. data_samples/stage1/micro_base_grasp_s0) instead of running stage 1",
+    ),
 ):
     """Pretrain the micro VLM on the mini-internet (resumes an interrupted run)."""
     from .models.pretrain import pretrain, ship_base
 
-    run = pretrain(preset, seed=seed)
+    run = pretrain(preset, seed=seed, stage1=_need(stage1, "the stage-1 run folder", "dir") if stage1 else None)
     if ship:
         typer.echo(f"shipped {ship_base(run, ship)}")
 

@@ -41,6 +41,7 @@ does (tested), so batches are built from cached uint8 scenes without calling the
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -212,6 +213,18 @@ PRESETS["pool"] = replace(
         "vision_layers": 2,
         "projector_init_std": PROJECTOR_INIT_STD,
     },
+)
+
+
+#: The 'pool' recipe with the stem initialised as PyTorch's nn.Conv2d is (``stem_init="pytorch"``, the
+#: tower search's best) and 5,000 steps of stage 1: the stage 1 that passed gate 4 on the plain-walk
+#: probe over two seeds (docs/vision.md, section 3); its seed-0 result is shipped in
+#: ``data_samples/stage1/micro_base_grasp_s0`` for ``pretrain(..., stage1=...)`` to start from.
+PRESETS["grasp"] = replace(
+    PRESETS["pool"],
+    name="micro_base_grasp",
+    micro={**PRESETS["pool"].micro, "stem_init": "pytorch"},
+    vision_steps=5000,
 )
 
 
@@ -814,6 +827,40 @@ def batch_indices(pools, step: int, n_items: int, batch_size: int, rng: np.rando
     return pool[rng.choice(len(pool), size=batch_size, p=probs)]
 
 
+def use_stage1(stage1: str | os.PathLike, config, seed: int, out: str | os.PathLike) -> bool:
+    """Put the stage-1 result of ``stage1`` (a finished stage-1 run folder) into the pretraining run
+    folder ``out``, so that ``pretrain`` goes on from it. Refused (``SettingsMismatch``) when that stage 1
+    was made with other settings than ``config`` and ``seed`` (its name, folder and threads aside), and (``UserInputError``)
+    when it has not finished. Returns False, doing nothing, when ``out`` has begun already (its own
+    stage 1 or language stage is there)."""
+    import shutil
+
+    from ..core.errors import SettingsMismatch, UserInputError
+
+    src, out = Path(stage1).expanduser(), Path(out)
+    if (out / "vision_stage.pt").exists() or (out / "checkpoint.pt").exists():
+        return False
+    if not (src / "vision_stage.pt").is_file() or not (src / "config.json").is_file():
+        raise UserInputError(f"{src} is not a finished stage-1 run: it needs vision_stage.pt and config.json")
+    made = json.loads((src / "config.json").read_text())
+    want = json.loads(json.dumps({**asdict(pretrain_config(config)), "seed": seed}))  # as config.json has it
+    free = ("name", "out_root", "threads")  # where a run is kept and on how many threads: not what it learns
+    changed = sorted(k for k in set(made) | set(want) if k not in free and made.get(k) != want.get(k))
+    if changed:
+        raise SettingsMismatch(
+            f"{src} holds a stage 1 made with other settings ({', '.join(changed)}); it cannot start this run"
+        )
+    log = (
+        [r for r in read_jsonl(src / "metrics.jsonl") if r["event"].startswith("vision_")]
+        if (src / "metrics.jsonl").exists()
+        else []
+    )
+    rewrite_jsonl(out / "metrics.jsonl", log)
+    shutil.copyfile(src / "vision_stage.pt", out / "vision_stage.pt.tmp")
+    os.replace(out / "vision_stage.pt.tmp", out / "vision_stage.pt")
+    return True
+
+
 def pretrain(
     config: PretrainConfig | str = "teach",
     seed: int = 0,
@@ -823,8 +870,14 @@ def pretrain(
     progress: bool = True,
     stop_at: int | None = None,
     extra_items=None,
+    stage1: str | os.PathLike | None = None,
 ) -> Path:
     """Pretrain on the mini-internet; returns the run folder (resumes if it holds a checkpoint).
+
+    ``stage1``: a finished stage-1 run folder (``vision_stage.pt``, ``config.json``, ``metrics.jsonl``,
+    as ``tower_search.stage1_model`` or a shipped ``data_samples/stage1/<run>`` holds it) made with
+    this very config and seed but for its name: a run that has not started yet begins from it
+    instead of repeating stage 1 (``use_stage1``).
 
     ``stop_at`` ends this call after that many steps in total (checkpointed), to continue later:
     a run done in pieces is identical to one done at once. ``extra_items`` (question-answer items with
@@ -845,6 +898,8 @@ def pretrain(
     check_settings(
         out, {**asdict(cfg), "seed": seed}, name="config.json", what="a pretraining run", extendable=("tune_steps",)
     )
+    if stage1 is not None:
+        use_stage1(stage1, cfg, seed, out)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(seed)
