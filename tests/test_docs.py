@@ -247,9 +247,18 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
     assert f"{best['ratio_to_cnn']:.2f} times the CNN's" in page
     assert bool(best["passes"]) == (best["ratio_to_cnn"] <= 1.25)
     gate = pd.read_csv(data / "vision_stage1_gate.csv")
-    assert not gate["passes"].any()
-    row = gate[(gate["tower"] != "shipped base") & (gate["approach"] == 0.5)].iloc[0]
-    assert f"**{row['near_error_cm']:.2f}**" in page
+    both = gate[gate["tower"] != "shipped base"].groupby(["tower", "approach"])["passes"].agg(["all", "size"])
+    assert not (both["all"] & (both["size"] >= 2)).any()  # gate 4 holds over two seeds for no stage 1
+    assert "**gate 4 is missed**" in page and "has not been started" in page
+    for _, row in gate[gate["tower"] != "shipped base"].iterrows():  # every stage-1 row is in section 3's table
+        cell = f"{row['error_cm']:.2f} / {row['near_error_cm']:.2f} / {row['near_within_capture']:.2f}"
+        assert cell in page.replace("**", ""), cell
+    grasp = gate[(gate["tower"] == "micro_base_pool_stem_init-pytorch_v5000x24000") & (gate["approach"] == 0.5)]
+    assert len(grasp) == 2 and f"{grasp['near_error_cm'].mean():.2f} cm near the goal on approach states" in page
+    heads = pd.read_csv(data / "vision_stage1_head_reader.csv")
+    for _, row in heads.iterrows():
+        cell = f"{row['error_cm']:.2f} / {row['near_error_cm']:.2f} / {row['near_within_capture']:.2f}"
+        assert cell in page.replace("**", ""), cell
 
 
 def _api_faults(source: str) -> list[str]:

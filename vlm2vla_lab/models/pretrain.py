@@ -217,9 +217,8 @@ PRESETS["pool"] = replace(
 
 
 #: The 'pool' recipe with the stem initialised as PyTorch's nn.Conv2d is (``stem_init="pytorch"``, the
-#: tower search's best) and 5,000 steps of stage 1: the stage 1 that passed gate 4 on the plain-walk
-#: probe over two seeds (docs/vision.md, section 3); its seed-0 result is shipped in
-#: ``data_samples/stage1/micro_base_grasp_s0`` for ``pretrain(..., stage1=...)`` to start from.
+#: tower search's best) and 5,000 steps of stage 1: the stage 1 that came closest to gate 4 (passed on
+#: the plain walk with seed 0, missed with seed 1; docs/vision.md, section 3). Not run or shipped as a base.
 PRESETS["grasp"] = replace(
     PRESETS["pool"],
     name="micro_base_grasp",
@@ -875,7 +874,7 @@ def pretrain(
     """Pretrain on the mini-internet; returns the run folder (resumes if it holds a checkpoint).
 
     ``stage1``: a finished stage-1 run folder (``vision_stage.pt``, ``config.json``, ``metrics.jsonl``,
-    as ``tower_search.stage1_model`` or a shipped ``data_samples/stage1/<run>`` holds it) made with
+    as ``tower_search.stage1_model`` leaves it, e.g. from ``benchmarks/stage1_gate.py``) made with
     this very config and seed but for its name: a run that has not started yet begins from it
     instead of repeating stage 1 (``use_stage1``).
 
