@@ -191,3 +191,21 @@ def test_a_notebook_opened_in_the_quick_preset_keeps_out_of_the_teach_figures(tm
     assert (
         plotting.figures_dir("../elsewhere").resolve() == (tmp_path / "elsewhere").resolve()
     )  # only the gallery's folder moves
+
+
+def test_a_notebook_finds_the_repository_from_notebooks_from_the_root_and_in_a_copy(tmp_path):
+    from pathlib import Path
+
+    import pytest
+
+    from vlm2vla_lab.teaching.notebooks import repo_root
+
+    root = Path(__file__).parents[1]
+    assert repo_root(root) == repo_root(root / "notebooks") == root.absolute()
+    copy = tmp_path / "copy"
+    (copy / "notebooks").mkdir(parents=True)
+    (copy / "data_samples").symlink_to(root / "data_samples")  # as the browser test's copy has it
+    assert repo_root(copy / "notebooks") == copy.absolute()
+    (tmp_path / "elsewhere").mkdir()
+    with pytest.raises(FileNotFoundError, match="not inside a vlm2vla-lab checkout"):
+        repo_root(tmp_path / "elsewhere" / "deeper")

@@ -163,15 +163,16 @@ def figures_dir_for(preset: str, root: str | os.PathLike = ".") -> Path:
 
 def repo_root(start: str | os.PathLike | None = None) -> Path:
     """The repository a notebook runs in, found from the working folder ``start`` (default: the
-    current one): the first of it and its parents that holds ``notebooks/`` and ``pyproject.toml``.
-    So a notebook's paths hold whether it runs from ``notebooks/`` (Jupyter, ``make figures``) or from
-    the repository root (``papermill notebooks/00_....ipynb out.ipynb``)."""
-    here = Path(start if start is not None else os.getcwd()).resolve()
+    current one): the first of it and its parents that holds ``notebooks/`` and ``data_samples/``
+    (what the notebooks read). So a notebook's paths hold whether it runs from ``notebooks/``
+    (Jupyter, ``make figures``) or from the repository root (``papermill notebooks/00_....ipynb
+    out.ipynb``), and in a copy of those two folders."""
+    here = Path(start if start is not None else os.getcwd()).absolute()
     for folder in (here, *here.parents):
-        if (folder / "notebooks").is_dir() and (folder / "pyproject.toml").is_file():
+        if (folder / "notebooks").is_dir() and (folder / "data_samples").is_dir():
             return folder
     raise FileNotFoundError(
-        f"{here} is not inside a vlm2vla-lab checkout (no folder above it holds notebooks/ and pyproject.toml)"
+        f"{here} is not inside a vlm2vla-lab checkout (no folder above it holds notebooks/ and data_samples/)"
     )
 
 
