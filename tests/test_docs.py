@@ -424,3 +424,18 @@ def test_the_readmes_retention_and_transfer_sentences_are_the_data():
     own, acts = rows.loc["decomposes from its own answer"], rows.loc["acts"]
     assert f"names the carrot in {own.successes} of {own.n} multilingual subtask lists" in text
     assert f"but acts on {acts.successes} of {acts.n}" in text
+
+
+def test_the_docs_count_the_text_category_as_minibench_holds_it():
+    """`text` is 40 items, 24 of them number comparisons ('larger', 'magnitude'), 16 direction facts."""
+    from collections import Counter
+
+    from vlm2vla_lab.models.minibench import load_benchmark
+
+    bench = load_benchmark()
+    families = Counter(f for c, f in zip(bench["category"], bench["family"]) if c == "text")
+    numbers, total = families["larger"] + families["magnitude"], sum(families.values())
+    phrase = f"its {total} items: {numbers} number comparisons and {families['direction']} direction facts"
+    for name in ("results.md", "policy_diagnostic.md"):
+        assert phrase in " ".join((ROOT / "docs" / name).read_text().split()), name
+    assert f"of its {numbers} number comparisons right" in " ".join((ROOT / "docs" / "results.md").read_text().split())
