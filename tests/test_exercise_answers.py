@@ -161,39 +161,42 @@ def test_mean_logprob_accepts_correct_answers_and_rejects_wrong_ones():
     )
 
 
-def codec_from_text(tokenizer, order):
-    """Exercise 01.2 from its text: the skipping rules in order, written out as a student would."""
+def codec_leaving_out(rule):
+    """Exercise 01.2 from its text, the skipping rules in order as a student would write them, with
+    the rule named ``rule`` left out (or made too strict); ``None``: every rule as the text states it."""
     from vlm2vla_lab.models.logprobs import atomic_in_actions
 
-    special = set(tokenizer.all_special_ids)
-    for i, added in tokenizer.added_tokens_decoder.items():
-        if added.special and not re.fullmatch(r"<\|?(unused|reserved)\w*\|?>", str(added)):
-            special.add(i)
-    kept, kept_ids = [], []
-    for i in map(int, order):
-        if i in special:
-            continue
-        t = tokenizer.decode([i])
-        body = t.removeprefix(" ")
-        if (
-            body == ""
-            or body.isdigit()
-            or any(ch in body for ch in "[]-., \t\n")
-            or not t.isprintable()
-            or "\ufffd" in t
-        ):
-            continue
-        if any(t in k or k in t for k in kept):
-            continue
-        if tokenizer.encode(t, add_special_tokens=False) != [i] or not atomic_in_actions(
-            tokenizer, kept + [t], kept_ids + [i]
-        ):
-            continue
-        kept.append(t)
-        kept_ids.append(i)
-        if len(kept) == 10:
-            return kept, kept_ids
-    return kept, kept_ids
+    def codec(tokenizer, order):
+        special = set(tokenizer.all_special_ids)
+        if rule != "added control tokens":
+            for i, added in tokenizer.added_tokens_decoder.items():
+                reserved = re.fullmatch(r"<\|?(unused|reserved)\w*\|?>", str(added))
+                if added.special and (rule == "reserved dropped" or not reserved):
+                    special.add(i)
+        kept, kept_ids = [], []
+        for i in map(int, order):
+            t = tokenizer.decode([i])
+            body = t if rule == "leading space dropped" else t.removeprefix(" ")
+            if i in special or body == "" or (rule != "numbers" and body.isdigit()):
+                continue
+            if any(ch in body for ch in "[]-., \t\n") or (rule != "printable" and not t.isprintable()):
+                continue
+            if "\ufffd" in t or (rule != "overlap" and any(t in k or k in t for k in kept)):
+                continue
+            if tokenizer.encode(t, add_special_tokens=False) != [i] or not atomic_in_actions(
+                tokenizer, kept + [t], kept_ids + [i]
+            ):
+                continue
+            kept.append(t)
+            kept_ids.append(i)
+            if len(kept) == 10:
+                break
+        return kept, kept_ids
+
+    return codec
+
+
+codec_from_text = codec_leaving_out(None)
 
 
 def test_token_codec_accepts_correct_answers_and_rejects_wrong_ones():
@@ -224,39 +227,6 @@ def test_token_codec_accepts_correct_answers_and_rejects_wrong_ones():
         return kept, ids
 
     fails(exercises.check_token_codec(no_atomic_check), "cannot stand for a digit", "multi-byte")
-
-
-def codec_leaving_out(rule):
-    """``codec_from_text`` with one of the exercise's rules left out (or made too strict)."""
-    from vlm2vla_lab.models.logprobs import atomic_in_actions
-
-    def codec(tokenizer, order):
-        special = set(tokenizer.all_special_ids)
-        if rule != "added control tokens":
-            for i, added in tokenizer.added_tokens_decoder.items():
-                if added.special and (rule == "reserved dropped" or not re.fullmatch(r"<unused\d+>", str(added))):
-                    special.add(i)
-        kept, kept_ids = [], []
-        for i in map(int, order):
-            t = tokenizer.decode([i])
-            body = t if rule == "leading space dropped" else t.removeprefix(" ")
-            if i in special or body == "" or (rule != "numbers" and body.isdigit()):
-                continue
-            if any(ch in body for ch in "[]-., \t\n") or (rule != "printable" and not t.isprintable()):
-                continue
-            if "\ufffd" in t or (rule != "overlap" and any(t in k or k in t for k in kept)):
-                continue
-            if tokenizer.encode(t, add_special_tokens=False) != [i] or not atomic_in_actions(
-                tokenizer, kept + [t], kept_ids + [i]
-            ):
-                continue
-            kept.append(t)
-            kept_ids.append(i)
-            if len(kept) == 10:
-                break
-        return kept, kept_ids
-
-    return codec
 
 
 def test_token_codec_refuses_each_rule_left_out_and_names_it():

@@ -414,18 +414,24 @@ def position_loss(pred, positions, present):
     return (err * present).sum() / present.sum().clamp(min=1)
 
 
-def position_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> dict:
-    """Held-out error (cm) of the position head: the carrot's (x, y) and the gripper's (x, y, z), mean Euclidean."""
+def head_positions(model, head, images: np.ndarray, batch_size: int = 128) -> np.ndarray:
+    """(N, K, 3) where the position head places each of ``world.POSITION_TARGETS`` in ``images``
+    (cm, base frame), read from the model's image tokens."""
     import torch
-
-    from .world import POSITION_TARGETS
 
     preds = []
     with torch.no_grad():
-        for i in range(0, len(data), batch_size):
-            tokens = model.model.get_image_features(normalise_images(data.images[i : i + batch_size])).pooler_output
+        for i in range(0, len(images), batch_size):
+            tokens = model.model.get_image_features(normalise_images(images[i : i + batch_size])).pooler_output
             preds.append(head(tokens).numpy() * POSITION_SCALE_CM + np.array(POSITION_CENTRE_CM))
-    pred = np.concatenate(preds)
+    return np.concatenate(preds)
+
+
+def position_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> dict:
+    """Held-out error (cm) of the position head: the carrot's (x, y) and the gripper's (x, y, z), mean Euclidean."""
+    from .world import POSITION_TARGETS
+
+    pred = head_positions(model, head, data.images, batch_size)
     c, g = POSITION_TARGETS.index("carrot"), len(POSITION_TARGETS) - 1
     has = data.present[:, c]
     carrot = np.linalg.norm(pred[has, c, :2] - data.positions[has, c, :2], axis=1)
@@ -829,8 +835,8 @@ def batch_indices(pools, step: int, n_items: int, batch_size: int, rng: np.rando
 def use_stage1(stage1: str | os.PathLike, config, seed: int, out: str | os.PathLike) -> bool:
     """Put the stage-1 result of ``stage1`` (a finished stage-1 run folder) into the pretraining run
     folder ``out``, so that ``pretrain`` goes on from it. Refused (``SettingsMismatch``) when that stage 1
-    was made with other settings than ``config`` and ``seed`` (its name, folder and threads aside), and (``UserInputError``)
-    when it has not finished. Returns False, doing nothing, when ``out`` has begun already (its own
+    was made with other settings than ``config`` and ``seed`` (its name, folder and threads aside),
+    and (``UserInputError``) when it has not finished. Returns False, doing nothing, when ``out`` has begun already (its own
     stage 1 or language stage is there)."""
     import shutil
 
@@ -855,8 +861,8 @@ def use_stage1(stage1: str | os.PathLike, config, seed: int, out: str | os.PathL
         else []
     )
     rewrite_jsonl(out / "metrics.jsonl", log)
-    shutil.copyfile(src / "vision_stage.pt", out / "vision_stage.pt.tmp")
-    os.replace(out / "vision_stage.pt.tmp", out / "vision_stage.pt")
+    with atomic_path(out / "vision_stage.pt") as tmp:
+        shutil.copyfile(src / "vision_stage.pt", tmp)
     return True
 
 

@@ -298,24 +298,16 @@ def position_head_scores(model, head, states) -> dict:
     of episodes, as ``frozen_token_scores`` holds out), with nothing trained on the probe. Beside
     ``frozen_token_scores`` it says whether the frozen tokens hold the offset (the head finds it) and
     a reader fitted on a few thousand probe states does not get it out, or the tokens do not hold it."""
-    import torch
-
-    from .pretrain import POSITION_CENTRE_CM, POSITION_SCALE_CM, normalise_images
+    from .pretrain import head_positions
     from .vision_probe import QUANTITIES, held_out_split, near_goal_scores
     from .world import POSITION_TARGETS
 
     test = held_out_split(states.episode)
-    images = states.images[test]
-    preds = []
     was_training = model.training
     model.eval()
     head.eval()
-    with torch.no_grad():
-        for i in range(0, len(images), 128):
-            tokens = model.model.get_image_features(normalise_images(images[i : i + 128])).pooler_output
-            preds.append(head(tokens).numpy() * POSITION_SCALE_CM + np.array(POSITION_CENTRE_CM))
+    pred = head_positions(model, head, states.images[test])
     model.train(was_training)
-    pred = np.concatenate(preds)
     c, g = POSITION_TARGETS.index("carrot"), len(POSITION_TARGETS) - 1
     offset = pred[:, c, :2] - pred[:, g, :2]
     return near_goal_scores(offset, states.quantity(QUANTITIES[0])[test])
@@ -338,6 +330,16 @@ def stage1_position_head(run_dir, model):
     return head
 
 
+def _stage1_measured(rows, tower: str, seed: int, probe_seed: int, approach: float) -> bool:
+    """Whether ``rows`` hold the measurement of ``tower`` from ``seed`` on that probe set already."""
+    from .vision_probe import row_approach
+
+    return any(
+        r["tower"] == tower and r["seed"] == seed and r["probe_seed"] == probe_seed and row_approach(r) == approach
+        for r in rows
+    )
+
+
 def stage1_head_reader(
     configs,
     seeds=(0, 1),
@@ -354,7 +356,7 @@ def stage1_head_reader(
     import pandas as pd
 
     from .pretrain import pretrain_config
-    from .vision_probe import random_walk_states, row_approach
+    from .vision_probe import random_walk_states
 
     rows = pd.read_csv(out).to_dict("records") if out is not None and os.path.exists(out) else []
     states = {}
@@ -363,13 +365,7 @@ def stage1_head_reader(
         for seed in seeds:
             model = head = None
             for ps in probe_seeds:
-                if any(
-                    r["tower"] == cfg.name
-                    and r["seed"] == seed
-                    and r["probe_seed"] == ps
-                    and row_approach(r) == approach
-                    for r in rows
-                ):
+                if _stage1_measured(rows, cfg.name, seed, ps, approach):
                     continue
                 key = (ps, cfg.rendering)
                 if key not in states:
@@ -434,7 +430,7 @@ def stage1_gate(
     import pandas as pd
 
     from .pretrain import pretrain_config
-    from .vision_probe import random_walk_states, row_approach
+    from .vision_probe import random_walk_states
 
     rows = pd.read_csv(out).to_dict("records") if out is not None and os.path.exists(out) else []
     jobs = [(pretrain_config(c), s) for c in configs for s in seeds]
@@ -446,10 +442,7 @@ def stage1_gate(
         rendering = "classic" if cfg is None else cfg.rendering
         model = None
         for ps in probe_seeds:
-            if any(
-                r["tower"] == name and r["seed"] == seed and r["probe_seed"] == ps and row_approach(r) == approach
-                for r in rows
-            ):
+            if _stage1_measured(rows, name, seed, ps, approach):
                 continue
             key = (ps, rendering)
             if key not in states:
