@@ -292,6 +292,49 @@ def test_question_scenes_keep_their_cells_and_vision_scenes_cover_the_counter():
     assert a.layout == b.layout
 
 
+def test_scenes_near_an_object_hold_the_gripper_low_beside_one_and_leave_the_rest_unchanged():
+    from vlm2vla_lab.models.world import RandomScene, position_targets, render_scenes
+
+    box = RandomScene.WORKSPACE_BOX
+
+    def layouts(near, n=400):
+        task, rng = RandomScene(0.05, box, near), np.random.default_rng(0)
+        return [task.sample(rng, t).layout for t in range(n)]
+
+    plain, half, every = layouts(0.0), layouts(0.5), layouts(1.0)
+    # the objects, cards and colours are drawn first, so each scene keeps them; only the gripper moves
+    assert all(a.objects == b.objects and a.cards == b.cards for a, b in zip(plain[:1], every[:1]))
+    assert plain == layouts(0.0) and plain[0] == RandomScene(0.05, box).sample(np.random.default_rng(0), 0).layout
+
+    def beside(lay):  # within the near disc of an object, low over the counter
+        ee = np.array(lay.ee_start)
+        d = min(np.hypot(ee[0] - x, ee[1] - y) for x, y in lay.objects.values())
+        return d <= RandomScene.NEAR_RADIUS + 1e-9 and RandomScene.NEAR_HEIGHT[0] <= ee[2] <= RandomScene.NEAR_HEIGHT[1]
+
+    assert all(beside(lay) for lay in every)
+    assert np.mean([beside(lay) for lay in plain]) < 0.2  # anywhere in the reach: seldom beside an object
+    assert 0.4 < np.mean([beside(lay) for lay in half]) < 0.7
+    with pytest.raises(ValueError, match="share of scenes"):
+        RandomScene(near=1.5)
+    # rendered, a scene near an object records where the objects and the gripper settled: the targets are true
+    from vlm2vla_lab.sim.env import KitchenEnv
+
+    env = KitchenEnv(RandomScene(0.05, box, 1.0), image_size=16)
+    for sc in render_scenes(range(6), 16, jitter=0.05, ee_box=box, near=1.0):
+        obs, info = env.reset(seed=sc.seed)
+        pos, present = position_targets(sc)
+        assert np.allclose(pos[-1], np.asarray(obs["ee_pos"]) * 100, atol=0.01)
+        for name, xy in sc.layout.objects.items():
+            assert np.allclose(xy, info["objects"][name][:2], atol=1e-4)
+    env.close()
+
+
+def test_reach_preset_is_the_grasp_recipe_with_half_its_stage_one_scenes_near_an_object():
+    grasp, reach = PRESETS["grasp"], PRESETS["reach"]
+    changed = {k for k in dataclasses.asdict(grasp) if getattr(grasp, k) != getattr(reach, k)}
+    assert changed == {"name", "vision_near"} and reach.vision_near == 0.5 and grasp.vision_near == 0.0
+
+
 def test_tune_steps_extend_a_finished_run_with_the_tower_training(tmp_path):
     import dataclasses
 

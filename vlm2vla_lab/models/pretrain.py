@@ -85,6 +85,9 @@ class PretrainConfig:
     # the image tokens, through an attention head (PositionHead), with this weight (0: none); stage 1's
     # own scenes then put the gripper anywhere in the tasks' reach (RandomScene.WORKSPACE_BOX)
     vision_position_weight: float = 0.0
+    # the share of stage 1's own scenes whose gripper is placed near one of the objects, low over the
+    # counter (RandomScene.near: within 8 cm, 1.2-12 cm up), as a hand about to take something (0: none)
+    vision_near: float = 0.0
     # how every scene is rendered: a name in sim.scene.RENDERINGS ("classic": the shipped base's)
     rendering: str = "classic"
     vision_batch_size: int = 64
@@ -225,6 +228,11 @@ PRESETS["grasp"] = replace(
     micro={**PRESETS["pool"].micro, "stem_init": "pytorch"},
     vision_steps=5000,
 )
+
+#: The 'grasp' recipe with half of stage 1's scenes holding the gripper near an object, low over the
+#: counter (``vision_near``): the poses of a grasp's last chunks, which scenes with the gripper anywhere in
+#: the reach seldom show. Stage 1 is gated on the perception probe (docs/vision.md, section 3).
+PRESETS["reach"] = replace(PRESETS["grasp"], name="micro_base_reach", vision_near=0.5)
 
 
 # --- data --------------------------------------------------------------------------------------
@@ -774,7 +782,14 @@ def vision_stage(
     if cfg.vision_scenes:
         seeds = range(VISION_SEED_OFFSET, VISION_SEED_OFFSET + cfg.vision_scenes)
         scenes = render_scenes(
-            seeds, image_size, progress, labels=True, jitter=cfg.vision_jitter, rendering=cfg.rendering, ee_box=ee_box
+            seeds,
+            image_size,
+            progress,
+            labels=True,
+            jitter=cfg.vision_jitter,
+            rendering=cfg.rendering,
+            ee_box=ee_box,
+            near=cfg.vision_near,
         )
     heads = pretrain_vision(
         model,

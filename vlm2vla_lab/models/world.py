@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import re
 import unicodedata
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -90,12 +90,21 @@ class RandomScene(Task):
     EE_BOX = ((0.2, 0.45), (-0.2, 0.2), (0.08, 0.2))
     #: the whole reach of the robot's tasks, down to the counter (stage 1's position targets use it)
     WORKSPACE_BOX = ((0.14, 0.6), (-0.28, 0.28), (0.012, 0.25))
+    #: where a scene drawn 'near an object' (``near``) puts the gripper: within this distance (m) of one
+    #: of its objects across the counter, between these heights (m) above it: a hand about to take it
+    NEAR_RADIUS = 0.08
+    NEAR_HEIGHT = (0.012, 0.12)
 
-    def __init__(self, jitter: float = 0.012, ee_box=EE_BOX):
+    def __init__(self, jitter: float = 0.012, ee_box=EE_BOX, near: float = 0.0):
         #: how far (m) each object, card or container may lie from its cell's centre (the cells are
         #: 10 cm apart): 0.012 for the question scenes, 0.05 covers the counter continuously
         self.jitter = float(jitter)
         self.ee_box = tuple(tuple(map(float, b)) for b in ee_box)
+        if not 0.0 <= float(near) <= 1.0:
+            raise ValueError(f"near is a share of scenes in [0, 1], got {near!r}")
+        #: the share of scenes whose gripper is placed near one of the objects (NEAR_RADIUS, NEAR_HEIGHT)
+        #: instead of anywhere in ``ee_box``; 0 draws every scene exactly as before
+        self.near = float(near)
 
     def sample(self, rng, trial=0):
         names = sorted(OBJECTS)
@@ -132,7 +141,19 @@ class RandomScene(Task):
                 containers[cont] = tuple(np.round(spot, 4))
         ee = tuple(float(rng.uniform(lo, hi)) for lo, hi in self.ee_box)
         colours = {o: OBJECT_COLOURS[o][int(rng.integers(len(OBJECT_COLOURS[o])))] for o in objects}
+        if self.near and objects and rng.random() < self.near:  # drawn after the rest: near=0 is unchanged
+            ee = self.near_gripper(objects, rng)
         return Trial(Layout(objects, containers, cards, ee, colours), "", (), None, "world")
+
+    def near_gripper(self, objects: dict, rng) -> tuple:
+        """A gripper position within ``NEAR_RADIUS`` of one of ``objects`` (uniform over the disc) and
+        between ``NEAR_HEIGHT``, kept inside ``WORKSPACE_BOX``."""
+        names = sorted(objects)
+        x, y = objects[names[int(rng.integers(len(names)))]]
+        r, a = self.NEAR_RADIUS * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+        ee = np.array([x + r * np.cos(a), y + r * np.sin(a), rng.uniform(*self.NEAR_HEIGHT)])
+        lo, hi = np.array(self.WORKSPACE_BOX).T
+        return tuple(float(v) for v in np.clip(ee, lo, hi))
 
     def score(self, episode, plan_text=None):
         return 0.0
@@ -157,21 +178,27 @@ def render_scenes(
     jitter: float = 0.012,
     rendering=None,
     ee_box=RandomScene.EE_BOX,
+    near: float = 0.0,
 ) -> list[Scene]:
     """Render one random scene per seed with the mini-kitchen's robot camera (and, with
-    ``labels=True``, what each pixel shows: the dense targets of vision pretraining); ``jitter`` and
-    ``ee_box`` are ``RandomScene``'s, ``rendering`` a ``sim.scene.Rendering`` or its name."""
+    ``labels=True``, what each pixel shows: the dense targets of vision pretraining); ``jitter``,
+    ``ee_box`` and ``near`` are ``RandomScene``'s, ``rendering`` a ``sim.scene.Rendering`` or its name."""
     from tqdm.auto import tqdm
 
     from ..sim.env import KitchenEnv
 
-    env = KitchenEnv(RandomScene(jitter, ee_box), image_size=image_size, rendering=rendering)
+    env = KitchenEnv(RandomScene(jitter, ee_box, near), image_size=image_size, rendering=rendering)
     out = []
     for s in tqdm(list(seeds), desc="rendering scenes", disable=not progress):
         obs, info = env.reset(seed=int(s))
-        out.append(
-            Scene(int(s), obs["image"], env.trial.layout, env.render_labels() if labels else None, env.rendering)
-        )
+        layout = env.trial.layout
+        if near:  # a gripper placed among the objects may nudge one as they settle: record where they are
+            layout = replace(
+                layout,
+                objects={n: tuple(np.round(info["objects"][n][:2], 4)) for n in layout.objects},
+                ee_start=tuple(float(v) for v in np.round(obs["ee_pos"], 4)),
+            )
+        out.append(Scene(int(s), obs["image"], layout, env.render_labels() if labels else None, env.rendering))
     env.close()
     return out
 
