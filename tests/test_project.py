@@ -30,12 +30,28 @@ def test_committed_notebooks_carry_no_outputs():
                 assert cell.get("execution_count") is None, f"{path.name} cell {i} has an execution count"
 
 
-def test_notebooks_have_title_goal_expected_result_and_config_cell():
+def test_notebooks_have_title_goal_what_to_look_for_and_config_cell():
+    """The intro says what to look for; the numbers come from a cell of the summary that prints this
+    run's, and the runtimes only from docs/timings.md (one source for each number)."""
+    import re
+
     for path in sorted((ROOT / "notebooks").glob("[0-9][0-9]*.ipynb")):
         cells = json.loads(path.read_text())["cells"]
         first = "".join(cells[0]["source"])
         assert first.startswith("# "), f"{path.name}: first cell must be the title"
-        assert "Expected result and runtime" in first, f"{path.name}: say the expected result and runtime"
+        assert "**What to look for.**" in first and "docs/timings.md" in first, f"{path.name}: say what to look for"
+        look = first[first.index("**What to look for.**") :]
+        measured = re.findall(r"\d[\d,.]*\s*(?:%|cm|nats|min\b|s\b|seconds|minutes)|\b0\.\d+", look)
+        assert not measured, f"{path.name}: the intro states measured numbers {measured}; print them in the summary"
+        summary = next(
+            k
+            for k, c in enumerate(cells)
+            if c["cell_type"] == "markdown" and "".join(c["source"]).startswith("## Summary")
+        )
+        printed = cells[summary + 1]
+        assert printed["cell_type"] == "code" and "This run's numbers" in "".join(printed["source"]), (
+            f"{path.name}: the summary needs a cell that prints this run's numbers"
+        )
         assert any("".join(c["source"]).startswith("# CONFIG") for c in cells if c["cell_type"] == "code"), (
             f"{path.name}: needs a CONFIG cell"
         )

@@ -279,8 +279,10 @@ def test_minibench_report_and_the_eval_vqa_command(tmp_path):
     from vlm2vla_lab.models.minibench import minibench_report
 
     table = minibench_report("micro-untrained", limit=14, n_train_scenes=20, progress=False)
-    assert list(table.columns) == ["model", "blind", "untrained", "majority", "n"]
-    assert table.loc["overall", "n"] == 14 and table[["model", "blind", "untrained", "majority"]].max().max() <= 1.0
+    assert list(table.columns) == ["model", "blank_image", "untrained", "majority", "n"]
+    assert (
+        table.loc["overall", "n"] == 14 and table[["model", "blank_image", "untrained", "majority"]].max().max() <= 1.0
+    )
     assert (table["model"] == table["untrained"]).all()  # the untrained model is its own untrained baseline
     out = subprocess.run(
         [

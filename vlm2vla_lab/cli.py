@@ -310,7 +310,7 @@ def eval_vqa(
     limit: Optional[int] = typer.Option(None, min=1, help="evaluate this many items (spread over all categories)"),
     out: Optional[Path] = typer.Option(None, help="also write the table as CSV"),
 ):
-    """MiniBench accuracy per category beside the majority, blind (blank image) and untrained baselines."""
+    """MiniBench accuracy per category beside the majority, blank-image and untrained baselines."""
     from .models.loader import resolve
     from .models.minibench import minibench_report
 

@@ -186,8 +186,9 @@ def minibench_report(
     model_name: str = "micro", limit: int | None = None, n_train_scenes: int = 2000, progress: bool = True
 ):
     """MiniBench accuracy of a model beside three baselines: the
-    majority answer, the same model given a blank image (blind), and an untrained micro model.
-    Returns a DataFrame (rows: categories and 'overall'; columns: model, blind, untrained, majority, n)."""
+    majority answer, the same model given a blank image (``blank_image``; not ``baselines``' *blind*, which
+    never sees a question's image at all), and an untrained micro model.
+    Returns a DataFrame (rows: categories and 'overall'; columns: model, blank_image, untrained, majority, n)."""
     import pandas as pd
 
     from .loader import load
@@ -198,7 +199,7 @@ def minibench_report(
         bench = bench.select(range(0, len(bench), max(1, len(bench) // limit))[:limit])
     model, processor = load(model_name)
     cols = {}
-    for col, (m, p, blank) in {"model": (model, processor, False), "blind": (model, processor, True)}.items():
+    for col, (m, p, blank) in {"model": (model, processor, False), "blank_image": (model, processor, True)}.items():
         r = answer_minibench(m, p, bench, progress=progress, blank_images=blank)
         cols[col] = {**{k: v["accuracy"] for k, v in r["categories"].items()}, "overall": r["overall"]["accuracy"]}
     um, up = load("micro-untrained")
