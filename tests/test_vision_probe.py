@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 
 from vlm2vla_lab.models.vision_probe import (
-    GRASP_TOLERANCE_CM,
+    CAPTURE_RADIUS_CM,
     QUANTITIES,
     READERS,
     ProbeStates,
@@ -64,12 +64,14 @@ def test_vision_probe_table_on_the_micro_base():
     for q in QUANTITIES:  # the mean reader's row is the error of the training rows' mean, computed here again
         y = states.quantity(q)
         expected = np.linalg.norm(y[test] - y[~test].mean(0), axis=1).mean()
-        got = table[(table["quantity"] == q) & (table["reader"] == READERS[0])]["error_cm"].item()
-        assert got == pytest.approx(expected)
+        row = table[(table["quantity"] == q) & (table["reader"] == READERS[0])]
+        assert row["error_cm"].item() == pytest.approx(expected)
+        err = np.linalg.norm(y[test] - y[~test].mean(0), axis=1)  # within the carrot's measured capture radius
+        assert row["within_capture"].item() == pytest.approx((err <= CAPTURE_RADIUS_CM).mean())
     assert (table["n_test"] == test.sum()).all() and (table["n_train"] == (~test).sum()).all()
-    assert table["within_tolerance"].between(0, 1).all()
+    assert table["within_capture"].between(0, 1).all()
     text = probe_verdict(table)
-    assert f"{GRASP_TOLERANCE_CM} cm" in text and "small CNN" in text and "end to end" in text
+    assert f"capture radius of {CAPTURE_RADIUS_CM} cm" in text and "small CNN" in text and "end to end" in text
     # the end-to-end reader trains a copy: the model's own tower is untouched
     again = vision_probe(model, states=states, reader_epochs=0, cnn_epochs=0, progress=False)
     same = table[table["reader"] == READERS[1]].reset_index(drop=True)
@@ -107,7 +109,7 @@ def test_probe_figure_shows_its_table():
     heights = sorted(round(p.get_height(), 6) for p in ax.patches)
     assert heights == sorted(table["error_cm"].round(6))
     assert [t.get_text() for t in ax.get_legend().get_texts()] == list(READERS)
-    assert any(abs(line.get_ydata()[0] - GRASP_TOLERANCE_CM) < 1e-9 for line in ax.get_lines())
+    assert any(abs(line.get_ydata()[0] - CAPTURE_RADIUS_CM) < 1e-9 for line in ax.get_lines())
 
 
 def test_shipped_probe_table_says_what_the_readme_says():

@@ -3,7 +3,8 @@
 The policy diagnostic (``diagnose.py``) can say that the action chunks limit success; this probe asks
 the question below them. A hierarchical VLA sees the scene only through the image tokens of its
 base's vision tower, which LoRA leaves frozen. An action chunk that moves the gripper onto the carrot
-needs the displacement from the gripper to the carrot to within the grasp tolerance (about 1.5 cm).
+needs the displacement from the gripper to the carrot to within the carrot's capture radius (3.0 cm,
+measured in the simulator by ``sim.grasp.grasp_capture``).
 So, on states that no policy was trained on (the training task's scenes with a carrot, seeds from
 ``VISION_PROBE_SEED``, the gripper moved by random steps so that it is seen everywhere), each reader
 is fitted on the same training rows and scored on held-out episodes:
@@ -38,12 +39,10 @@ import numpy as np
 #: First episode seed of the probe's scenes (training-task layouts): disjoint from the robot data's
 #: seeds (100,000+), the evaluation seeds (0-89, 1,000+) and the policy diagnostic's (5,000+).
 VISION_PROBE_SEED = 7000
-#: The probe's tolerance (cm): the share of predictions this close to the truth is ``within_tolerance``.
-#: It is conservative. Measured in the simulator (``sim.grasp.grasp_capture``), the fingers lift the
-#: carrot with the grasp point up to 3.0 cm from its centre in every direction (5 cm along it), and
-#: the eggplant and the fish up to 2.0 cm.
-GRASP_TOLERANCE_CM = 1.5
-#: The carrot's measured capture radius (cm, ``sim.grasp.grasp_capture``): a grasp point this close lifts it.
+#: The carrot's measured capture radius (cm, ``sim.grasp.grasp_capture``): a grasp point this close lifts
+#: it (in every direction; 5 cm along it; the eggplant and the fish 2.0 cm). The probe's share of
+#: predictions this close to the truth is ``within_capture``. (The oracle verifier's 1.5 cm,
+#: ``OracleVerifier.xy_tol``, is another quantity: when a 'Move Above' subtask counts as done.)
 CAPTURE_RADIUS_CM = 3.0
 #: States whose true gripper-to-carrot offset is under this (cm) are 'near the goal': the last chunks
 #: of an approach, where a closed loop must converge.
@@ -390,7 +389,7 @@ def vision_probe(
     progress: bool = True,
 ):
     """The probe's table: one row per (quantity, reader) with the mean Euclidean error on the held-out
-    episodes (cm), beside the grasp tolerance. ``model``: a loaded VLM or a name for ``loader.load``;
+    episodes (cm) and the share within the carrot's capture radius (``within_capture``). ``model``: a loaded VLM or a name for ``loader.load``;
     ``reader_epochs=0`` / ``cnn_epochs=0`` leave the transformer reader / the pixel reference out;
     ``tower_epochs > 0`` adds the tower trained end to end (minutes per epoch on a CPU; Gemma-3-style
     models, micro normalisation). Returns a ``pandas.DataFrame``."""
@@ -441,7 +440,7 @@ def vision_probe(
                     "reader": reader,
                     "error_cm": float(err.mean()),
                     "median_cm": float(np.median(err)),
-                    "within_tolerance": float((err <= GRASP_TOLERANCE_CM).mean()),
+                    "within_capture": float((err <= CAPTURE_RADIUS_CM).mean()),
                     "n_train": int((~test).sum()),
                     "n_test": int(test.sum()),
                     "ridge_alpha": alpha if reader == READERS[1] else float("nan"),
@@ -610,7 +609,7 @@ def sweep_summary(table):
 
 def probe_verdict(table) -> str:
     """One sentence: how far the frozen features leave the gripper-to-carrot displacement, against the
-    pixels' reference and the grasp tolerance."""
+    pixels' reference and the carrot's measured capture radius."""
     t = table[table["quantity"] == QUANTITIES[0]].set_index("reader")["error_cm"]
     best = min((r for r in READERS[1:3] if r in t), key=lambda r: t[r])
     text = (
@@ -621,4 +620,4 @@ def probe_verdict(table) -> str:
         text += f"; the same tower trained end to end on it: {t[READERS[3]]:.1f} cm"
     if READERS[4] in t:
         text += f"; a small CNN on the same pixels: {t[READERS[4]]:.1f} cm"
-    return text + f"), against a grasp tolerance of {GRASP_TOLERANCE_CM} cm."
+    return text + f"), against the carrot's measured capture radius of {CAPTURE_RADIUS_CM} cm."

@@ -433,13 +433,13 @@ def plot_vision_probe(
     table, tolerance_cm: float | None = None, title: str = "What the frozen image tokens tell about where things are"
 ):
     """The perception probe (``vision_probe.vision_probe``): one bar per reader for each quantity, its
-    held-out error in cm, with the grasp tolerance as a dashed line."""
+    held-out error in cm, with the carrot's measured capture radius as a dashed line."""
     import matplotlib.pyplot as plt
 
-    from ..models.vision_probe import GRASP_TOLERANCE_CM, QUANTITIES, READERS
+    from ..models.vision_probe import CAPTURE_RADIUS_CM, QUANTITIES, READERS
 
     _style()
-    tolerance_cm = GRASP_TOLERANCE_CM if tolerance_cm is None else tolerance_cm
+    tolerance_cm = CAPTURE_RADIUS_CM if tolerance_cm is None else tolerance_cm
     readers = [r for r in READERS if r in set(table["reader"])]
     quantities = [q for q in QUANTITIES if q in set(table["quantity"])]
     fig, ax = plt.subplots(figsize=(7.0, 3.4))
@@ -452,7 +452,9 @@ def plot_vision_probe(
         for x, v in zip(xs, values):
             ax.text(x, v + 0.2, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
     ax.axhline(tolerance_cm, color="k", ls="--", lw=0.8)
-    ax.text(-0.45, tolerance_cm + 0.2, f"grasp tolerance {tolerance_cm} cm", ha="left", va="bottom", fontsize=7)
+    ax.text(
+        -0.45, tolerance_cm + 0.2, f"the carrot's capture radius {tolerance_cm} cm", ha="left", va="bottom", fontsize=7
+    )
     ax.set_xticks(np.arange(len(quantities)), quantities)
     ax.set_ylabel("held-out error [cm]")
     ax.set_title(title)
