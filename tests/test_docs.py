@@ -436,6 +436,31 @@ def test_the_docs_count_the_text_category_as_minibench_holds_it():
     families = Counter(f for c, f in zip(bench["category"], bench["family"]) if c == "text")
     numbers, total = families["larger"] + families["magnitude"], sum(families.values())
     phrase = f"its {total} items: {numbers} number comparisons and {families['direction']} direction facts"
-    for name in ("results.md", "policy_diagnostic.md"):
+    for name in ("results.md", "history.md"):
         assert phrase in " ".join((ROOT / "docs" / name).read_text().split()), name
     assert f"of its {numbers} number comparisons right" in " ".join((ROOT / "docs" / "results.md").read_text().split())
+
+
+def test_the_policy_diagnostics_current_findings_are_the_shipped_table():
+    """docs/policy_diagnostic.md is the reference with a short section of current findings: its table is
+    figures/data/05_policy_diagnostic.csv row by row, and its probe numbers are 05_vision_probe.csv's;
+    the dated experiments are in docs/history.md."""
+    import pandas as pd
+
+    page = (ROOT / "docs" / "policy_diagnostic.md").read_text()
+    findings = page[page.index("## Current findings") :]
+    table = pd.read_csv(ROOT / "figures" / "data" / "05_policy_diagnostic.csv")
+    for _, r in table.iterrows():
+        n = int(r.episodes)
+        rungs = ("policy", "oracle subtasks", "oracle subtasks + plans", "all stages oracle", "expert")
+        cells = [f"{round(r[f'success: {k}'] * n)}/{n}" for k in rungs]
+        assert f"| {r.task} | {' | '.join(cells)} | {r.chunk_error_cm:.1f} | {r.limiting} |" in findings, r.task
+    probe = pd.read_csv(ROOT / "figures" / "data" / "05_vision_probe.csv")
+    rows = probe[probe["quantity"] == "carrot - gripper (x, y)"].set_index("reader")["error_cm"]
+    text = " ".join(findings.split())
+    assert f"place the carrot {rows['frozen image tokens, transformer']:.1f} cm from where it is" in text
+    assert f"a small CNN on the same pixels: {rows['pixels, small CNN']:.1f} cm" in text
+    assert (
+        "## Two limits in series" not in page
+        and "### Two limits in series" in (ROOT / "docs" / "history.md").read_text()
+    )

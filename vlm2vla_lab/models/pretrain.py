@@ -19,7 +19,7 @@ The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
    Options, off in the shipped base and on in the candidate ``PRESETS['localise']``: a sine-cosine
    start for the patch positions (``vision_position_init``), targets that say where in the cell
    each class is (``vision_sub_cells``), and stage 1's own scenes with objects anywhere on the
-   counter (``vision_scenes``, ``vision_jitter``); docs/policy_diagnostic.md has what each bought.
+   counter (``vision_scenes``, ``vision_jitter``); docs/history.md has what each bought.
    Stage 1 is checkpointed every ``checkpoint_every`` steps too, and a run cut off in it goes on
    from there.
 2. **Language with a frozen tower** (``freeze_vision_steps``): the projector and the language model
@@ -174,7 +174,7 @@ PRESETS = {
     ),
 }
 #: The candidate next base (not run or shipped yet): the shipped recipe with the tower that did best in
-#: single perception-probe runs (docs/policy_diagnostic.md): 4 px patches (256 patches, pooled to 16 tokens), sine-cosine
+#: single perception-probe runs (docs/history.md): 4 px patches (256 patches, pooled to 16 tokens), sine-cosine
 #: patch positions, and a stage 1 with sub-cell targets on its own continuous scenes.
 PRESETS["localise"] = replace(
     PRESETS["paper"],
@@ -329,7 +329,7 @@ def init_vision_positions(model, kind: str = "sincos2d") -> None:
     (leave SigLIP's initialisation). In one run on the perception probe's states, a fresh tower trained
     end to end for 6 epochs located the carrot relative to the gripper to 6.7 cm from a sine-cosine
     start and to 11.6 cm from the random one. Single fresh-tower runs are fragile
-    (docs/policy_diagnostic.md)."""
+    (docs/history.md)."""
     import torch
 
     if kind == "random":

@@ -676,7 +676,7 @@ def text_corpus() -> list[str]:
 
 
 # -- the web family: plain prose in the words a web-scale corpus holds -------------------------------
-# Measured (docs/policy_diagnostic.md, 'Is it the language?'): the scene questions and facts above use
+# Measured (docs/history.md, 'Is it the language?'): the scene questions and facts above use
 # 232 token types; D_lan's prompts and targets use 272, and 37% of their occurrences are of types the
 # mini-internet never shows (title case, nested Python lists, 'primarily', 'downward', 'concise', ...).
 # A real VLM has read all of them in unrelated text. The family below writes such text: programming

@@ -73,7 +73,7 @@ class ActionChunkGrammar(CharGrammar):
             chunks have 1 to 28 (their jitter closes a merged action at each sign change), 19% of
             them more than 8; but the policies' training rows stop at 512 tokens (about 10 rows), so
             a model never learns to end a long chunk, and 16 rows made the chunks overshoot and the
-            policy diagnostic worse (docs/policy_diagnostic.md). 8 stays until the policies train on whole long chunks.
+            policy diagnostic worse (docs/history.md). 8 stays until the policies train on whole long chunks.
         max_decimals: digits after the point (language actions carry 3).
     """
 
