@@ -1,6 +1,8 @@
 """The policy diagnostic: its oracles are right (they succeed, and reproduce what D_lan holds), its
 metrics measure what they say, and it runs end to end on a model."""
 
+import ast
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -145,7 +147,18 @@ def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
     for m in ("subtasks_exact", "subtasks_prefix", "plan_direction", "plan_axis", "chunk_parsed", "chunk_gripper"):
         assert 0.0 <= d.table[m].iloc[0] <= 1.0, m
     assert d.table["chunk_parsed"].iloc[0] == 1.0  # constrained decoding always parses
-    assert d.table["chunk_error_cm"].iloc[0] >= 0
+    # the chunk error is the distance (cm) between each predicted chunk's total displacement and the true one's
+    from vlm2vla_lab.core.actions import parse_actions
+
+    chunks = d.items[d.items.stage == "action"]
+    errors = [
+        100
+        * np.linalg.norm(
+            np.asarray(parse_actions(r.predicted))[:, :3].sum(0) - np.asarray(ast.literal_eval(r.expected))
+        )
+        for r in chunks.itertuples()
+    ]
+    assert d.table["chunk_error_cm"].iloc[0] == pytest.approx(np.mean(errors), abs=0.2)  # expected is rounded to 1 mm
     assert all(0 < d.table[m].iloc[0] <= 1 for m in ("subtasks_p", "plan_p", "chunk_p"))
     assert list(d.episodes.rung) == ["policy", "all stages oracle"]
     assert d.table["limiting"].iloc[0] in ("none", *diagnose.RUNG_STAGES.values())

@@ -190,7 +190,22 @@ def test_the_figures_draw_rates_of_zero_and_one_whose_intervals_end_there():
         }
     )
     table.loc[0, "ci_high"] = 1 - 1e-16  # float noise, as wilson_interval gives it
-    plotting.plot_transfer_ladder(table)
+    fig = plotting.plot_transfer_ladder(table)
+
+    def interval_ends(ax):  # (low, high) of every error bar drawn, in the order drawn
+        ends = []
+        for coll in ax.collections:
+            for seg in getattr(coll, "get_segments", lambda: [])():
+                ys = sorted(np.asarray(seg)[:, 1])
+                ends.append((ys[0], ys[-1]))
+        return ends
+
+    drawn = interval_ends(fig.axes[0])
+    want = [(r.ci_low, r.ci_high) for r in table.itertuples()]  # the base's bar, then the policy's links in order
+    assert len(drawn) == len(want)
+    for (lo, hi), (w_lo, w_hi) in zip(drawn, want):
+        assert lo == pytest.approx(w_lo, abs=1e-9) and hi == pytest.approx(w_hi, abs=1e-9)
+    assert drawn[0][1] == pytest.approx(1.0) and all(lo == 0.0 for lo, _ in drawn[2:])  # they end at 1 and at 0
     pts = pd.DataFrame(
         [
             {
@@ -205,7 +220,10 @@ def test_the_figures_draw_rates_of_zero_and_one_whose_intervals_end_there():
             }
         ]
     )
-    plotting.plot_retention_success(pts)
+    fig = plotting.plot_retention_success(pts)
+    drawn = [end for ax in fig.axes for end in interval_ends(ax)]
+    # drawn in percent: 88% to 100%, not past it
+    assert drawn and all(lo == pytest.approx(88.0) and hi == pytest.approx(100.0) for lo, hi in drawn), drawn
 
 
 def test_the_lockstep_speed_figure_shows_its_table():
