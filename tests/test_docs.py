@@ -253,8 +253,10 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
     for _, row in gate[gate["tower"] != "shipped base"].iterrows():  # every stage-1 row is in section 3's table
         cell = f"{row['error_cm']:.2f} / {row['near_error_cm']:.2f} / {row['near_within_capture']:.2f}"
         assert cell in page.replace("**", ""), cell
-    grasp = gate[(gate["tower"] == "micro_base_pool_stem_init-pytorch_v5000x24000") & (gate["approach"] == 0.5)]
-    assert len(grasp) == 2 and f"{grasp['near_error_cm'].mean():.2f} cm near the goal on approach states" in page
+    closest = gate[gate["tower"] == "micro_base_reach_v10000x48000"].groupby("approach")["near_error_cm"]
+    assert (closest.size() == 2).all()  # two seeds on each state set, and their means are the page's
+    text = " ".join(page.split())
+    assert f"{closest.mean()[0.5]:.2f} cm on approach states and {closest.mean()[0.0]:.2f} cm on the plain walk" in text
     heads = pd.read_csv(data / "vision_stage1_head_reader.csv")
     for _, row in heads.iterrows():
         cell = f"{row['error_cm']:.2f} / {row['near_error_cm']:.2f} / {row['near_within_capture']:.2f}"
