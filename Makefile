@@ -1,6 +1,7 @@
 # vlm2vla-lab: one-command setup, figures and tests.
 #   make figures   set up (if needed), then execute every notebook and write figures/ (PRESET=teach)
 #   make test      set up (if needed), then check the code with ruff and run the test suite (notebooks in the quick preset)
+#   make test-fast the same without the slow tier (notebooks, browser, faults, tests over about 10 s)
 #   make lab       set up (if needed), then open JupyterLab on notebooks/ (PRESET=quick for small runs)
 PYTHON ?= python3
 VENV   := .venv
@@ -11,7 +12,7 @@ CONSTRAINTS := requirements/constraints.txt
 export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: setup browser constraints figures lint test lab bench base-model policies clean-venv
+.PHONY: setup browser constraints figures lint test test-fast lab bench base-model policies clean-venv
 
 setup: $(STAMP)
 
@@ -59,8 +60,14 @@ lint: setup
 	$(BIN)/ruff check .
 	$(BIN)/ruff check --select F821,I notebooks
 
+# make test: every tier, the 60 slowest tests listed at the end (docs/timings.md keeps them);
+# make test-fast: the same less the slow tier (notebooks, browser, faults and the tests in
+# tests/conftest.py's SLOW), for the edit-test loop
 test: setup lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest --durations=60
+
+test-fast: setup lint
+	$(BIN)/python -m pytest -m "not slow" -q
 
 # The notebooks in a browser, for the explorers and the exercises; the kernel is this .venv's Python.
 # Jupyter refuses to run as root unless told to (a container): then --allow-root is added.

@@ -8,6 +8,7 @@ Usage:
   python benchmarks/stage1_gate.py                       # the 'pool' preset, seeds 0 and 1
   python benchmarks/stage1_gate.py --presets stem --seeds 0 --vision-steps 1500
   python benchmarks/stage1_gate.py --presets pool --seeds 0 --micro stem_init=pytorch   # a tower setting changed
+  python benchmarks/stage1_gate.py --presets reach --fit-episodes 4500   # the reader fitted on more states
 Run it on an otherwise idle machine.
 """
 
@@ -35,6 +36,12 @@ def main():
     ap.add_argument("--vision-scenes", type=int, default=0, help="override the presets' stage-1 scenes (0: keep)")
     ap.add_argument("--episodes", type=int, default=1500)
     ap.add_argument("--reader-epochs", type=int, default=30)
+    ap.add_argument(
+        "--fit-episodes",
+        type=int,
+        default=0,
+        help="also fit the reader on this many more episodes (seeds 300,000+), scored on the same held-out states",
+    )
     ap.add_argument(
         "--approach", type=float, default=0.5, help="share of episodes that end near the carrot (0: a plain walk)"
     )
@@ -87,7 +94,14 @@ def main():
         print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
         return
     table = stage1_gate(
-        configs, args.seeds, args.probe_seeds, args.episodes, args.reader_epochs, approach=args.approach, out=args.out
+        configs,
+        args.seeds,
+        args.probe_seeds,
+        args.episodes,
+        args.reader_epochs,
+        approach=args.approach,
+        out=args.out,
+        fit_episodes=args.fit_episodes,
     )
     print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     heads = stage1_heads()

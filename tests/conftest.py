@@ -66,3 +66,22 @@ def tiny_smolvlm_dir(tmp_path_factory):
     Idefics3ForConditionalGeneration(cfg).save_pretrained(tmp_path)
     proc.save_pretrained(tmp_path)
     return tmp_path
+
+
+#: The tiers by file: every test of these files carries the marker (and the slow one).
+FILE_TIERS = {"test_browser.py": "browser", "test_faults.py": "faults", "test_notebooks.py": "notebook"}
+#: Tests over about 10 s here (``make test``'s ``--durations``), by node name without parameters.
+SLOW: set[str] = set()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark the tiers: ``browser``, ``faults`` and ``notebook`` by file (and by the notebook marker a
+    test carries), and ``slow`` for those and for the tests in ``SLOW``; ``make test-fast`` runs
+    ``-m "not slow"``."""
+    for item in items:
+        tier = FILE_TIERS.get(item.path.name)
+        if tier:
+            item.add_marker(getattr(pytest.mark, tier))
+        name = f"{item.path.name}::{item.originalname}"
+        if tier or item.get_closest_marker("notebook") or name in SLOW:
+            item.add_marker(pytest.mark.slow)

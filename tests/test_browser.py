@@ -35,6 +35,40 @@ BENIGN = (re.compile(r"Failed to load resource: the server responded with a stat
 
 #: widgets exercised so far, for the summary test at the end
 EXERCISED: list[str] = []
+#: The explorer tests that fill EXERCISED (the summary test needs all of them in its session).
+EXPLORER_TESTS = (
+    "test_notebook_02_runs_in_the_browser_and_its_explorers_answer",
+    "test_notebook_05a_frame_slider_answers_in_the_browser",
+    "test_notebook_01_logprob_explorer_follows_an_edit_in_the_browser",
+)
+#: Seconds each notebook's 'Run All Cells' took here in the quick preset on an idle machine (this
+#: test's own report, build/browser/run_times.json), and CALIBRATION_S the calibration loop's time
+#: then: the wait for the kernel is RUN_ALL_MARGIN times that, scaled by how much slower the machine is now.
+QUICK_RUN_S = {
+    "01_actions_as_language.ipynb": 60.0,
+    "02_relabeling_walkthrough.ipynb": 30.0,
+    "05a_mini_kitchen_tour.ipynb": 30.0,
+}
+CALIBRATION_S = 0.25
+RUN_ALL_MARGIN = 4.0
+#: what each Run All took and the bound it had, written to build/browser/run_times.json
+RUN_TIMES: dict[str, dict] = {}
+
+
+def machine_slowdown() -> float:
+    """How much slower this machine is now than when QUICK_RUN_S was measured (at least 1): the time
+    of a fixed loop of small matrix products and Python arithmetic (one thread, as a busy core
+    slows a kernel), over CALIBRATION_S. Measured once per test session."""
+    import numpy as np
+
+    if "slowdown" not in RUN_TIMES:
+        a = np.random.default_rng(0).normal(size=(128, 128))
+        t0 = time.perf_counter()
+        for _ in range(200):
+            a = np.tanh(a @ a.T / 128)
+            sum(i * i for i in range(2000))
+        RUN_TIMES["slowdown"] = {"calibration_s": round(time.perf_counter() - t0, 3)}
+    return max(1.0, RUN_TIMES["slowdown"]["calibration_s"] / CALIBRATION_S)
 
 
 def _free_port() -> int:
@@ -142,11 +176,22 @@ class Session:
             time.sleep(0.5)
         raise AssertionError(f"{self.name}: the kernel is still busy after {timeout:.0f} s")
 
-    def run_all(self, timeout: float = 240):
+    def run_all(self):
+        """Run every cell from the Run menu and wait until the kernel is idle, as long as the quick
+        preset took here (QUICK_RUN_S) times RUN_ALL_MARGIN, scaled by ``machine_slowdown``; the time
+        it took is recorded in build/browser/run_times.json."""
+        bound = RUN_ALL_MARGIN * QUICK_RUN_S[self.name] * machine_slowdown()
+        t0 = time.perf_counter()
         self.page.locator(".lm-MenuBar-itemLabel", has_text=re.compile(r"^Run$")).click()
         self.page.locator(".lm-Menu-itemLabel", has_text=re.compile(r"^Run All Cells$")).click()
         time.sleep(2)
-        self.wait_idle(timeout)
+        try:
+            self.wait_idle(bound)
+        finally:
+            RUN_TIMES[self.name] = {"run_all_s": round(time.perf_counter() - t0, 1), "bound_s": round(bound, 1)}
+            SHOTS.mkdir(parents=True, exist_ok=True)
+            (SHOTS / "run_times.json").write_text(json.dumps(RUN_TIMES, indent=1))
+        print(f"{self.name}: Run All took {RUN_TIMES[self.name]['run_all_s']} s (bound {bound:.0f} s)")
 
     def saved_errors(self) -> list[str]:
         """Save from the page, then read the notebook file: the error outputs of its cells."""
@@ -316,7 +361,7 @@ def test_notebook_02_runs_in_the_browser_and_its_explorers_answer(lab, browser):
 def test_notebook_05a_frame_slider_answers_in_the_browser(lab, browser):
     s = Session(browser, lab, "05a_mini_kitchen_tour.ipynb")
     try:
-        s.run_all(timeout=300)
+        s.run_all()
         _frame_explorer_answers(s, "t", "frame slider")
         s.shot("frame_slider")
         s.assert_clean()
@@ -327,7 +372,7 @@ def test_notebook_05a_frame_slider_answers_in_the_browser(lab, browser):
 def test_notebook_01_logprob_explorer_follows_an_edit_in_the_browser(lab, browser):
     s = Session(browser, lab, "01_actions_as_language.ipynb")
     try:
-        s.run_all(timeout=300)
+        s.run_all()
         s.step("run all")
         page = s.page
         box = page.locator(".widget-vbox").filter(has=page.locator(".widget-textarea")).last
@@ -387,8 +432,9 @@ def test_the_results_page_make_figures_writes_loads_every_image(browser, tmp_pat
     page.close()
 
 
-def test_every_explorer_was_exercised_and_screenshots_written():
-    if len(EXERCISED) < 5:
-        pytest.skip("runs after the browser tests above, in the same session")
+def test_every_explorer_was_exercised_and_screenshots_written(request):
+    collected = {item.originalname for item in request.session.items}
+    if not set(EXPLORER_TESTS) <= collected:  # a -k selection: the explorers did not run here
+        pytest.skip("needs the explorer tests above in the same session (run the whole file)")
     assert len(EXERCISED) == 5, EXERCISED
     assert len(list(SHOTS.glob("*.png"))) >= 6

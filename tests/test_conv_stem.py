@@ -263,6 +263,20 @@ def test_stage1_gate_runs_stage_one_once_and_reads_its_frozen_tokens(tmp_path):
         [cfg], seeds=(0,), n_episodes=24, reader_epochs=1, include_shipped=False, root=tmp_path, out=out, progress=False
     )
     assert again["error_cm"].tolist() == table["error_cm"].tolist()
+    # the reader fitted on more episodes: a row of its own, more rows fitted, the same held-out states
+    more = stage1_gate(
+        [cfg],
+        seeds=(0,),
+        n_episodes=24,
+        reader_epochs=1,
+        include_shipped=False,
+        root=tmp_path,
+        out=out,
+        progress=False,
+        fit_episodes=24,
+    )
+    assert more["fit_episodes"].fillna(0).tolist() == [0, 24]
+    assert more.loc[1, "n_fit"] > more.loc[0, "n_fit"] and more.loc[1, "test_states"] == more.loc[0, "test_states"]
     with pytest.raises(SettingsMismatch):
         stage1_model(replace(cfg, rendering="shadows"), 0, root=tmp_path, progress=False)
 

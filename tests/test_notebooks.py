@@ -102,10 +102,18 @@ def test_the_walkthrough_check_catches_a_shadowed_trajectory(tmp_path):
 
 
 @pytest.mark.notebook
-def test_the_gallery_shows_exactly_the_images_the_notebooks_write():
-    """No hand-made image in the gallery: each one is written by a notebook (and committed in figures/)."""
-    if set(WRITTEN) != {p.stem for p in NOTEBOOKS}:
+def test_the_gallery_shows_exactly_the_images_the_notebooks_write(request):
+    """No hand-made image in the gallery: each one is written by a notebook (and committed in figures/).
+    Skipped only when a selection (-k) left some notebook out of this session; a notebook that ran
+    and failed leaves its images out, and this fails."""
+    ran = {
+        item.callspec.params["path"].stem
+        for item in request.session.items
+        if item.originalname == "test_notebook_runs_in_quick_preset"
+    }
+    if ran != {p.stem for p in NOTEBOOKS}:
         pytest.skip("runs only after every notebook ran in this session (run the whole file)")
+    assert set(WRITTEN) == ran, f"no figures recorded for {sorted(ran - set(WRITTEN))}: those notebooks failed"
     written = set().union(*WRITTEN.values())
     assert gallery() == written, (sorted(gallery() - written), sorted(written - gallery()))
     committed = {p.name for pattern in IMAGES for p in (ROOT / "figures").glob(pattern)}

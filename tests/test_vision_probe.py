@@ -41,6 +41,22 @@ def test_ridge_recovers_a_linear_map_and_picks_its_alpha():
     assert np.abs(pred - y[300:]).max() < 0.05
 
 
+def test_ridge_is_the_closed_form_with_an_unshrunk_intercept():
+    """scikit-learn's Ridge on standardised features is the textbook solution, (X'X + aI) w = X'y with
+    the intercept's row left unshrunk, so the library is used for the job it does, not a different one."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(200, 30)) * rng.uniform(0.1, 5, 30) + rng.normal(size=30)
+    y = x @ rng.normal(size=(30, 2)) + rng.normal(size=(200, 2))
+    pred, alpha = ridge_predict(x[:150], y[:150], x[150:], alphas=(50.0,))
+    mu, sd = x[:150].mean(0), x[:150].std(0)
+    xs = np.c_[(x[:150] - mu) / sd, np.ones(150)]
+    reg = 50.0 * np.eye(31)
+    reg[-1, -1] = 0.0
+    w = np.linalg.solve(xs.T @ xs + reg, xs.T @ y[:150])
+    assert alpha == 50.0
+    np.testing.assert_allclose(pred, np.c_[(x[150:] - mu) / sd, np.ones(50)] @ w, atol=1e-8)
+
+
 def test_cnn_reference_locates_a_bright_square():
     rng = np.random.default_rng(0)
     n = 600

@@ -63,11 +63,11 @@ def _positive(value):
 
 _preset = typer.Option("teach", help="quick | teach | paper", callback=_choice(*PRESETS))
 _seed = typer.Option(0, min=0, help="random seed (an integer >= 0)")
-PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise", "stem", "pool", "grasp", "reach")
+PRETRAIN_PRESETS = ("quick", "teach", "paper", "localise", "stem", "pool", "grasp", "reach", "reach_long")
 _pretrain_preset = typer.Option(
     "teach",
     help=" | ".join(PRETRAIN_PRESETS)
-    + " (localise, stem, pool, grasp, reach: candidate next bases, 4 px patches or a convolutional stem)",
+    + " (localise, stem, pool, grasp, reach, reach_long: candidate next bases, 4 px patches or a convolutional stem)",
     callback=_choice(*PRETRAIN_PRESETS),
 )
 

@@ -251,18 +251,25 @@ STAGE1_NEAR_CM = 2.0
 STAGE1_WITHIN_SHARE = 0.8
 
 
-def frozen_token_scores(model, states, reader_epochs: int = 30, seed: int = 0, progress: bool = False) -> dict:
+def frozen_token_scores(
+    model, states, reader_epochs: int = 30, seed: int = 0, progress: bool = False, fit_states=None
+) -> dict:
     """``near_goal_scores`` of the perception probe's transformer reader trained on ``model``'s frozen
-    image tokens of ``states`` (the last 20% of episodes held out)."""
+    image tokens of ``states`` (the last 20% of episodes held out). ``fit_states``: more ``ProbeStates``
+    (other episodes, e.g. from ``vision_probe.READER_FIT_SEED``) added to the reader's training rows
+    after the probe's own; the held-out states are the same either way. ``n_fit`` says how many rows
+    the reader was fitted on."""
     from .vision_probe import QUANTITIES, held_out_split, image_tokens, near_goal_scores, token_reader_predict
 
     test = held_out_split(states.episode)
     y = states.quantity(QUANTITIES[0])
     tokens = image_tokens(model, states.images)
-    pred = token_reader_predict(
-        tokens[~test], y[~test], tokens[test], epochs=reader_epochs, seed=seed, progress=progress
-    )
-    return near_goal_scores(pred, y[test])
+    fit_x, fit_y = tokens[~test], y[~test]
+    if fit_states is not None and len(fit_states):
+        fit_x = np.concatenate([fit_x, image_tokens(model, fit_states.images)])
+        fit_y = np.concatenate([fit_y, fit_states.quantity(QUANTITIES[0])])
+    pred = token_reader_predict(fit_x, fit_y, tokens[test], epochs=reader_epochs, seed=seed, progress=progress)
+    return {**near_goal_scores(pred, y[test]), "n_fit": len(fit_x)}
 
 
 def stage1_model(config, seed: int, root="runs/stage1", progress: bool = True):
@@ -330,12 +337,21 @@ def stage1_position_head(run_dir, model):
     return head
 
 
-def _stage1_measured(rows, tower: str, seed: int, probe_seed: int, approach: float) -> bool:
-    """Whether ``rows`` hold the measurement of ``tower`` from ``seed`` on that probe set already."""
+def _stage1_measured(rows, tower: str, seed: int, probe_seed: int, approach: float, fit_episodes: int = 0) -> bool:
+    """Whether ``rows`` hold the measurement of ``tower`` from ``seed`` on that probe set already (with
+    the reader fitted on ``fit_episodes`` extra episodes; rows from before the option: 0)."""
     from .vision_probe import row_approach
 
+    def extra(r):
+        value = r.get("fit_episodes", 0)
+        return 0 if value is None or value != value else int(value)
+
     return any(
-        r["tower"] == tower and r["seed"] == seed and r["probe_seed"] == probe_seed and row_approach(r) == approach
+        r["tower"] == tower
+        and r["seed"] == seed
+        and r["probe_seed"] == probe_seed
+        and row_approach(r) == approach
+        and extra(r) == fit_episodes
         for r in rows
     )
 
@@ -421,16 +437,20 @@ def stage1_gate(
     root="runs/stage1",
     out=None,
     progress: bool = True,
+    fit_episodes: int = 0,
 ):
     """Gate 4 for each stage-1 config (``PretrainConfig`` or preset name) over ``seeds``: stage 1 run (or
     reused, ``stage1_model``), then ``frozen_token_scores`` on each probe set (rendered as the config
     says); with ``include_shipped`` the shipped base's tokens beside them. One row per (tower, seed,
     probe set), ``passes`` by ``STAGE1_NEAR_CM`` and ``STAGE1_WITHIN_SHARE``; rows are appended to ``out``
-    (CSV) as measured and reused. Returns a ``pandas.DataFrame``."""
+    (CSV) as measured and reused. ``fit_episodes``: the reader is also fitted on the states of that many
+    more episodes (seeds from ``vision_probe.READER_FIT_SEED``, the same ``approach`` share and rendering),
+    scored on the same held-out states: the reader's data, not the tokens, changes. Returns a
+    ``pandas.DataFrame``."""
     import pandas as pd
 
     from .pretrain import pretrain_config
-    from .vision_probe import random_walk_states
+    from .vision_probe import READER_FIT_SEED, random_walk_states
 
     rows = pd.read_csv(out).to_dict("records") if out is not None and os.path.exists(out) else []
     jobs = [(pretrain_config(c), s) for c in configs for s in seeds]
@@ -442,12 +462,17 @@ def stage1_gate(
         rendering = "classic" if cfg is None else cfg.rendering
         model = None
         for ps in probe_seeds:
-            if _stage1_measured(rows, name, seed, ps, approach):
+            if _stage1_measured(rows, name, seed, ps, approach, fit_episodes):
                 continue
             key = (ps, rendering)
             if key not in states:
                 states[key] = random_walk_states(
                     n_episodes, ps, rendering=rendering, progress=progress, approach=approach
+                )
+            fit_key = (READER_FIT_SEED, rendering)
+            if fit_episodes and fit_key not in states:
+                states[fit_key] = random_walk_states(
+                    fit_episodes, READER_FIT_SEED, rendering=rendering, progress=progress, approach=approach
                 )
             if model is None:
                 if cfg is None:
@@ -457,20 +482,28 @@ def stage1_gate(
                 else:
                     model, _ = stage1_model(cfg, seed, root, progress)
             t0 = time.perf_counter()
-            scores = frozen_token_scores(model, states[key], reader_epochs, seed=seed, progress=progress)
+            scores = frozen_token_scores(
+                model,
+                states[key],
+                reader_epochs,
+                seed=seed,
+                progress=progress,
+                fit_states=states.get(fit_key) if fit_episodes else None,
+            )
             row = {
                 "tower": name,
                 "seed": seed,
                 "probe_seed": ps,
                 "rendering": rendering,
                 "approach": approach,
+                "fit_episodes": fit_episodes,
                 **scores,
                 "passes": scores["near_error_cm"] <= STAGE1_NEAR_CM
                 and scores["near_within_capture"] >= STAGE1_WITHIN_SHARE,
                 "read_s": round(time.perf_counter() - t0, 1),
             }
             line = (
-                f"{name} (seed {seed}, probe {ps}): {row['error_cm']:.2f} cm overall, {row['near_error_cm']:.2f} cm near "
+                f"{name} (seed {seed}, probe {ps}, reader on {row['n_fit']} states): {row['error_cm']:.2f} cm overall, {row['near_error_cm']:.2f} cm near "
                 f"the goal, {row['near_within_capture']:.0%} within capture: {'passes' if row['passes'] else 'misses'}"
             )
             keep_row(rows, row, out, line if progress else None)

@@ -44,6 +44,10 @@ VISION_PROBE_SEED = 7000
 #: predictions this close to the truth is ``within_capture``. (The oracle verifier's 1.5 cm,
 #: ``OracleVerifier.xy_tol``, is another quantity: when a 'Move Above' subtask counts as done.)
 CAPTURE_RADIUS_CM = 3.0
+#: First episode seed of the extra states a reader may be fitted on beside the probe's own training
+#: episodes (``tower_search.frozen_token_scores``'s ``fit_states``): disjoint from every probe and
+#: evaluation seed above, so the held-out episodes stay the probe's.
+READER_FIT_SEED = 300_000
 #: States whose true gripper-to-carrot offset is under this (cm) are 'near the goal': the last chunks
 #: of an approach, where a closed loop must converge.
 NEAR_GOAL_CM = 6.0
@@ -171,24 +175,23 @@ def ridge_predict(
     alphas=(1.0, 10.0, 100.0, 1000.0),
     val_fraction: float = 0.2,
 ) -> tuple[np.ndarray, float]:
-    """Ridge regression on standardised features: alpha picked on the last ``val_fraction`` of the
-    training rows, then refitted on all of them. Returns (test predictions, alpha)."""
-    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
+    """Ridge regression (scikit-learn's ``Ridge``, intercept not shrunk) on features standardised over
+    the training rows: alpha picked on the last ``val_fraction`` of the training rows, then refitted on
+    all of them. Returns (test predictions, alpha)."""
+    from sklearn.linear_model import Ridge
+    from sklearn.preprocessing import StandardScaler
+
+    scaler = StandardScaler().fit(x_train)  # one scaling, of every training row, for the choice and the refit
+    x_train, x_test = scaler.transform(x_train), scaler.transform(x_test)
 
     def fit(x, y, alpha):
-        xs = np.c_[(x - mu) / sd, np.ones(len(x))]
-        reg = alpha * np.eye(xs.shape[1])
-        reg[-1, -1] = 0.0  # the intercept is not shrunk
-        return np.linalg.solve(xs.T @ xs + reg, xs.T @ y)
-
-    def predict(w, x):
-        return np.c_[(x - mu) / sd, np.ones(len(x))] @ w
+        return Ridge(alpha=alpha).fit(x, y)
 
     n_val = max(1, int(len(x_train) * val_fraction))
     fit_x, fit_y, val_x, val_y = x_train[:-n_val], y_train[:-n_val], x_train[-n_val:], y_train[-n_val:]
-    errors = {a: float(np.linalg.norm(predict(fit(fit_x, fit_y, a), val_x) - val_y, axis=1).mean()) for a in alphas}
+    errors = {a: float(np.linalg.norm(fit(fit_x, fit_y, a).predict(val_x) - val_y, axis=1).mean()) for a in alphas}
     alpha = min(errors, key=errors.get)
-    return predict(fit(x_train, y_train, alpha), x_test), alpha
+    return fit(x_train, y_train, alpha).predict(x_test), alpha
 
 
 def train_regressor(
