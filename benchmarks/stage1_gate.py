@@ -58,6 +58,9 @@ def main():
         help="read the offset with stage 1's own position head instead of a reader fitted on the probe "
         "(a diagnostic: do the tokens hold it?); rows go to --out",
     )
+    ap.add_argument(
+        "--no-shipped", action="store_true", help="leave out the shipped base's row (e.g. when it is measured already)"
+    )
     ap.add_argument("--out", default="runs/stage1_gate.csv")
     ap.add_argument(
         "--heads-out", default="runs/stage1_heads.csv", help="stage 1's position-head errors per run and step (CSV)"
@@ -102,6 +105,7 @@ def main():
         approach=args.approach,
         out=args.out,
         fit_episodes=args.fit_episodes,
+        include_shipped=not args.no_shipped,
     )
     print(table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     heads = stage1_heads()

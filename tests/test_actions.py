@@ -257,3 +257,18 @@ def test_docstring_examples():
 
     result = doctest.testmod(module)
     assert result.attempted >= 2 and result.failed == 0
+
+
+def test_one_list_of_representations_and_one_error_for_another():
+    """The representations are named once (core.actions) and every layer refuses another the same way."""
+    from vlm2vla_lab.core.actions import REPRESENTATIONS, check_representation
+    from vlm2vla_lab.core.errors import UnknownName
+    from vlm2vla_lab.data.sft import build_examples
+    from vlm2vla_lab.training import config
+
+    assert config.REPRESENTATIONS is REPRESENTATIONS == ("language", "tokens")
+    assert check_representation("tokens") == "tokens"
+    with pytest.raises(UnknownName, match="representation must be one of"):
+        check_representation("bits")
+    with pytest.raises(UnknownName, match="representation must be one of"):
+        build_examples([], representation="bits")

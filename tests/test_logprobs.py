@@ -199,6 +199,11 @@ def test_logprob_gap_and_its_bootstrap():
     g = logprob_gap(df)
     assert g["n"] == 50 and abs(g["gap"] - 2.0) < 1e-9 and np.allclose(g["ci_gap"], [2.0, 2.0])
     assert g["ci_a"][0] < g["mean_a"] < g["ci_a"][1] and abs(g["mean_a"] - lang.mean()) < 1e-12
+    # with noise in the gap: a paired interval about it, the same for the same seed
+    noisy = df.assign(logprob_per_token=df["logprob_per_token"] + rng.normal(0, 0.5, len(df)))
+    g = logprob_gap(noisy, n_boot=500, seed=3)
+    assert g["ci_gap"][0] < g["gap"] < g["ci_gap"][1] and g["ci_gap"][1] - g["ci_gap"][0] < 1.0
+    assert logprob_gap(noisy, n_boot=500, seed=3)["ci_gap"] == g["ci_gap"]
     with pytest.raises(ValueError, match="must both be present"):
         logprob_gap(df, b="last_ids")
 

@@ -17,6 +17,7 @@ from typing import Optional
 
 import typer
 
+from .core.actions import REPRESENTATIONS
 from .core.errors import UserInputError
 
 app = typer.Typer(
@@ -203,9 +204,7 @@ def relabel(
 def sft(
     dlan_dir: Path = typer.Argument(..., help="D_lan folder written by 'relabel'"),
     out: Path = typer.Argument(..., help="parquet file for the SFT rows"),
-    representation: str = typer.Option(
-        "language", help="'language' or 'tokens'", callback=_choice("language", "tokens")
-    ),
+    representation: str = typer.Option("language", help="'language' or 'tokens'", callback=_choice(*REPRESENTATIONS)),
     seed: int = _seed,
 ):
     """Build the SFT examples of Eq. (1) plus App. A.2's augmentations from D_lan."""
@@ -358,9 +357,7 @@ def finetune(
         "micro", help="micro, smollm2-135m, a Gemma-3 folder or hub id (local files only offline)"
     ),
     method: str = typer.Option("lora", help="'lora' or 'full'", callback=_choice("lora", "full")),
-    representation: str = typer.Option(
-        "language", help="'language' or 'tokens'", callback=_choice("language", "tokens")
-    ),
+    representation: str = typer.Option("language", help="'language' or 'tokens'", callback=_choice(*REPRESENTATIONS)),
     preset: str = _preset,
     seed: int = _seed,
     lr: Optional[float] = typer.Option(

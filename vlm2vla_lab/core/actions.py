@@ -24,9 +24,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import UserInputError
+from .errors import UnknownName, UserInputError
 
 # --- paper constants (one place each) -------------------------------------------------------
+#: How an action chunk is written in a completion: as language (Sec. 3.1) or as tokens (App. A.3).
+REPRESENTATIONS = ("language", "tokens")
+
+
+def check_representation(representation: str) -> str:
+    """``representation`` if it is one of ``REPRESENTATIONS``, else ``UnknownName`` saying which are."""
+    if representation not in REPRESENTATIONS:
+        raise UnknownName(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
+    return representation
+
+
 #: App. A.2: absolute cap on any translational component of a merged action (5 cm).
 MERGE_CAP = 0.05
 #: App. A.2: single-axis movement threshold (2.5 cm) for direction labels and primary movements.

@@ -31,6 +31,7 @@ from ..core.actions import (
     DIRECTION_THRESHOLD,
     MERGE_CAP,
     TokenActionCodec,
+    check_representation,
     direction_label,
     format_actions,
     merge_chunk,
@@ -114,8 +115,7 @@ def build_examples(
     unknown = kinds - set(KINDS) - set(EXTRA_KINDS)
     if unknown:
         raise ValueError(f"unknown example kinds {sorted(unknown)}; choose from {KINDS + EXTRA_KINDS}")
-    if representation not in ("language", "tokens"):
-        raise ValueError(f"representation must be 'language' or 'tokens', got {representation!r}")
+    check_representation(representation)
     if action_prompt not in ("inference", "appendix"):
         raise ValueError(f"action_prompt must be 'inference' or 'appendix', got {action_prompt!r}")
     if representation == "tokens" and codec is None:

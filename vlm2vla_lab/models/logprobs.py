@@ -528,17 +528,30 @@ def logprob_gap(
     level: float = 0.95,
 ) -> dict:
     """Mean of ``column`` for representations ``a`` and ``b`` (one model's rows), their difference
-    a - b in nats, and percentile bootstrap intervals (examples resampled, paired across a and b)."""
+    a - b in nats, and percentile bootstrap intervals (``scipy.stats.bootstrap``: examples resampled,
+    paired across a and b; ``n_boot`` resamples from ``seed``)."""
     wide = df.pivot_table(index="example_id", columns="representation", values=column)
     if a not in wide or b not in wide:
         raise ValueError(f"representations {a!r} and {b!r} must both be present, got {sorted(wide.columns)}")
     x, y = wide[a].to_numpy(), wide[b].to_numpy()
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(len(x), size=(n_boot, len(x)))
-    lo, hi = (1 - level) / 2 * 100, (1 + level) / 2 * 100
+    from scipy.stats import bootstrap
 
-    def ci(v):
-        return [float(np.percentile(v, lo)), float(np.percentile(v, hi))]
+    def ci(samples, statistic):
+        # the same seed for each interval: the same resampled examples for a, b and their difference
+        res = bootstrap(
+            samples,
+            statistic,
+            n_resamples=n_boot,
+            paired=len(samples) > 1,
+            vectorized=True,
+            confidence_level=level,
+            method="percentile",
+            rng=np.random.default_rng(seed),
+        )
+        return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+
+    def gap(u, v, axis=-1):
+        return np.mean(u - v, axis=axis)
 
     return {
         "a": a,
@@ -547,10 +560,10 @@ def logprob_gap(
         "n": len(x),
         "mean_a": float(x.mean()),
         "mean_b": float(y.mean()),
-        "ci_a": ci(x[idx].mean(1)),
-        "ci_b": ci(y[idx].mean(1)),
+        "ci_a": ci((x,), np.mean),
+        "ci_b": ci((y,), np.mean),
         "gap": float((x - y).mean()),
-        "ci_gap": ci((x - y)[idx].mean(1)),
+        "ci_gap": ci((x, y), gap),
     }
 
 

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.actions import ActionParseError, TokenActionCodec, parse_actions
+from ..core.actions import ActionParseError, TokenActionCodec, check_representation, parse_actions
 from ..core.prompts import (
     ACTION_GENERATION_PROMPT,
     MOTION_PLANNING_PROMPT,
@@ -172,8 +172,7 @@ class _ModelPolicy(Policy):
         name: str | None = None,
         max_new_tokens: dict | None = None,
     ):
-        if representation not in ("language", "tokens"):
-            raise ValueError(f"representation must be 'language' or 'tokens', got {representation!r}")
+        check_representation(representation)
         if representation == "tokens" and codec is None:
             raise ValueError("representation='tokens' needs the run's codec (training.finetune.load_run returns it)")
         self.generate = Generator(model, processor)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from ..core.actions import REPRESENTATIONS  # noqa: F401  (the training configs' representations)
 from ..core.errors import lookup
 
 #: App. E: LoRA on the language model's attention and MLP projections only (SigLIP has q/k/v too).
@@ -18,9 +19,6 @@ LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "up_proj", "down_proj", 
 
 
 METHODS = ("lora", "full")
-
-
-REPRESENTATIONS = ("language", "tokens")
 
 
 @dataclass

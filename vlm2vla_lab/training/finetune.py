@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.actions import ActionParseError, TokenActionCodec, chunk_displacement, parse_actions
+from ..core.actions import ActionParseError, TokenActionCodec, check_representation, chunk_displacement, parse_actions
 from ..core.errors import SettingsMismatch, UnknownName, UserInputError
 from ..core.storage import append_jsonl, atomic_dir, atomic_write_text, read_jsonl, rewrite_jsonl
 from .config import LORA_TARGETS, METHODS, PRESETS, REPRESENTATIONS, TrainConfig, train_config
@@ -476,8 +476,7 @@ def build_trainer(
 
     if method not in METHODS:
         raise UnknownName(f"method must be one of {METHODS}, got {method!r}")
-    if representation not in REPRESENTATIONS:
-        raise UnknownName(f"representation must be one of {REPRESENTATIONS}, got {representation!r}")
+    check_representation(representation)
     if data is None:
         raise UserInputError("finetune needs D_lan data (AnnotatedTrajectory objects or a relabel folder)")
     cfg = train_config(preset)
