@@ -41,32 +41,30 @@ EXPLORER_TESTS = (
     "test_notebook_05a_frame_slider_answers_in_the_browser",
     "test_notebook_01_logprob_explorer_follows_an_edit_in_the_browser",
 )
-#: Seconds each notebook's 'Run All Cells' took here in the quick preset on an idle machine (this
-#: test's own report, build/browser/run_times.json), and CALIBRATION_S the calibration loop's time
-#: then: the wait for the kernel is RUN_ALL_MARGIN times that, scaled by how much slower the machine is now.
+#: Seconds each notebook's 'Run All Cells' took here in the quick preset (this test's own report,
+#: build/browser/run_times.json, 2026-12-25, on 2 cores shared with two other CPU-bound jobs), and
+#: CALIBRATION_S the calibration loop's time at that moment: the wait for the kernel is
+#: RUN_ALL_MARGIN times that (at least RUN_ALL_FLOOR_S), scaled by how much slower the machine is now.
 QUICK_RUN_S = {
-    "01_actions_as_language.ipynb": 60.0,
-    "02_relabeling_walkthrough.ipynb": 30.0,
-    "05a_mini_kitchen_tour.ipynb": 30.0,
+    "01_actions_as_language.ipynb": 183.0,
+    "02_relabeling_walkthrough.ipynb": 10.0,
+    "05a_mini_kitchen_tour.ipynb": 16.0,
 }
-CALIBRATION_S = 0.25
+CALIBRATION_S = 0.19
 RUN_ALL_MARGIN = 4.0
+RUN_ALL_FLOOR_S = 60.0
 #: what each Run All took and the bound it had, written to build/browser/run_times.json
 RUN_TIMES: dict[str, dict] = {}
 
 
 def machine_slowdown() -> float:
     """How much slower this machine is now than when QUICK_RUN_S was measured (at least 1): the time
-    of a fixed loop of small matrix products and Python arithmetic (one thread, as a busy core
-    slows a kernel), over CALIBRATION_S. Measured once per test session."""
-    import numpy as np
-
+    of a fixed pure-Python loop (one core's share, as a busy machine gives the kernel; no BLAS, whose
+    threads make the time erratic under load) over CALIBRATION_S. Measured once per test session."""
     if "slowdown" not in RUN_TIMES:
-        a = np.random.default_rng(0).normal(size=(128, 128))
         t0 = time.perf_counter()
-        for _ in range(200):
-            a = np.tanh(a @ a.T / 128)
-            sum(i * i for i in range(2000))
+        for _ in range(20):
+            sum(i * i for i in range(100_000))
         RUN_TIMES["slowdown"] = {"calibration_s": round(time.perf_counter() - t0, 3)}
     return max(1.0, RUN_TIMES["slowdown"]["calibration_s"] / CALIBRATION_S)
 
@@ -178,9 +176,9 @@ class Session:
 
     def run_all(self):
         """Run every cell from the Run menu and wait until the kernel is idle, as long as the quick
-        preset took here (QUICK_RUN_S) times RUN_ALL_MARGIN, scaled by ``machine_slowdown``; the time
-        it took is recorded in build/browser/run_times.json."""
-        bound = RUN_ALL_MARGIN * QUICK_RUN_S[self.name] * machine_slowdown()
+        preset took here (QUICK_RUN_S) times RUN_ALL_MARGIN (at least RUN_ALL_FLOOR_S), scaled by
+        ``machine_slowdown``; the time it took is recorded in build/browser/run_times.json."""
+        bound = max(RUN_ALL_FLOOR_S, RUN_ALL_MARGIN * QUICK_RUN_S[self.name]) * machine_slowdown()
         t0 = time.perf_counter()
         self.page.locator(".lm-MenuBar-itemLabel", has_text=re.compile(r"^Run$")).click()
         self.page.locator(".lm-Menu-itemLabel", has_text=re.compile(r"^Run All Cells$")).click()

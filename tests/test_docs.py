@@ -247,16 +247,35 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
     assert f"{best['ratio_to_cnn']:.2f} times the CNN's" in page
     assert bool(best["passes"]) == (best["ratio_to_cnn"] <= 1.25)
     gate = pd.read_csv(data / "vision_stage1_gate.csv")
-    both = gate[gate["tower"] != "shipped base"].groupby(["tower", "approach"])["passes"].agg(["all", "size"])
-    assert not (both["all"] & (both["size"] >= 2)).any()  # gate 4 holds over two seeds for no stage 1
-    assert "**gate 4 is missed**" in page and "has not been started" in page
-    for _, row in gate[gate["tower"] != "shipped base"].iterrows():  # every stage-1 row is in section 3's table
+    gate["fit_episodes"] = gate["fit_episodes"].fillna(0).astype(int)  # rows from before the option: 0
+    towers = gate[gate["tower"] != "shipped base"]
+    both = towers.groupby(["tower", "approach", "fit_episodes"])["passes"].agg(["all", "size"])
+    held = both[both["all"] & (both["size"] >= 2)].reset_index()
+    # gate 4 asks for both seeds on both state sets: no stage 1 and reader has that yet, and the page
+    # says so with the cell that misses (the long `reach` stage 1, its reader fitted on 4,500 more episodes)
+    assert not any(held.groupby(["tower", "fit_episodes"])["approach"].nunique() == 2)
+    assert "**Gate 4 is missed, by 0.07 cm in one of its four cells.**" in page
+    gated = towers[(towers["tower"] == "micro_base_reach_v10000x48000") & (towers["fit_episodes"] == 4500)]
+    missed = gated[~gated["passes"].astype(bool)]
+    assert len(gated) == 4 and len(missed) == 1
+    assert (
+        f"{missed.iloc[0]['near_error_cm'] - 2.0:.2f} cm" in page
+        and f"at {missed.iloc[0]['near_error_cm']:.2f} cm" in page
+    )
+    for _, row in gate.iterrows():  # every stage-1 row, and the shipped base's, is in section 3's tables
         cell = f"{row['error_cm']:.2f} / {row['near_error_cm']:.2f} / {row['near_within_capture']:.2f}"
         assert cell in page.replace("**", ""), cell
-    closest = gate[gate["tower"] == "micro_base_reach_v10000x48000"].groupby("approach")["near_error_cm"]
-    assert (closest.size() == 2).all()  # two seeds on each state set, and their means are the page's
     text = " ".join(page.split())
-    assert f"{closest.mean()[0.5]:.2f} cm on approach states and {closest.mean()[0.0]:.2f} cm on the plain walk" in text
+    means = gated.groupby("approach")["near_error_cm"].agg(["mean", "size"])
+    assert (means["size"] == 2).all()
+    assert (
+        f"{means.loc[0.5, 'mean']:.2f} cm near the goal on approach states and {means.loc[0.0, 'mean']:.2f} cm on the plain walk"
+        in text
+    )
+    assert "reader fitted on 21,420 states" in text and (gated["n_fit"] == 21420).all()
+    fewer = towers[(towers["tower"] == "micro_base_reach_v10000x48000") & (towers["fit_episodes"] == 0)]
+    fewer = fewer.groupby("approach")["near_error_cm"].mean()
+    assert f"same reader missed ({fewer[0.5]:.2f} and {fewer[0.0]:.2f} cm)" in text
     heads = pd.read_csv(data / "vision_stage1_head_reader.csv")
     for _, row in heads.iterrows():
         cell = f"{row['error_cm']:.2f} / {row['near_error_cm']:.2f} / {row['near_within_capture']:.2f}"
