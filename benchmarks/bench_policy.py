@@ -59,7 +59,7 @@ def main():
     from vlm2vla_lab.policy.generation import GREEDY, PAPER_SAMPLING
     from vlm2vla_lab.policy.policies import HierarchicalPolicy
     from vlm2vla_lab.policy.verifiers import OracleVerifier
-    from vlm2vla_lab.training.finetune import load_run
+    from vlm2vla_lab.training.runs import load_run
 
     if (Path(a.run) / "DONE").exists():
         model, processor, codec = load_run(a.run)

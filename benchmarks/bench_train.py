@@ -22,6 +22,7 @@ import dataclasses
 import resource
 import tempfile
 import time
+from pathlib import Path
 
 import torch
 
@@ -38,33 +39,38 @@ def _bare(model, batches, lr):
     return time.perf_counter() - t0
 
 
+def _trainer(dlan, method, cfg, out):
+    """``(trainer, steps)``: the trainer ``finetune`` builds for the micro base, from its parts, not run."""
+    from vlm2vla_lab.models.loader import load
+    from vlm2vla_lab.training.trainer import lora_config, run_schedule, sft_config, sft_rows, sft_trainer, split_dlan
+
+    model, processor = load("micro")
+    train, val = split_dlan(dlan, cfg.val_fraction, seed=0)
+    rows, _ = sft_rows(cfg, train, val, "language", None, seed=0)
+    accum, total = run_schedule(cfg, len(rows))
+    args = sft_config(
+        cfg, Path(out), cfg.lr if cfg.lr is not None else cfg.default_lr[method], accum, total, seed=0, progress=False
+    )
+    peft = lora_config(cfg, model) if method == "lora" else None
+    return sft_trainer(cfg, model, processor, rows, args, peft, progress=False), total
+
+
 def _epoch(dlan, cfg):
     """One epoch of LoRA + language, shuffled then length-grouped batches: padding share and wall time."""
-    from vlm2vla_lab.training import finetune
-
     epoch = dataclasses.replace(cfg, max_steps=-1, epochs=1.0)
     print(f"\none epoch, LoRA + language, batches of {cfg.batch_size}:")
     times = {}
     for grouped in (False, True):
         with tempfile.TemporaryDirectory() as tmp:
-            job = finetune.build_trainer(
-                "micro",
-                dlan,
-                "lora",
-                "language",
-                dataclasses.replace(epoch, group_by_length=grouped),
-                seed=0,
-                out_dir=tmp,
-                progress=False,
-            )
+            trainer, total = _trainer(dlan, "lora", dataclasses.replace(epoch, group_by_length=grouped), tmp)
             real = padded = 0
-            for b in job.trainer.get_train_dataloader():
+            for b in trainer.get_train_dataloader():
                 real, padded = real + int(b["attention_mask"].sum()), padded + b["input_ids"].numel()
-            out = job.trainer.train()
+            out = trainer.train()
             times[grouped] = out.metrics["train_runtime"]
             name = "length-grouped" if grouped else "shuffled"
             print(
-                f"  {name:<15} {job['total']} steps  padding {100 * (1 - real / padded):4.1f}% of the batch tokens  "
+                f"  {name:<15} {total} steps  padding {100 * (1 - real / padded):4.1f}% of the batch tokens  "
                 f"{times[grouped]:6.1f} s  loss {out.metrics['train_loss']:.3f}"
             )
     print(f"  speed-up of length-grouped batches: {times[False] / times[True]:.2f}x")
@@ -78,7 +84,7 @@ def main():
     ap.add_argument("--epoch-only", action="store_true", help="only the shuffled vs length-grouped epoch")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    from vlm2vla_lab.training import config, finetune, recipes
+    from vlm2vla_lab.training import config, recipes, runs
 
     dlan = recipes.simulated_dlan(a.demos, seed=0)
     cfg = dataclasses.replace(
@@ -92,8 +98,7 @@ def main():
     print(f"{len(dlan)} trajectories; {a.steps} steps of {cfg.batch_size}; {a.threads} threads")
     for method in () if a.epoch_only else ("lora", "full"):
         with tempfile.TemporaryDirectory() as tmp:
-            job = finetune.build_trainer("micro", dlan, method, "language", cfg, seed=0, out_dir=tmp, progress=False)
-            trainer = job.trainer
+            trainer, _ = _trainer(dlan, method, cfg, tmp)
             lr = trainer.args.learning_rate
             loader = trainer.get_train_dataloader()
             batches = [b for _, b in zip(range(a.steps), loader)]
@@ -123,7 +128,7 @@ def main():
             t0 = time.perf_counter()
             out = trainer.train()
             t_trainer = out.metrics.get("train_runtime", time.perf_counter() - t0)
-            trainable = finetune.trainable_parameters(trainer.model)
+            trainable = runs.trainable_parameters(trainer.model)
         print(f"\n{method}: {trainable:,} trainable parameters, {tokens / samples:.0f} tokens per sample")
         for name, t in (
             ("trainer (finetune)", t_trainer),

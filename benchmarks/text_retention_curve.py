@@ -34,7 +34,7 @@ def main():
     from vlm2vla_lab.evaluation.vqa import evaluate_vqa
     from vlm2vla_lab.models.loader import load
     from vlm2vla_lab.models.minibench import load_benchmark
-    from vlm2vla_lab.training.finetune import checkpoints, load_checkpoint
+    from vlm2vla_lab.training.runs import checkpoints, load_checkpoint
 
     bench = load_benchmark()
     items = bench.select([i for i, c in enumerate(bench["category"]) if c == "text"])

@@ -82,7 +82,7 @@ def test_lora_targets_the_language_model_only_with_a_stem_tower(stem_dir):
     from peft import get_peft_model
 
     from vlm2vla_lab.training.config import TrainConfig
-    from vlm2vla_lab.training.finetune import lora_config
+    from vlm2vla_lab.training.trainer import lora_config
 
     model, _ = load(str(stem_dir))
     peft = get_peft_model(model, lora_config(TrainConfig(), model))

@@ -110,7 +110,7 @@ def test_finetune_killed_in_checkpoint_writes_resumes_to_the_same_run(tmp_path, 
         Kill("torch:save", "checkpoint-3/optimizer.pt", when="during"),  # adapter written, optimizer half written
         Kill("transformers.trainer_callback:TrainerState.save_to_json", "checkpoint-3"),  # all but trainer_state.json
         Kill(
-            "vlm2vla_lab.training.finetune:append_jsonl", '"step": 5'
+            "vlm2vla_lab.training.runs:append_jsonl", '"step": 5'
         ),  # resumed from checkpoint-3, steps 4-5 logged once already
         Kill("os:makedirs", "checkpoint-6", when="after"),  # killed as checkpoint-6/ appears
         Kill("os:replace", "adapter.tmp"),  # the final adapter written, not yet moved into place

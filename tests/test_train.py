@@ -9,6 +9,7 @@ import torch
 import yaml
 
 from vlm2vla_lab.core.actions import TokenActionCodec
+from vlm2vla_lab.core.storage import read_jsonl
 from vlm2vla_lab.data.annotators import RuleAnnotator
 from vlm2vla_lab.data.relabel import annotate_trajectory
 from vlm2vla_lab.models.loader import load
@@ -16,7 +17,6 @@ from vlm2vla_lab.models.micro import MicroConfig, build_micro, save_micro
 from vlm2vla_lab.training.config import PRESETS
 from vlm2vla_lab.training.finetune import (
     adapter_bytes,
-    build_trainer,
     checkpoints,
     finetune,
     launch_command,
@@ -25,11 +25,11 @@ from vlm2vla_lab.training.finetune import (
     lora_target_regex,
     merge_and_export,
     read_run_metrics,
-    score_chunks,
     split_dlan,
     sweep_lr,
 )
 from vlm2vla_lab.training.recipes import compare_variants, ship_run
+from vlm2vla_lab.training.validation import score_chunks
 
 TINY = MicroConfig(
     hidden_size=64,
@@ -169,6 +169,15 @@ def test_lora_language_run_is_a_standard_peft_adapter_and_resumes(tiny_base, dla
     assert (
         finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False) == pieces
     )  # finished: returns at once
+    # killed after its last checkpoint, before the adapter was saved: it is the checkpoint's, the same weights
+    import shutil
+
+    shutil.rmtree(pieces / "adapter")
+    (pieces / "DONE").unlink()
+    finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, progress=False)
+    weights = "adapter/adapter_model.safetensors"
+    assert (pieces / weights).read_bytes() == (whole / weights).read_bytes()
+    assert [r["event"] for r in read_jsonl(pieces / "metrics.jsonl")].count("val") == 1
     with pytest.raises(ValueError, match="other settings"):
         finetune(tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=pieces, lr=0.5, progress=False)
     with pytest.raises(ValueError, match="other D_lan"):
@@ -247,6 +256,18 @@ def test_compare_variants_in_two_processes_matches_one_after_the_other(tiny_base
     assert again == runs2 and (again[variants[0]] / "DONE").stat().st_mtime_ns == stamp
 
 
+def parts_trainer(base, dlan, cfg, out):
+    """The trainer ``finetune`` builds, from its parts (``training.trainer``), not run."""
+    from vlm2vla_lab.training.trainer import lora_config, run_schedule, sft_config, sft_rows, sft_trainer
+
+    model, processor = load(base)
+    train, val = split_dlan(dlan, cfg.val_fraction, seed=0)
+    rows, _ = sft_rows(cfg, train, val, "language", None, seed=0)
+    accum, total = run_schedule(cfg, len(rows))
+    args = sft_config(cfg, out, cfg.default_lr["lora"], accum, total, seed=0, progress=False)
+    return sft_trainer(cfg, model, processor, rows, args, lora_config(cfg, model), progress=False)
+
+
 def test_length_grouped_batches_hold_every_row_once_with_less_padding(tiny_base, dlan, tmp_path):
     """TrainConfig.group_by_length: the same rows in one epoch, batched by length, so that far less
     of each batch is padding than with shuffled batches; the run trains and finishes as any other."""
@@ -255,11 +276,9 @@ def test_length_grouped_batches_hold_every_row_once_with_less_padding(tiny_base,
     stats = {}
     for grouped in (False, True):
         cfg = replace(PRESETS["quick"], max_steps=-1, epochs=1.0, batch_size=4, group_by_length=grouped, eval_actions=0)
-        job = build_trainer(
-            tiny_base, dlan, "lora", "language", cfg, seed=0, out_dir=tmp_path / str(grouped), progress=False
-        )
+        trainer = parts_trainer(tiny_base, dlan, cfg, tmp_path / str(grouped))
         real = padded = rows = 0
-        for batch in job.trainer.get_train_dataloader():
+        for batch in trainer.get_train_dataloader():
             real, padded, rows = (
                 real + int(batch["attention_mask"].sum()),
                 padded + batch["input_ids"].numel(),
@@ -305,7 +324,7 @@ def test_paper_preset_is_app_e_and_the_launch_command_is_well_formed():
 def test_new_token_ids_are_the_robot_tokens_the_mini_internet_never_shows(dlan):
     from vlm2vla_lab.data.sft import build_examples
     from vlm2vla_lab.models.minibench import load_benchmark
-    from vlm2vla_lab.training.finetune import new_token_ids
+    from vlm2vla_lab.training.trainer import new_token_ids
 
     _, processor = load("micro")
     tok = processor.tokenizer
@@ -347,8 +366,8 @@ def test_kind_repeats_give_the_policy_stages_more_rows_and_are_part_of_the_run(t
 
     from vlm2vla_lab.core.errors import SettingsMismatch, UserInputError
     from vlm2vla_lab.data.sft import build_examples
-    from vlm2vla_lab.training.finetune import repeat_kinds
     from vlm2vla_lab.training.recipes import POLICY_RECIPES
+    from vlm2vla_lab.training.trainer import repeat_kinds
 
     rows = build_examples(dlan, pil=False)
     count = {k: sum(r["kind"] == k for r in rows) for k in ("subtask", "action", "direction")}
@@ -392,7 +411,7 @@ def test_the_collator_puts_the_loss_on_the_completion_only(dlan):
     label is -100, and the trained tokens are exactly the completion and the end of the turn."""
     from vlm2vla_lab.data.sft import build_examples, completion_text
     from vlm2vla_lab.models import load
-    from vlm2vla_lab.training.finetune import label_mask_table, sft_collator, sft_dataset
+    from vlm2vla_lab.training.trainer import label_mask_table, sft_collator, sft_dataset
 
     _, processor = load("micro-untrained")
     rows = build_examples(dlan[:1], kinds=("action", "subtask"))
@@ -412,7 +431,7 @@ def test_the_collator_puts_the_loss_on_the_completion_only(dlan):
 def test_lora_config_is_app_e():
     from vlm2vla_lab.models import load
     from vlm2vla_lab.training.config import LORA_TARGETS, PRESETS
-    from vlm2vla_lab.training.finetune import gradient_accumulation, lora_config, run_schedule
+    from vlm2vla_lab.training.trainer import gradient_accumulation, lora_config, run_schedule
 
     model, _ = load("micro-untrained")
     lora = lora_config(PRESETS["paper"], model)

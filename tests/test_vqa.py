@@ -306,8 +306,8 @@ def test_minibench_report_and_the_eval_vqa_command(tmp_path):
 def test_policy_retention_scores_the_deployed_policy_beside_its_base(bench, tmp_path, capsys):
     from vlm2vla_lab.cli import main
     from vlm2vla_lab.models.loader import load
-    from vlm2vla_lab.training.finetune import load_run
     from vlm2vla_lab.training.recipes import shipped_policies
+    from vlm2vla_lab.training.runs import load_run
 
     run = shipped_policies()["vlm2vla"]
     small = bench.select(range(0, len(bench), 48))  # every category, 30 items
@@ -331,18 +331,18 @@ def test_policy_retention_reuses_given_base_scores_and_merged_adapters_answer_al
 
     run = shipped_policies()["vlm2vla"]
     small = bench.select(range(0, len(bench), 48))
-    from vlm2vla_lab.training import finetune
+    from vlm2vla_lab.training import runs
 
     base_long = vqa.minibench_scores({"micro base": load("micro")}, small)
     plain, long_plain = vqa.policy_retention({"vlm2vla": run}, benchmark=small)
-    merged, real = [], finetune.load_run
+    merged, real = [], runs.load_run
 
     def spy(run, merge=False):
         model, processor, codec = real(run, merge=merge)
         merged.append(not hasattr(model, "peft_config"))  # merge_and_unload returns the plain model
         return model, processor, codec
 
-    monkeypatch.setattr(finetune, "load_run", spy)
+    monkeypatch.setattr(runs, "load_run", spy)
     reused, long_reused = vqa.policy_retention({"vlm2vla": run}, benchmark=small, base_scores=base_long, merge=True)
     assert merged == [True]  # one policy loaded, its adapter folded in
     assert list(reused.scores.index) == ["base", "vlm2vla"] and set(long_reused.model) == {"base", "vlm2vla"}

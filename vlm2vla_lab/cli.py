@@ -374,7 +374,7 @@ def finetune(
     dlan_dir = _need_dlan(dlan_dir)
     resolve(base)
     out_dir = _writable(out_dir, folder=True) if out_dir else None
-    from .training.finetune import main_process
+    from .training.runs import main_process
 
     folder = run(base, str(dlan_dir), method, representation, preset, seed, out_dir=out_dir, lr=lr)
     if main_process():  # under accelerate launch every process runs this command; one reports

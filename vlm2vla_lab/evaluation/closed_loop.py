@@ -22,8 +22,8 @@ from ..core.errors import SettingsMismatch
 from ..core.storage import append_jsonl, read_jsonl, rewrite_jsonl
 from ..sim.scene import IMAGE_SIZE
 from ..sim.tasks import TASKS, get_task
-from ..training.finetune import run_config
 from ..training.recipes import is_run_folder, shipped_policies
+from ..training.runs import run_config
 
 TASK_NAMES = tuple(TASKS)
 #: App. C.1: 30 roll-outs per task; the multilingual task has 30 per language (90 in all).
@@ -53,7 +53,7 @@ def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
         raise ValueError(f"kind must be hierarchical, reactive, expert or random, got {kind!r}")
     if run is None:
         raise ValueError(f"a {kind} policy needs a fine-tuning run folder (training.finetune.finetune's result)")
-    from ..training.finetune import load_run
+    from ..training.runs import load_run
 
     model, processor, codec = load_run(
         run, merge=True

@@ -549,7 +549,7 @@ def policy_diagnostic(
     if policy_factory is None:
         if run is None:
             raise ValueError("policy_diagnostic needs a run folder or a policy_factory")
-        from ..training.finetune import load_run
+        from ..training.runs import load_run
 
         model, processor, codec = load_run(run)
 

@@ -157,7 +157,7 @@ def own_answer_decompositions(
     import pandas as pd
 
     from ..models.world import exact_match
-    from ..training.finetune import load_run
+    from ..training.runs import load_run
     from .closed_loop import make_policy
 
     model, processor, _ = load_run(run, merge=True)
@@ -292,7 +292,7 @@ def transfer_ladder(
     from ..models.loader import load
     from ..models.world import exact_match
     from ..policy.verifiers import OracleVerifier
-    from ..training.finetune import load_run
+    from ..training.runs import load_run
     from .closed_loop import make_policy, run_suite
     from .diagnose import OracleSubtasks
 

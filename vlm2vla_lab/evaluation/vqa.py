@@ -190,7 +190,7 @@ def policy_retention(
     import pandas as pd
 
     from ..models.loader import load
-    from ..training.finetune import load_run, run_config
+    from ..training.runs import load_run, run_config
 
     for run in policies.values():  # a faulty run folder fails now, not after the base has been scored
         run_config(run, needs_base=(Path(run) / "adapter").exists())
@@ -328,7 +328,7 @@ def forgetting_curve(runs: dict, benchmark, base) -> "pd.DataFrame":  # noqa: F8
     the ``base`` model's ``(model, processor)``."""
     import pandas as pd
 
-    from ..training.finetune import checkpoints, load_checkpoint
+    from ..training.runs import checkpoints, load_checkpoint
 
     base_acc = evaluate_vqa(*base, benchmark, progress=False)["overall"]["accuracy"]
     rows = []

@@ -419,7 +419,8 @@ def check_grad_accumulation(answer) -> CheckResult:
     missing = _missing(name, answer)
     if missing is not None:
         return missing
-    from ..training.finetune import PRESETS, gradient_accumulation
+    from ..training.config import PRESETS
+    from ..training.trainer import gradient_accumulation
 
     want = {n: gradient_accumulation(PRESETS["paper"], n) for n in (1, 2, 4, 8)}
     if not isinstance(answer, dict) or set(answer) != set(want):

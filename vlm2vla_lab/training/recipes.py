@@ -18,7 +18,8 @@ from ..core.errors import UserInputError, lookup
 from ..core.storage import atomic_dir
 from ..sim.scene import IMAGE_SIZE
 from .config import PRESETS, TrainConfig, train_config
-from .finetune import finetune, run_config, run_dir, sweep_lr
+from .finetune import finetune, sweep_lr
+from .runs import run_config, run_dir
 
 #: The four variants of the paper's comparison and their names in tables and plots.
 VARIANTS = {
@@ -289,7 +290,7 @@ def variant_table(runs: dict, best: dict):
     the LoRA adapter's size in MB (NaN for full fine-tuning)."""
     import pandas as pd
 
-    from .finetune import adapter_bytes, read_run_metrics
+    from .runs import adapter_bytes, read_run_metrics
 
     curves, quality = [], []
     for (method, rep), run in runs.items():
@@ -360,7 +361,7 @@ def run_summary(runs: dict):
     training demonstrations, and the held-out chunks' quality at the end of training."""
     import pandas as pd
 
-    from .finetune import read_run_metrics, run_config
+    from .runs import read_run_metrics, run_config
 
     rows = []
     for name, run in runs.items():
