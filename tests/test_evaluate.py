@@ -392,7 +392,8 @@ def test_notebook_05s_suite_is_the_one_its_cached_rows_were_run_with():
     import json
     from pathlib import Path
 
-    from vlm2vla_lab.evaluation.closed_loop import SUITE_NAMES, policy_fingerprint, suite_policies
+    from vlm2vla_lab.evaluation.closed_loop import policy_fingerprint
+    from vlm2vla_lab.teaching.notebook_runs import SUITE_NAMES, suite_policies
     from vlm2vla_lab.training.recipes import POLICY_RECIPES, shipped_policies
 
     shipped = shipped_policies()

@@ -7,7 +7,7 @@ stopped; ``workers > 1`` runs episodes in parallel processes (each policy is the
 picklable factory, e.g. ``functools.partial(make_policy, 'hierarchical', run=...)``).
 
 Policies by name: ``make_policy`` builds one from a run folder, ``resolve_policy`` from a shipped
-name, and ``suite_policies`` notebook 05's whole suite. The rows' tables (Fig. 6-7, App. C.6) are in
+name (notebook 05's whole suite is ``teaching.notebook_runs.suite_policies``). The rows' tables (Fig. 6-7, App. C.6) are in
 ``evaluation.tables``.
 """
 
@@ -97,7 +97,6 @@ def resolve_policy(
     Raises:
         UnknownName: neither a known name nor a run folder.
     """
-    import functools
 
     from ..policy.verifiers import OracleVerifier
 
@@ -118,48 +117,6 @@ def resolve_policy(
     return run.name if spec not in shipped else spec, functools.partial(
         make_policy, kind, run=str(run), constrained=constrained, **extra
     )
-
-
-#: Notebook 05's names for the shipped policies, in its tables and figures.
-SUITE_NAMES = {
-    "vlm2vla": "VLM2VLA (constrained)",
-    "vlm2vla-at": "VLM2VLA-AT (constrained)",
-    "openvla-style": "OpenVLA-style",
-    "ecot-style": "ECoT-style",
-    "reactive": "reactive (full FT, constrained)",
-}
-
-
-def suite_policies(runs: dict) -> tuple[dict, dict]:
-    """Notebook 05's suite: ``(constrained, unconstrained)``, each ``table name -> make_policy factory``.
-
-    ``runs`` maps each shipped name (``SUITE_NAMES``) to its run folder. The hierarchical policies ask the
-    simulator's oracle whether a subtask is done (App. C.5's verifier, swapped for the ground truth);
-    the OpenVLA- and ECoT-style baselines decode greedily (Sec. 4.2); every learned policy decodes under
-    its grammar, and VLM2VLA once more without it (its latency and retries). The expert and a random
-    policy bound the table from above and below.
-    """
-    from ..policy.generation import GREEDY
-    from ..policy.verifiers import OracleVerifier
-
-    oracle = OracleVerifier()
-
-    def hierarchical(name, **kw):
-        return functools.partial(make_policy, "hierarchical", run=str(runs[name]), verifier=oracle, **kw)
-
-    def reactive(name, **kw):
-        return functools.partial(make_policy, "reactive", run=str(runs[name]), constrained=True, **kw)
-
-    constrained = {
-        SUITE_NAMES["vlm2vla"]: hierarchical("vlm2vla", constrained=True),
-        SUITE_NAMES["vlm2vla-at"]: hierarchical("vlm2vla-at", constrained=True),
-        SUITE_NAMES["openvla-style"]: reactive("openvla-style", sampling=GREEDY),
-        SUITE_NAMES["ecot-style"]: hierarchical("ecot-style", constrained=True, sampling=GREEDY),
-        SUITE_NAMES["reactive"]: reactive("reactive"),
-        "expert": functools.partial(make_policy, "expert"),
-        "random": functools.partial(make_policy, "random"),
-    }
-    return constrained, {"VLM2VLA (unconstrained)": hierarchical("vlm2vla")}
 
 
 # --- the harness -------------------------------------------------------------------------------
