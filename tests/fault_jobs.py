@@ -10,6 +10,8 @@ import dataclasses
 import os
 from pathlib import Path
 
+from tiny import TINY
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -59,19 +61,11 @@ def relabel(folder):
 
 def _tiny_base(folder: Path) -> str:
     from vlm2vla_lab.models.loader import load
-    from vlm2vla_lab.models.micro import MicroConfig, build_micro, save_micro
+    from vlm2vla_lab.models.micro import build_micro, save_micro
 
     path = folder / "tiny_base"
     if not (path / "config.json").exists():
-        tiny = MicroConfig(
-            hidden_size=64,
-            intermediate_size=128,
-            head_dim=16,
-            num_hidden_layers=2,
-            vision_hidden_size=32,
-            vision_layers=1,
-            vision_intermediate_size=64,
-        )
+        tiny = TINY
         _, processor = load("micro-untrained")
         model, processor = build_micro(processor.tokenizer, tiny, seed=0)
         from vlm2vla_lab.core.storage import atomic_dir
@@ -94,19 +88,10 @@ def finetune(folder, base_dir=None):
 
 
 def pretrain(folder):
-    from vlm2vla_lab.models.micro import MicroConfig
     from vlm2vla_lab.models.pretrain import PRESETS
     from vlm2vla_lab.models.pretrain import pretrain as run
 
-    tiny = MicroConfig(
-        hidden_size=64,
-        intermediate_size=128,
-        head_dim=16,
-        num_hidden_layers=2,
-        vision_hidden_size=32,
-        vision_layers=1,
-        vision_intermediate_size=64,
-    )
+    tiny = TINY
     cfg = dataclasses.replace(
         PRESETS["quick"],
         out_root=str(folder),

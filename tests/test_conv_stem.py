@@ -1,26 +1,19 @@
 """The micro's convolutional-stem tower: a transformers model that builds, saves, loads in one call,
 takes LoRA on the language model only and answers through both VQA engines; and the tower search."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 import torch
+from tiny import TINY
 
 from vlm2vla_lab.models.conv_stem import ConvStem, ConvStemSiglipVisionConfig, ConvStemSiglipVisionModel
 from vlm2vla_lab.models.loader import load
 from vlm2vla_lab.models.micro import MicroConfig, build_micro, save_micro
 
-TINY_STEM = MicroConfig(
-    hidden_size=64,
-    intermediate_size=128,
-    head_dim=16,
-    num_hidden_layers=2,
-    vision_hidden_size=32,
-    vision_layers=1,
-    vision_intermediate_size=64,
-    stem_channels=(8, 16, 32),
-)
+TINY_STEM = dataclasses.replace(TINY, stem_channels=(8, 16, 32))
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from tiny import TINY
 
 from vlm2vla_lab.core.actions import TokenActionCodec
 from vlm2vla_lab.models.loader import chat_prompt, load
@@ -19,17 +20,7 @@ from vlm2vla_lab.models.logprobs import (
     shared_prompt_logprobs,
     token_scores,
 )
-from vlm2vla_lab.models.micro import MicroConfig, build_micro
-
-TINY = MicroConfig(
-    hidden_size=64,
-    intermediate_size=128,
-    head_dim=16,
-    num_hidden_layers=2,
-    vision_hidden_size=32,
-    vision_layers=1,
-    vision_intermediate_size=64,
-)
+from vlm2vla_lab.models.micro import build_micro
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,11 @@ import json
 
 import numpy as np
 import pytest
+from tiny import TINY
 
 from vlm2vla_lab.core.actions import TokenActionCodec, format_actions, parse_actions
 from vlm2vla_lab.models.loader import load
-from vlm2vla_lab.models.micro import MicroConfig, build_micro
+from vlm2vla_lab.models.micro import build_micro
 from vlm2vla_lab.policy.constrained import ActionChunkGrammar, SubtaskListGrammar, sample_sentence, token_texts
 from vlm2vla_lab.policy.generation import GREEDY, PAPER_SAMPLING, PolicyOutputError, parse_subtasks
 from vlm2vla_lab.policy.policies import ExpertPolicy, HierarchicalPolicy, RandomPolicy, ReactivePolicy, expand_chunk
@@ -20,16 +21,6 @@ from vlm2vla_lab.policy.verifiers import (
     subtask_targets,
 )
 from vlm2vla_lab.sim.env import KitchenEnv
-
-TINY = MicroConfig(
-    hidden_size=64,
-    intermediate_size=128,
-    head_dim=16,
-    num_hidden_layers=2,
-    vision_hidden_size=32,
-    vision_layers=1,
-    vision_intermediate_size=64,
-)
 
 
 @pytest.fixture(scope="module")

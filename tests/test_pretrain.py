@@ -6,21 +6,12 @@ import json
 import numpy as np
 import pytest
 import torch
+from tiny import TINY_SETTINGS as TINY
 
 from vlm2vla_lab.core.storage import read_jsonl
 from vlm2vla_lab.models.loader import chat_prompt, load
 from vlm2vla_lab.models.pretrain import PRESETS, QADataset, pretrain, read_metrics
 from vlm2vla_lab.models.world import corpus_items
-
-TINY = dict(
-    hidden_size=64,
-    intermediate_size=128,
-    head_dim=16,
-    num_hidden_layers=2,
-    vision_hidden_size=32,
-    vision_layers=1,
-    vision_intermediate_size=64,
-)
 
 
 def test_batches_are_what_the_processor_makes():

@@ -7,13 +7,14 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from tiny import TINY
 
 from vlm2vla_lab.core.actions import TokenActionCodec
 from vlm2vla_lab.core.storage import read_jsonl
 from vlm2vla_lab.data.annotators import RuleAnnotator
 from vlm2vla_lab.data.relabel import annotate_trajectory
 from vlm2vla_lab.models.loader import load
-from vlm2vla_lab.models.micro import MicroConfig, build_micro, save_micro
+from vlm2vla_lab.models.micro import build_micro, save_micro
 from vlm2vla_lab.training.config import PRESETS
 from vlm2vla_lab.training.finetune import (
     adapter_bytes,
@@ -30,16 +31,6 @@ from vlm2vla_lab.training.finetune import (
 )
 from vlm2vla_lab.training.recipes import compare_variants, ship_run
 from vlm2vla_lab.training.validation import score_chunks
-
-TINY = MicroConfig(
-    hidden_size=64,
-    intermediate_size=128,
-    head_dim=16,
-    num_hidden_layers=2,
-    vision_hidden_size=32,
-    vision_layers=1,
-    vision_intermediate_size=64,
-)
 
 
 @pytest.fixture(scope="module")
