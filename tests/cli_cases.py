@@ -1,5 +1,5 @@
 """Bad command lines and what each must say (used by ``test_cli_errors.py`` and
-``benchmarks/probe_bad_input.py``). ``{d}`` is a folder that ``make_fixtures`` fills."""
+``experiments/probe_bad_input.py``). ``{d}`` is a folder that ``make_fixtures`` fills."""
 
 from __future__ import annotations
 

@@ -104,7 +104,12 @@ def test_the_import_check_sees_an_upward_import(tmp_path):
 
 def test_no_private_name_is_imported_from_another_module():
     private = []
-    for path in [*MODULES, *sorted((ROOT / "tests").glob("*.py")), *sorted((ROOT / "benchmarks").glob("*.py"))]:
+    for path in [
+        *MODULES,
+        *sorted((ROOT / "tests").glob("*.py")),
+        *sorted((ROOT / "benchmarks").glob("*.py")),
+        *sorted((ROOT / "experiments").glob("*.py")),
+    ]:
         for line, target, names in imports(path):
             if target.startswith("vlm2vla_lab"):
                 private += [

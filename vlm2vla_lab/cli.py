@@ -235,7 +235,7 @@ def pretrain_cmd(
     stage1: Optional[Path] = typer.Option(
         None,
         help="start from this finished stage-1 run folder made with the same preset and seed "
-        "(e.g. runs/stage1/micro_base_grasp_s0, from benchmarks/stage1_gate.py) instead of running stage 1",
+        "(e.g. runs/stage1/micro_base_grasp_s0, from experiments/stage1_gate.py) instead of running stage 1",
     ),
 ):
     """Pretrain the micro VLM on the mini-internet (resumes an interrupted run)."""

@@ -236,7 +236,7 @@ PRESETS["reach"] = replace(PRESETS["grasp"], name="micro_base_reach", vision_nea
 #: The 'reach' recipe with twice the stage 1 (10,000 steps on 48,000 scenes, the same 13 epochs): the
 #: stage 1 whose frozen tokens passed gate 4 on the approach states over two seeds, read by the
 #: transformer reader fitted on 21,420 states (docs/vision.md, section 3). Its stage-1 runs are
-#: ``benchmarks/stage1_gate.py --presets reach --vision-steps 10000 --vision-scenes 48000``'s; the next base.
+#: ``experiments/stage1_gate.py --presets reach --vision-steps 10000 --vision-scenes 48000``'s; the next base.
 PRESETS["reach_long"] = replace(PRESETS["reach"], name="micro_base_reach_long", vision_steps=10000, vision_scenes=48000)
 
 
@@ -900,7 +900,7 @@ def pretrain(
     """Pretrain on the mini-internet; returns the run folder (resumes if it holds a checkpoint).
 
     ``stage1``: a finished stage-1 run folder (``vision_stage.pt``, ``config.json``, ``metrics.jsonl``,
-    as ``tower_search.stage1_model`` leaves it, e.g. from ``benchmarks/stage1_gate.py``) made with
+    as ``tower_search.stage1_model`` leaves it, e.g. from ``experiments/stage1_gate.py``) made with
     this very config and seed but for its name: a run that has not started yet begins from it
     instead of repeating stage 1 (``use_stage1``).
 

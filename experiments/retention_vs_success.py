@@ -1,7 +1,7 @@
 """Every shipped policy in closed loop on a few trials per task, and its MiniBench retention beside it:
 a quick look at notebook 05's section 8 without its 30-trial suite.
 
-    python benchmarks/retention_vs_success.py [--trials 3] [--batch-size 16] [--figure]
+    python experiments/retention_vs_success.py [--trials 3] [--batch-size 16] [--figure]
 
 Runs the shipped learned policies as notebook 05 deploys them (constrained; the baselines greedy) on
 the paper's five tasks, episode i seeded i (the notebook's seeds), ``--trials`` per task (x3

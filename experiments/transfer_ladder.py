@@ -1,6 +1,6 @@
 """The transfer ladder and the decomposition sweep of notebook 05 (section 7), with teach's sizes.
 
-    python benchmarks/transfer_ladder.py [--trials 30] [--closed-loop-trials 10] [--figures]
+    python experiments/transfer_ladder.py [--trials 30] [--closed-loop-trials 10] [--figures]
 
 The same calls as the notebook's (``transfer.transfer_ladder`` for the shipped VLM2VLA, VLM2VLA-AT and
 ECoT-style, then ``transfer.decomposition_sweep`` and ``transfer.own_answer_decompositions`` for the

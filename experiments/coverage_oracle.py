@@ -13,11 +13,11 @@ step against the blind baseline (``diagnose.chunk_breakdown``) on the diagnostic
 episodes. It prints both tables and writes them under ``--root/<arm>``.
 
 Usage (about 80 minutes per arm here; resumable: run it again after an interruption):
-  python benchmarks/coverage_oracle.py --arm oracle
-  python benchmarks/coverage_oracle.py --arm control
-  python benchmarks/coverage_oracle.py --arm web
-  python benchmarks/coverage_oracle.py --arm web --stage-repeats 3   # the same base, the policy's rows 3 times
-  python benchmarks/coverage_oracle.py --arm oracle --smoke   # a few steps of each stage (minutes)
+  python experiments/coverage_oracle.py --arm oracle
+  python experiments/coverage_oracle.py --arm control
+  python experiments/coverage_oracle.py --arm web
+  python experiments/coverage_oracle.py --arm web --stage-repeats 3   # the same base, the policy's rows 3 times
+  python experiments/coverage_oracle.py --arm oracle --smoke   # a few steps of each stage (minutes)
 """
 
 from __future__ import annotations

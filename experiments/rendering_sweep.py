@@ -5,9 +5,9 @@ share of near-goal states within the carrot's 3.0 cm capture radius, per option 
 model seeds), best near-goal error first.
 
 Usage:
-  python benchmarks/rendering_sweep.py                      # every option, 1,500 episodes, seeds 7000+
-  python benchmarks/rendering_sweep.py --seed 200000 --model-seeds 0 1
-  python benchmarks/rendering_sweep.py --options classic:64 shadows:64
+  python experiments/rendering_sweep.py                      # every option, 1,500 episodes, seeds 7000+
+  python experiments/rendering_sweep.py --seed 200000 --model-seeds 0 1
+  python experiments/rendering_sweep.py --options classic:64 shadows:64
 
 Rows are appended to ``--out`` as they are measured (an interrupted sweep resumes where it stopped).
 Run it on an otherwise idle machine.

@@ -4,10 +4,10 @@ over several model seeds and probe sets; the pixel CNN on the same states is the
 every run, then the mean and spread per tower, the near-goal ratio to the CNN and the gate (<= 1.25).
 
 Usage:
-  python benchmarks/tower_search.py                                        # every candidate, 3 seeds x 2 probe sets
-  python benchmarks/tower_search.py --candidates "stem 32-64-128, 2 layers" --model-seeds 0
-  python benchmarks/tower_search.py --custom --stem-channels 32 64 128 --vision-layers 2 --lr 3e-4
-  python benchmarks/tower_search.py --custom --patch-size 4 --position-init sincos2d --epochs 6
+  python experiments/tower_search.py                                        # every candidate, 3 seeds x 2 probe sets
+  python experiments/tower_search.py --candidates "stem 32-64-128, 2 layers" --model-seeds 0
+  python experiments/tower_search.py --custom --stem-channels 32 64 128 --vision-layers 2 --lr 3e-4
+  python experiments/tower_search.py --custom --patch-size 4 --position-init sincos2d --epochs 6
 
 Rows go to ``--out`` as they are measured (an interrupted search resumes). Run it on an otherwise idle machine.
 """

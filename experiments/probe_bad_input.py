@@ -1,6 +1,6 @@
 """Tries bad input the way a hostile but fair user would, and prints what each gets.
 
-    .venv/bin/python benchmarks/probe_bad_input.py            # about two minutes
+    .venv/bin/python experiments/probe_bad_input.py            # about two minutes
 
 1. The command line: every case of ``tests/cli_cases.py`` run as a real process
    (``python -m vlm2vla_lab.cli``): exit status, lines on stderr, traceback or not, seconds.

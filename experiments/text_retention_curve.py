@@ -6,8 +6,8 @@ a steady fall points at the rows themselves, seen again and again. The run's bas
 config names it, so for a run on a continued base set ``VLM2VLA_MICRO`` to that base first.
 
 Usage (a minute or two here):
-  VLM2VLA_MICRO=runs/cov/cont_web_s0/final python benchmarks/text_retention_curve.py runs/cov/web/policy
-  python benchmarks/text_retention_curve.py runs/cov/web/policy --steps 0 100 1000 2830
+  VLM2VLA_MICRO=runs/cov/cont_web_s0/final python experiments/text_retention_curve.py runs/cov/web/policy
+  python experiments/text_retention_curve.py runs/cov/web/policy --steps 0 100 1000 2830
 """
 
 from __future__ import annotations

@@ -5,10 +5,10 @@ the frozen tokens on the probe set, and prints one row per (tower, seed) beside 
 tokens. Passes: near-goal error <= 2.0 cm and >= 80% of near-goal states within 3.0 cm.
 
 Usage:
-  python benchmarks/stage1_gate.py                       # the 'pool' preset, seeds 0 and 1
-  python benchmarks/stage1_gate.py --presets stem --seeds 0 --vision-steps 1500
-  python benchmarks/stage1_gate.py --presets pool --seeds 0 --micro stem_init=pytorch   # a tower setting changed
-  python benchmarks/stage1_gate.py --presets reach --fit-episodes 4500   # the reader fitted on more states
+  python experiments/stage1_gate.py                       # the 'pool' preset, seeds 0 and 1
+  python experiments/stage1_gate.py --presets stem --seeds 0 --vision-steps 1500
+  python experiments/stage1_gate.py --presets pool --seeds 0 --micro stem_init=pytorch   # a tower setting changed
+  python experiments/stage1_gate.py --presets reach --fit-episodes 4500   # the reader fitted on more states
 Run it on an otherwise idle machine.
 """
 

@@ -8,8 +8,8 @@ training states (a low training error beside a high held-out one is over-fitting
 tower that did not learn).
 
 Usage:
-  python benchmarks/tower_ladder.py                          # every variant, model seed 0
-  python benchmarks/tower_ladder.py --variants "max-pool stem, projector init, reader" --seeds 0 1
+  python experiments/tower_ladder.py                          # every variant, model seed 0
+  python experiments/tower_ladder.py --variants "max-pool stem, projector init, reader" --seeds 0 1
 
 Rows go to ``--out`` (CSV) as they are measured (an interrupted ladder resumes). Run it on an
 otherwise idle machine.
