@@ -370,7 +370,7 @@ def _axis_index(axis) -> int:
     name = str(axis).lower().lstrip("+-d")
     if name in AXES:
         return AXES.index(name)
-    raise ValueError(f"axis must be one of 'x', 'y', 'z' (or 0, 1, 2), got {axis!r}")
+    raise UnknownName(f"axis must be one of 'x', 'y', 'z' (or 0, 1, 2), got {axis!r}")
 
 
 def direction_label(chunk, axis, threshold: float = DIRECTION_THRESHOLD) -> str:

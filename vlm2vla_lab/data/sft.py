@@ -36,6 +36,7 @@ from ..core.actions import (
     format_actions,
     merge_chunk,
 )
+from ..core.errors import UnknownName
 from ..core.prompts import (
     ACTION_GENERATION_PROMPT,
     DIRECTION_PROMPT,
@@ -114,7 +115,7 @@ def build_examples(
     kinds = set(kinds)
     unknown = kinds - set(KINDS) - set(EXTRA_KINDS)
     if unknown:
-        raise ValueError(f"unknown example kinds {sorted(unknown)}; choose from {KINDS + EXTRA_KINDS}")
+        raise UnknownName(f"unknown example kinds {sorted(unknown)}; choose from {KINDS + EXTRA_KINDS}")
     check_representation(representation)
     if action_prompt not in ("inference", "appendix"):
         raise ValueError(f"action_prompt must be 'inference' or 'appendix', got {action_prompt!r}")

@@ -31,6 +31,8 @@ from torch import nn
 from transformers import AutoConfig, AutoModel, SiglipVisionConfig, SiglipVisionModel
 from transformers.models.siglip.modeling_siglip import SiglipVisionEmbeddings
 
+from ..core.errors import UnknownName
+
 MODEL_TYPE = "convstem_siglip_vision_model"
 #: How each stem stage halves the grid: "stride" (a stride-2 3 x 3 convolution, GroupNorm, GELU: Xiao et
 #: al.) or "maxpool" (a stride-1 3 x 3 convolution, ReLU, 2 x 2 max-pooling: the pixel CNN's layers).
@@ -59,9 +61,9 @@ class ConvStemSiglipVisionConfig(SiglipVisionConfig):
         if not self.stem_channels or any(c < 1 for c in self.stem_channels):
             raise ValueError(f"stem_channels must be a non-empty list of positive ints, got {self.stem_channels!r}")
         if self.stem_downsample not in STEM_DOWNSAMPLING:
-            raise ValueError(f"stem_downsample must be one of {STEM_DOWNSAMPLING}, got {self.stem_downsample!r}")
+            raise UnknownName(f"stem_downsample must be one of {STEM_DOWNSAMPLING}, got {self.stem_downsample!r}")
         if self.stem_init not in STEM_INITS:
-            raise ValueError(f"stem_init must be one of {STEM_INITS}, got {self.stem_init!r}")
+            raise UnknownName(f"stem_init must be one of {STEM_INITS}, got {self.stem_init!r}")
         if self.patch_size != 2 ** len(self.stem_channels):
             raise ValueError(
                 f"a stem of {len(self.stem_channels)} stride-2 convolutions gives {2 ** len(self.stem_channels)} px "

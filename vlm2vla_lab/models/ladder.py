@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.errors import UnknownName
+
 RUNGS = ("text", "oracle", "tower", "pixels")
 FAMILIES = ("presence", "left_of")
 _ANSWERS = ("yes", "no")
@@ -49,7 +51,7 @@ def ladder_questions(layout, rng: np.random.Generator, families=FAMILIES) -> lis
             out.append(("left_of", *left_of))
     unknown = set(families) - set(FAMILIES)
     if unknown:
-        raise ValueError(f"the ladder has binary-answer families {FAMILIES}, not {sorted(unknown)}")
+        raise UnknownName(f"the ladder has binary-answer families {FAMILIES}, not {sorted(unknown)}")
     return out
 
 
@@ -298,7 +300,7 @@ def diagnostic_ladder(
         raise ValueError("the 'tower' rung needs tower=<a model whose vision tower to use>, e.g. load('micro')[0]")
     bad = set(rungs) - set(RUNGS)
     if bad:
-        raise ValueError(f"unknown rungs {sorted(bad)}; the ladder has {RUNGS}")
+        raise UnknownName(f"unknown rungs {sorted(bad)}; the ladder has {RUNGS}")
     if threads:
         torch.set_num_threads(threads)
     data = ladder_data(families, n_scenes, n_heldout, seed, progress)

@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.errors import lookup
+from ..core.errors import UnknownName, lookup
 from ..core.storage import append_jsonl, atomic_dir, atomic_path, check_settings, read_jsonl, rewrite_jsonl
 from .micro import PROJECTOR_INIT_STD
 
@@ -340,7 +340,7 @@ def init_vision_positions(model, kind: str = "sincos2d") -> None:
     if kind == "random":
         return
     if kind != "sincos2d":
-        raise ValueError(f"unknown vision_position_init {kind!r}; use 'random' or 'sincos2d'")
+        raise UnknownName(f"unknown vision_position_init {kind!r}; use 'random' or 'sincos2d'")
     emb = model.model.vision_tower.embeddings.position_embedding
     n_side = int(round(emb.weight.shape[0] ** 0.5))
     if n_side * n_side != emb.weight.shape[0]:

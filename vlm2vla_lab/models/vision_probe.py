@@ -36,6 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.errors import UnknownName
+
 #: First episode seed of the probe's scenes (training-task layouts): disjoint from the robot data's
 #: seeds (100,000+), the evaluation seeds (0-89, 1,000+) and the policy diagnostic's (5,000+).
 VISION_PROBE_SEED = 7000
@@ -80,7 +82,7 @@ class ProbeStates:
             return self.target - self.gripper[:, :2]
         if name == QUANTITIES[1]:
             return self.gripper
-        raise ValueError(f"unknown quantity {name!r}; choose from {QUANTITIES}")
+        raise UnknownName(f"unknown quantity {name!r}; choose from {QUANTITIES}")
 
 
 def random_walk_states(

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.errors import UnknownName
+
 WALL_X = 0.62
 COUNTER = dict(x=(0.05, 0.62), y=(-0.35, 0.35))
 #: Where the end effector may go (grasp point, metres). z = 0.012 puts the fingertips on the counter;
@@ -150,7 +152,7 @@ def card_texture(kind: str, word: str, size: int = 128) -> bytes:
         ]
         d.polygon(pts, fill=(240, 190, 20))
     else:
-        raise ValueError(f"unknown card picture {kind!r}")
+        raise UnknownName(f"unknown card picture {kind!r}")
     d.text((s * 0.5, s * 0.93), word, fill=(10, 10, 10), anchor="ms", font_size=max(10, s // 8))
     buf = io.BytesIO()
     im.save(buf, format="PNG")
@@ -231,7 +233,7 @@ def get_rendering(rendering) -> Rendering:
         return rendering
     if isinstance(rendering, str):
         if rendering not in RENDERINGS:
-            raise ValueError(f"unknown rendering {rendering!r}; choose from {sorted(RENDERINGS)} or pass a Rendering")
+            raise UnknownName(f"unknown rendering {rendering!r}; choose from {sorted(RENDERINGS)} or pass a Rendering")
         return RENDERINGS[rendering]
     if isinstance(rendering, dict):
         fields = {k: tuple(v) if isinstance(v, list) else v for k, v in rendering.items()}

@@ -7,6 +7,8 @@ import os
 import re
 from pathlib import Path
 
+from ..core.errors import UnknownName
+
 PRESETS = ("quick", "teach", "paper")
 
 
@@ -100,7 +102,7 @@ def execute_notebook(
     from nbconvert.preprocessors import ExecutePreprocessor  # nbconvert --execute, with its hooks
 
     if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+        raise UnknownName(f"preset must be one of {PRESETS}, got {preset!r}")
     path = Path(path)
     nb = nbformat.read(path, as_version=4)
     saved = {k: os.environ.get(k) for k in ("VLM2VLA_PRESET", "VLM2VLA_FIGURES_DIR", "VLM2VLA_RUNS_DIR")}
@@ -157,7 +159,7 @@ def figures_dir_for(preset: str, root: str | os.PathLike = ".") -> Path:
     """Where ``make figures`` writes a preset's figures: ``figures/`` for ``teach`` (the gallery and the
     cached episodes), ``build/figures-<preset>`` for the others, so a quick pass never overwrites them."""
     if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+        raise UnknownName(f"preset must be one of {PRESETS}, got {preset!r}")
     return Path(root) / ("figures" if preset == "teach" else f"build/figures-{preset}")
 
 
@@ -180,14 +182,14 @@ def preset() -> str:
     """The preset a notebook should run: ``$VLM2VLA_PRESET`` or 'teach'."""
     value = os.environ.get("VLM2VLA_PRESET", "teach")
     if value not in PRESETS:
-        raise ValueError(f"VLM2VLA_PRESET must be one of {PRESETS}, got {value!r}")
+        raise UnknownName(f"VLM2VLA_PRESET must be one of {PRESETS}, got {value!r}")
     return value
 
 
 def check_preset(value) -> str:
     """``value`` if it names a preset (a notebook's PRESET, also when papermill's ``-p PRESET`` set it)."""
     if value not in PRESETS:
-        raise ValueError(f"PRESET must be one of {PRESETS}, got {value!r}")
+        raise UnknownName(f"PRESET must be one of {PRESETS}, got {value!r}")
     return value
 
 

@@ -284,7 +284,7 @@ def launch_command(
     """The multi-GPU command (accelerate + DeepSpeed ZeRO-2, ``configs/``) for ``finetune``, as argv.
     With the paper preset the effective batch stays 8: 1 per GPU, gradient accumulation 8 / num_gpus."""
     if method not in METHODS or representation not in REPRESENTATIONS or preset not in PRESETS:
-        raise ValueError(f"method in {METHODS}, representation in {REPRESENTATIONS}, preset in {tuple(PRESETS)}")
+        raise UnknownName(f"method in {METHODS}, representation in {REPRESENTATIONS}, preset in {tuple(PRESETS)}")
     cmd = [
         "accelerate",
         "launch",
