@@ -26,8 +26,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from vlm2vla_lab.models.loader import load  # noqa: E402
-from vlm2vla_lab.models.pretrain import PRESETS, QADataset, pretrain  # noqa: E402
 from vlm2vla_lab.models.world import corpus_items  # noqa: E402
+from vlm2vla_lab.pretraining.pretrain import PRESETS, QADataset, pretrain  # noqa: E402
 
 
 def matmul_gflops(n=1024, reps=20):
@@ -86,7 +86,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         model, processor = load("micro-untrained")
         # pretrain() evaluates once at step 0 and saves at the end; time only its training steps
-        import vlm2vla_lab.models.pretrain as pt
+        import vlm2vla_lab.pretraining.pretrain as pt
 
         real_eval = pt.eval_subset
         pt.eval_subset = lambda n: real_eval(7)
@@ -97,8 +97,8 @@ def main():
         train, _ = pt.read_metrics(run)
         loop = float(train.tokens_per_s.iloc[-1])
     # stage 1 (vision tower + projector on dense targets): images per second
-    from vlm2vla_lab.models.pretrain import VisionTargets, pretrain_vision
     from vlm2vla_lab.models.world import render_scenes
+    from vlm2vla_lab.pretraining.pretrain import VisionTargets, pretrain_vision
 
     model, _ = load("micro-untrained")
     vt = VisionTargets(render_scenes(range(200), model.config.vision_config.image_size, labels=True), 4)

@@ -98,9 +98,9 @@ def main():
 
     from vlm2vla_lab.evaluation.diagnose import policy_diagnostic
     from vlm2vla_lab.evaluation.vqa import policy_retention
-    from vlm2vla_lab.models import pretrain as P
     from vlm2vla_lab.models.loader import load
     from vlm2vla_lab.models.world import continuation_items, render_scenes
+    from vlm2vla_lab.pretraining import pretrain as P
     from vlm2vla_lab.training.finetune import finetune
     from vlm2vla_lab.training.recipes import POLICY_RECIPES, simulated_dlan
 

@@ -21,7 +21,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from vlm2vla_lab.models.vision_probe import SWEEP_OPTIONS, VISION_PROBE_SEED, rendering_sweep, sweep_summary  # noqa: E402
+from vlm2vla_lab.pretraining.vision_probe import SWEEP_OPTIONS, VISION_PROBE_SEED, rendering_sweep, sweep_summary  # noqa: E402
 
 
 def option(text: str) -> tuple[str, int]:

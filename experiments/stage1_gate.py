@@ -23,8 +23,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from vlm2vla_lab.models.micro import MicroConfig  # noqa: E402
-from vlm2vla_lab.models.pretrain import pretrain_config  # noqa: E402
-from vlm2vla_lab.models.tower_search import PROBE_SEEDS, stage1_gate, stage1_head_reader, stage1_heads  # noqa: E402
+from vlm2vla_lab.pretraining.pretrain import pretrain_config  # noqa: E402
+from vlm2vla_lab.pretraining.tower_search import PROBE_SEEDS, stage1_gate, stage1_head_reader, stage1_heads  # noqa: E402
 
 
 def main():

@@ -33,7 +33,7 @@ def main():
 
     from vlm2vla_lab.evaluation.vqa import evaluate_vqa
     from vlm2vla_lab.models.loader import load
-    from vlm2vla_lab.models.minibench import load_benchmark
+    from vlm2vla_lab.pretraining.minibench import load_benchmark
     from vlm2vla_lab.training.runs import checkpoints, load_checkpoint
 
     bench = load_benchmark()

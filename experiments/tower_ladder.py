@@ -53,9 +53,9 @@ def fit_variant(name: str, states, test, y, seed: int, epochs: int, lr: float):
     import torch
 
     from vlm2vla_lab.models.micro import PROJECTOR_INIT_STD
-    from vlm2vla_lab.models.pretrain import normalise_images
-    from vlm2vla_lab.models.tower_search import TowerCandidate, candidate_model
-    from vlm2vla_lab.models.vision_probe import cnn_predict, token_reader, train_regressor
+    from vlm2vla_lab.pretraining.pretrain import normalise_images
+    from vlm2vla_lab.pretraining.tower_search import TowerCandidate, candidate_model
+    from vlm2vla_lab.pretraining.vision_probe import cnn_predict, token_reader, train_regressor
 
     x_train, x_test = states.images[~test], np.concatenate([states.images[test], states.images[~test][:500]])
     downsample, init, head_kind = VARIANTS[name]
@@ -95,8 +95,8 @@ def fit_variant(name: str, states, test, y, seed: int, epochs: int, lr: float):
 def main():
     import pandas as pd
 
-    from vlm2vla_lab.models.tower_search import keep_row
-    from vlm2vla_lab.models.vision_probe import QUANTITIES, held_out_split, near_goal_scores, random_walk_states
+    from vlm2vla_lab.pretraining.tower_search import keep_row
+    from vlm2vla_lab.pretraining.vision_probe import QUANTITIES, held_out_split, near_goal_scores, random_walk_states
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), help=f"names from {list(VARIANTS)}")

@@ -20,7 +20,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from vlm2vla_lab.models.tower_search import (  # noqa: E402
+from vlm2vla_lab.pretraining.tower_search import (  # noqa: E402
     CANDIDATES,
     PROBE_SEEDS,
     TowerCandidate,

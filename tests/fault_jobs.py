@@ -88,8 +88,8 @@ def finetune(folder, base_dir=None):
 
 
 def pretrain(folder):
-    from vlm2vla_lab.models.pretrain import PRESETS
-    from vlm2vla_lab.models.pretrain import pretrain as run
+    from vlm2vla_lab.pretraining.pretrain import PRESETS
+    from vlm2vla_lab.pretraining.pretrain import pretrain as run
 
     tiny = TINY
     cfg = dataclasses.replace(

@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "vlm2vla_lab"
 
 #: The pipeline's stages, lowest first: a module may import its own stage and those before it.
-STAGES = ("core", "data", "sim", "models", "training", "policy", "evaluation", "teaching")
+STAGES = ("core", "data", "sim", "models", "pretraining", "training", "policy", "evaluation", "teaching")
 TOP = len(STAGES)  # cli, __main__ and the package's __init__ sit above every stage
 
 

@@ -179,7 +179,7 @@ def test_a_stem_needs_the_patch_size_it_gives():
 
 
 def test_tower_search_rows_and_summary(tmp_path):
-    from vlm2vla_lab.models.tower_search import TowerCandidate, search_summary, tower_search
+    from vlm2vla_lab.pretraining.tower_search import TowerCandidate, search_summary, tower_search
 
     tiny = TowerCandidate(
         "tiny stem",
@@ -194,7 +194,7 @@ def test_tower_search_rows_and_summary(tmp_path):
     assert set(table["tower"]) == {"pixel CNN", "tiny stem"}
     assert (table["error_cm"] > 0).all()
     # the rows are scored on the approach states they name (half the episodes end near the carrot)
-    from vlm2vla_lab.models.vision_probe import NEAR_GOAL_CM, QUANTITIES, held_out_split, random_walk_states
+    from vlm2vla_lab.pretraining.vision_probe import NEAR_GOAL_CM, QUANTITIES, held_out_split, random_walk_states
 
     for probe_seed in (7000, 200_000):
         states = random_walk_states(30, probe_seed, approach=0.5)
@@ -222,8 +222,8 @@ def test_stage1_gate_runs_stage_one_once_and_reads_its_frozen_tokens(tmp_path):
     from dataclasses import replace
 
     from vlm2vla_lab.core.errors import SettingsMismatch
-    from vlm2vla_lab.models.pretrain import PRESETS
-    from vlm2vla_lab.models.tower_search import stage1_gate, stage1_head_reader, stage1_heads, stage1_model
+    from vlm2vla_lab.pretraining.pretrain import PRESETS
+    from vlm2vla_lab.pretraining.tower_search import stage1_gate, stage1_head_reader, stage1_heads, stage1_model
 
     cfg = replace(
         PRESETS["stem"],
@@ -275,7 +275,7 @@ def test_stage1_gate_runs_stage_one_once_and_reads_its_frozen_tokens(tmp_path):
 
 
 def test_a_stage_one_without_position_targets_has_no_head_to_read_with(tmp_path):
-    from vlm2vla_lab.models.tower_search import stage1_position_head
+    from vlm2vla_lab.pretraining.tower_search import stage1_position_head
 
     torch.save({"model": {}}, tmp_path / "vision_stage.pt")
     with pytest.raises(ValueError, match="no position targets"):

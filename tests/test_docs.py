@@ -228,7 +228,7 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
     )
     assert approach.idxmin() == "classic"  # the rule keeps today's rendering
     assert f"**{approach['classic']:.2f}**" in page and f"| {approach['shadows']:.2f} (" in page
-    from vlm2vla_lab.models.tower_search import search_summary
+    from vlm2vla_lab.pretraining.tower_search import search_summary
 
     search = pd.read_csv(data / "vision_tower_search.csv")
     walk = search[(search["rendering"] == "shadows") & (search["approach"] == 0.0)]
@@ -418,7 +418,7 @@ def test_the_readmes_perception_numbers_are_the_probes_rows():
     held-out states), and its capture radius is the library's measured one."""
     import pandas as pd
 
-    from vlm2vla_lab.models.vision_probe import CAPTURE_RADIUS_CM
+    from vlm2vla_lab.pretraining.vision_probe import CAPTURE_RADIUS_CM
 
     readme = (ROOT / "README.md").read_text()
     probe = pd.read_csv(ROOT / "figures" / "data" / "05_vision_probe.csv")
@@ -451,7 +451,7 @@ def test_the_docs_count_the_text_category_as_minibench_holds_it():
     """`text` is 40 items, 24 of them number comparisons ('larger', 'magnitude'), 16 direction facts."""
     from collections import Counter
 
-    from vlm2vla_lab.models.minibench import load_benchmark
+    from vlm2vla_lab.pretraining.minibench import load_benchmark
 
     bench = load_benchmark()
     families = Counter(f for c, f in zip(bench["category"], bench["family"]) if c == "text")

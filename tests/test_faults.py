@@ -133,7 +133,7 @@ def test_pretrain_killed_in_checkpoint_writes_resumes_to_the_same_model(tmp_path
     kills = [
         Kill("torch:save", "checkpoint.pt.tmp", when="during"),  # the first checkpoint half written
         Kill(
-            "vlm2vla_lab.models.pretrain:append_jsonl", '"event": "train", "step": 5'
+            "vlm2vla_lab.pretraining.pretrain:append_jsonl", '"event": "train", "step": 5'
         ),  # past checkpoint 3, steps 4-5 logged
         Kill("torch:save", "checkpoint.pt.tmp", nth=1, when="after"),  # checkpoint 6 written, not yet renamed
         Kill("os:replace", "final.tmp"),  # the final model written, not yet moved into place

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from vlm2vla_lab.models import ladder, world
+from vlm2vla_lab.models import world
 from vlm2vla_lab.models.loader import load
+from vlm2vla_lab.pretraining import ladder
 
 
 def test_ladder_questions_are_balanced_and_true():

@@ -97,7 +97,7 @@ def test_pointing_items_leave_every_other_item_as_it_was():
 def test_minibench_gains_a_pointing_category_after_its_other_items(tmp_path):
     import pandas as pd
 
-    from vlm2vla_lab.models.minibench import build_minibench
+    from vlm2vla_lab.pretraining.minibench import build_minibench
 
     old = pd.read_parquet(build_minibench(tmp_path / "old.parquet", n_scenes=8, progress=False, pointing=False))
     new = pd.read_parquet(build_minibench(tmp_path / "new.parquet", n_scenes=8, progress=False))

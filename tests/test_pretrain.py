@@ -10,8 +10,8 @@ from tiny import TINY_SETTINGS as TINY
 
 from vlm2vla_lab.core.storage import read_jsonl
 from vlm2vla_lab.models.loader import chat_prompt, load
-from vlm2vla_lab.models.pretrain import PRESETS, QADataset, pretrain, read_metrics
 from vlm2vla_lab.models.world import corpus_items
+from vlm2vla_lab.pretraining.pretrain import PRESETS, QADataset, pretrain, read_metrics
 
 
 def test_batches_are_what_the_processor_makes():
@@ -75,8 +75,8 @@ def test_same_seed_same_run(tmp_path):
 
 
 def test_token_targets_mark_each_visible_object_and_its_colour():
-    from vlm2vla_lab.models.pretrain import VisionTargets
     from vlm2vla_lab.models.world import render_scenes, token_targets
+    from vlm2vla_lab.pretraining.pretrain import VisionTargets
     from vlm2vla_lab.sim.env import SEGMENT_CLASSES
     from vlm2vla_lab.sim.scene import COLOUR_RGBA
 
@@ -98,8 +98,8 @@ def test_token_targets_mark_each_visible_object_and_its_colour():
 
 def test_vision_stage_learns_the_dense_targets():
     from vlm2vla_lab.models.micro import MicroConfig, build_micro
-    from vlm2vla_lab.models.pretrain import VisionTargets, pretrain_vision, vision_head, vision_metrics
     from vlm2vla_lab.models.world import BENCH_SEED_OFFSET, render_scenes
+    from vlm2vla_lab.pretraining.pretrain import VisionTargets, pretrain_vision, vision_head, vision_metrics
 
     _, proc = load("micro-untrained")
     model, _ = build_micro(proc.tokenizer, MicroConfig(**TINY), 0)
@@ -122,8 +122,8 @@ def test_vision_stage_learns_the_dense_targets():
 
 
 def test_fine_targets_say_where_in_the_cell_each_class_is():
-    from vlm2vla_lab.models.pretrain import VisionTargets
     from vlm2vla_lab.models.world import fine_token_targets, render_scenes, token_targets
+    from vlm2vla_lab.pretraining.pretrain import VisionTargets
     from vlm2vla_lab.sim.env import SEGMENT_CLASSES
 
     n_cls = len(SEGMENT_CLASSES) - 1
@@ -147,7 +147,7 @@ def test_fine_targets_say_where_in_the_cell_each_class_is():
 
 def test_sincos_positions_start_every_patch_apart():
     from vlm2vla_lab.models.micro import MicroConfig, build_micro
-    from vlm2vla_lab.models.pretrain import init_vision_positions, sincos2d_positions
+    from vlm2vla_lab.pretraining.pretrain import init_vision_positions, sincos2d_positions
 
     table = sincos2d_positions(8, 128)
     assert table.shape == (64, 128)
@@ -171,7 +171,7 @@ def test_sincos_positions_start_every_patch_apart():
 
 
 def test_vision_loss_weighs_coarse_and_fine_targets_apart():
-    from vlm2vla_lab.models.pretrain import vision_loss
+    from vlm2vla_lab.pretraining.pretrain import vision_loss
 
     bce = torch.nn.functional.binary_cross_entropy_with_logits
     logits, targets = torch.randn(2, 16, 30), (torch.rand(2, 16, 30) > 0.5).float()
@@ -185,7 +185,7 @@ def test_vision_loss_weighs_coarse_and_fine_targets_apart():
 
 
 def test_curriculum_pools_sample_only_the_phase_families():
-    from vlm2vla_lab.models.pretrain import phase_pools
+    from vlm2vla_lab.pretraining.pretrain import phase_pools
 
     _, processor = load("micro-untrained")
     data = QADataset(corpus_items(30, image_size=16), processor)
@@ -229,7 +229,7 @@ def test_staged_pretraining_logs_stage_one_and_resumes_exactly(tmp_path):
 
 
 def test_stage_one_on_its_own_continuous_scenes_with_fine_targets(tmp_path):
-    from vlm2vla_lab.models.pretrain import sincos2d_positions
+    from vlm2vla_lab.pretraining.pretrain import sincos2d_positions
 
     cfg = dict(
         steps=4,
@@ -346,9 +346,9 @@ def test_tune_steps_extend_a_finished_run_with_the_tower_training(tmp_path):
 
 
 def test_extra_text_items_never_hold_a_minibench_number_question():
-    from vlm2vla_lab.models.minibench import load_benchmark
-    from vlm2vla_lab.models.pretrain import pretraining_items
     from vlm2vla_lab.models.world import SKILL_FAMILIES, render_scenes, text_items
+    from vlm2vla_lab.pretraining.minibench import load_benchmark
+    from vlm2vla_lab.pretraining.pretrain import pretraining_items
 
     bench = load_benchmark()
     held_out = {q for q, f in zip(bench["question"], bench["family"]) if f in SKILL_FAMILIES}
@@ -383,7 +383,7 @@ def test_extra_text_items_never_hold_a_minibench_number_question():
 
 def test_localise_preset_is_the_shipped_recipe_with_the_probed_tower():
     from vlm2vla_lab.models.micro import MicroConfig, build_micro
-    from vlm2vla_lab.models.pretrain import init_vision_positions
+    from vlm2vla_lab.pretraining.pretrain import init_vision_positions
 
     paper, loc = PRESETS["paper"], PRESETS["localise"]
     changed = {k for k in dataclasses.asdict(paper) if getattr(paper, k) != getattr(loc, k)}
@@ -437,8 +437,8 @@ def test_position_targets_say_where_each_object_and_the_gripper_are():
 
 def test_stage_one_with_position_targets_learns_where_things_are():
     from vlm2vla_lab.models.micro import MicroConfig, build_micro
-    from vlm2vla_lab.models.pretrain import VisionTargets, position_metrics, pretrain_vision
     from vlm2vla_lab.models.world import BENCH_SEED_OFFSET, RandomScene, render_scenes
+    from vlm2vla_lab.pretraining.pretrain import VisionTargets, position_metrics, pretrain_vision
 
     _, proc = load("micro-untrained")
     model, _ = build_micro(proc.tokenizer, MicroConfig(**TINY, stem_channels=(8, 16, 32)), 0)
@@ -489,8 +489,8 @@ def test_stem_preset_is_the_shipped_recipe_with_the_localising_tower_and_data():
 
 def test_stage_one_cut_off_goes_on_from_its_checkpoint(tmp_path):
     from vlm2vla_lab.models.micro import MicroConfig, build_micro
-    from vlm2vla_lab.models.pretrain import VisionTargets, pretrain_vision
     from vlm2vla_lab.models.world import RandomScene, render_scenes
+    from vlm2vla_lab.pretraining.pretrain import VisionTargets, pretrain_vision
 
     _, proc = load("micro-untrained")
     box = RandomScene.WORKSPACE_BOX
@@ -518,7 +518,7 @@ def test_stage_one_cut_off_goes_on_from_its_checkpoint(tmp_path):
 
 
 def test_a_run_cut_off_in_stage_one_resumes_it_and_logs_each_step_once(tmp_path):
-    from vlm2vla_lab.models.pretrain import VISION_CHECKPOINT, initial_model, pretrain_config, vision_stage
+    from vlm2vla_lab.pretraining.pretrain import VISION_CHECKPOINT, initial_model, pretrain_config, vision_stage
 
     cfg = _cfg(
         tmp_path / "run",

@@ -160,8 +160,8 @@ def test_the_web_family_holds_no_trajectory_step_list_or_plan(dlan24):
     or an object, nor a MiniBench question; it is English, and the same seed gives the same texts.
     Direction clauses in the axis notation ('primarily forward (+dx) and slightly left (+dy)') are
     general physics prose and may occur: they say nothing about a scene."""
-    from vlm2vla_lab.models.minibench import load_benchmark
     from vlm2vla_lab.models.world import web_texts
+    from vlm2vla_lab.pretraining.minibench import load_benchmark
 
     texts = web_texts(3000, seed=0)
     assert texts == web_texts(3000, seed=0) and texts != web_texts(3000, seed=1)
@@ -212,8 +212,8 @@ def test_the_web_family_covers_the_words_of_dlan_that_the_scene_questions_never_
 def test_pretraining_reads_the_web_family_when_asked():
     from dataclasses import replace
 
-    from vlm2vla_lab.models.pretrain import PRESETS, pretraining_items
     from vlm2vla_lab.models.world import render_scenes
+    from vlm2vla_lab.pretraining.pretrain import PRESETS, pretraining_items
 
     cfg = replace(PRESETS["quick"], n_scenes=8)
     scenes = render_scenes(range(8), 16)
@@ -234,9 +234,9 @@ def test_the_whole_mini_internet_holds_no_trajectory_step_list_or_plan(dlan24):
     import json
     from dataclasses import fields, replace
 
-    from vlm2vla_lab.models.pretrain import PretrainConfig, pretraining_items
     from vlm2vla_lab.models.world import render_scenes, text_corpus, web_texts
     from vlm2vla_lab.policy.constrained import step_names
+    from vlm2vla_lab.pretraining.pretrain import PretrainConfig, pretraining_items
 
     shipped = json.loads(Path("data_samples/micro_base/pretrain_config.json").read_text())
     known = {f.name for f in fields(PretrainConfig)}

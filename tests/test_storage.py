@@ -81,7 +81,7 @@ def test_pickles_round_trip(tmp_path):
 def test_pretraining_into_a_folder_made_with_other_settings_is_refused(tmp_path):
     import dataclasses
 
-    from vlm2vla_lab.models.pretrain import PRESETS, pretrain
+    from vlm2vla_lab.pretraining.pretrain import PRESETS, pretrain
 
     check_settings(
         tmp_path / "run", {**dataclasses.asdict(PRESETS["quick"]), "seed": 0, "lr": 123.0}, name="config.json"

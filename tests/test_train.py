@@ -314,7 +314,7 @@ def test_paper_preset_is_app_e_and_the_launch_command_is_well_formed():
 
 def test_new_token_ids_are_the_robot_tokens_the_mini_internet_never_shows(dlan):
     from vlm2vla_lab.data.sft import build_examples
-    from vlm2vla_lab.models.minibench import load_benchmark
+    from vlm2vla_lab.pretraining.minibench import load_benchmark
     from vlm2vla_lab.training.trainer import new_token_ids
 
     _, processor = load("micro")

@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from vlm2vla_lab.models.vision_probe import (
+from vlm2vla_lab.pretraining.vision_probe import (
     CAPTURE_RADIUS_CM,
     QUANTITIES,
     READERS,
@@ -153,7 +153,7 @@ def test_shipped_probe_table_says_what_the_readme_says():
 
 def test_image_tokens_normalise_as_the_processor_does():
     from vlm2vla_lab.models.loader import load
-    from vlm2vla_lab.models.vision_probe import image_tokens
+    from vlm2vla_lab.pretraining.vision_probe import image_tokens
 
     model, processor = load("micro")
     images = random_walk_states(6, steps=2, image_size=model.config.vision_config.image_size).images
@@ -163,7 +163,7 @@ def test_image_tokens_normalise_as_the_processor_does():
 
 
 def test_error_by_distance_splits_by_the_true_distance():
-    from vlm2vla_lab.models.vision_probe import error_by_distance
+    from vlm2vla_lab.pretraining.vision_probe import error_by_distance
 
     truth = np.array([[1.0, 0.0], [2.0, 0.0], [20.0, 0.0], [0.0, 30.0]])
     pred = truth + np.array([[4.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
@@ -178,7 +178,7 @@ def test_error_by_distance_splits_by_the_true_distance():
 def test_regressor_schedule_is_checked_and_cosine_decays_to_zero():
     import torch
 
-    from vlm2vla_lab.models.vision_probe import train_regressor
+    from vlm2vla_lab.pretraining.vision_probe import train_regressor
 
     x, y = torch.randn(64, 3), np.random.default_rng(0).normal(size=(64, 2))
     with pytest.raises(ValueError, match="schedule must be"):
@@ -206,7 +206,7 @@ def test_regressor_schedule_is_checked_and_cosine_decays_to_zero():
 
 
 def test_the_rendering_sweep_scores_each_option_on_the_same_states_and_resumes(tmp_path):
-    from vlm2vla_lab.models.vision_probe import random_walk_states, rendering_sweep, sweep_summary
+    from vlm2vla_lab.pretraining.vision_probe import random_walk_states, rendering_sweep, sweep_summary
 
     out = tmp_path / "sweep.csv"
     options = [("classic", 32), ("shadows", 32), ("classic", 48)]
@@ -229,7 +229,7 @@ def test_the_rendering_sweep_scores_each_option_on_the_same_states_and_resumes(t
 
 
 def test_approach_states_end_near_the_carrot_and_leave_the_plain_walk_as_it_was():
-    from vlm2vla_lab.models.vision_probe import NEAR_GOAL_CM, QUANTITIES, random_walk_states
+    from vlm2vla_lab.pretraining.vision_probe import NEAR_GOAL_CM, QUANTITIES, random_walk_states
 
     plain = random_walk_states(40, steps=4, image_size=16)
     assert np.array_equal(plain.images, random_walk_states(40, steps=4, image_size=16, approach=0.0).images)

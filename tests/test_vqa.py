@@ -276,7 +276,7 @@ def test_minibench_report_and_the_eval_vqa_command(tmp_path):
     import subprocess
     import sys
 
-    from vlm2vla_lab.models.minibench import minibench_report
+    from vlm2vla_lab.pretraining.minibench import minibench_report
 
     table = minibench_report("micro-untrained", limit=14, n_train_scenes=20, progress=False)
     assert list(table.columns) == ["model", "blank_image", "untrained", "majority", "n"]
@@ -381,7 +381,7 @@ def test_continuation_items_cut_a_window_of_a_text_into_question_and_answer():
 
 def test_pretraining_takes_extra_items_into_its_corpus(tmp_path):
     """``pretrain(extra_items=)``: the items join the corpus, so a continued run trains on them."""
-    from vlm2vla_lab.models.pretrain import PRESETS, pretrain, read_metrics
+    from vlm2vla_lab.pretraining.pretrain import PRESETS, pretrain, read_metrics
 
     cfg = dataclasses.replace(
         PRESETS["quick"], out_root=str(tmp_path), steps=6, eval_every=100, log_every=3, n_scenes=4
@@ -397,7 +397,7 @@ def test_pretraining_takes_extra_items_into_its_corpus(tmp_path):
     import torch
 
     from vlm2vla_lab.models.loader import load
-    from vlm2vla_lab.models.pretrain import QADataset
+    from vlm2vla_lab.pretraining.pretrain import QADataset
 
     def loss_on_extra(run):
         model, processor = load(str(run / "final"))

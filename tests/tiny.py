@@ -1,11 +1,11 @@
 """The tiny randomly initialised micro VLM the tests train and load: one config for every test file
 and fault job (a 2-layer, 64-wide language model on a 1-layer, 32-wide SigLIP tower)."""
 
-import dataclasses
-
 from vlm2vla_lab.models.micro import MicroConfig
 
-TINY = MicroConfig(
+#: the settings that differ from ``MicroConfig``'s defaults, as a pretraining config holds them
+#: (``PretrainConfig.micro``)
+TINY_SETTINGS = dict(
     hidden_size=64,
     intermediate_size=128,
     head_dim=16,
@@ -15,5 +15,4 @@ TINY = MicroConfig(
     vision_intermediate_size=64,
 )
 
-#: ``TINY`` as the plain settings a pretraining config holds (``PretrainConfig.micro``)
-TINY_SETTINGS = dataclasses.asdict(TINY)
+TINY = MicroConfig(**TINY_SETTINGS)

@@ -239,7 +239,7 @@ def pretrain_cmd(
     ),
 ):
     """Pretrain the micro VLM on the mini-internet (resumes an interrupted run)."""
-    from .models.pretrain import pretrain, ship_base
+    from .pretraining.pretrain import pretrain, ship_base
 
     run = pretrain(preset, seed=seed, stage1=_need(stage1, "the stage-1 run folder", "dir") if stage1 else None)
     if ship:
@@ -276,8 +276,8 @@ def ladder_cmd(
     """The diagnostic ladder: can a fresh language model bind question words to (text | oracle |
     tower | pixel) image tokens? Writes one row per rung, step and family."""
     from .core.storage import atomic_path
-    from .models.ladder import FAMILIES, RUNGS, diagnostic_ladder
     from .models.loader import load, resolve
+    from .pretraining.ladder import FAMILIES, RUNGS, diagnostic_ladder
 
     out = _writable(out)
     rung_list = _names(rungs, RUNGS, "--rungs")
@@ -311,7 +311,7 @@ def eval_vqa(
 ):
     """MiniBench accuracy per category beside the majority, blank-image and untrained baselines."""
     from .models.loader import resolve
-    from .models.minibench import minibench_report
+    from .pretraining.minibench import minibench_report
 
     resolve(model)  # an unknown name fails here, before any work
     out = _writable(out) if out else None
@@ -635,7 +635,7 @@ def probe_vision(
     import pandas as pd
 
     from .core.storage import atomic_path
-    from .models.vision_probe import VISION_PROBE_SEED, probe_verdict, vision_probe
+    from .pretraining.vision_probe import VISION_PROBE_SEED, probe_verdict, vision_probe
 
     out = _writable(out)
     table = vision_probe(

@@ -91,7 +91,7 @@ def knowledge_items(task: str, trials: int = 30, seed: int = 0, image_size: int 
 def answer_items(model, processor, items: Sequence[dict], batch_size: int = 16) -> list[str]:
     """Greedy answers of a model to ``knowledge_items`` (as MiniBench asks its questions)."""
     from ..models.loader import generate
-    from ..models.minibench import MAX_NEW_TOKENS
+    from ..pretraining.minibench import MAX_NEW_TOKENS
 
     answers = []
     for start in range(0, len(items), batch_size):

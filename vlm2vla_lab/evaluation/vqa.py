@@ -1,6 +1,6 @@
 """VQA retention (paper Sec. 4.1, Table 1): MiniBench, two evaluation engines, the retention table.
 
-- MiniBench itself (its items, ``load_benchmark`` and the built-in scorer) is ``models.minibench``.
+- MiniBench itself (its items, ``load_benchmark`` and the built-in scorer) is ``pretraining.minibench``.
 - ``evaluate_vqa(model, processor, engine='builtin' | 'lmms-eval')``: greedy answers scored by exact
   match after ``world.normalize_answer``; per-category and overall accuracy with counts. The
   'lmms-eval' engine runs the same items as lmms-eval tasks through our plugin model and
@@ -13,7 +13,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..models.minibench import (
+from ..models.world import CATEGORIES
+from ..pretraining.minibench import (
     MAX_NEW_TOKENS,
     answer_minibench,
     load_benchmark,
@@ -21,7 +22,6 @@ from ..models.minibench import (
     select_items,
     summarise_answers,
 )
-from ..models.world import CATEGORIES
 
 
 def evaluate_vqa(

@@ -1,11 +1,11 @@
-"""The base VLM: loading real and micro checkpoints, the mini-internet it learns from, pretraining
-and the probes that read it.
+"""The base VLM: loading real and micro checkpoints, the mini-internet the micro model learns from,
+and Fig. 2's log-probabilities of a base.
 
 ``loader`` (load / generate / chat prompts for Gemma-3, SmolVLM and the micro model), ``micro``
-(the micro Gemma-3 and its tokenizer), ``world`` (the mini-internet: pictures, questions, web text),
-``pretrain`` (the base's curriculum), ``ladder`` (what each pretraining rung can learn),
-``logprobs`` (Fig. 2's log-probabilities) and ``vision_probe`` (what the frozen image tokens hold).
-Imports ``core``, ``data`` and ``sim``.
+(the micro Gemma-3 and its tokenizer), ``conv_stem`` (the convolutional-stem vision tower),
+``world`` (the mini-internet: pictures, questions, web text) and ``logprobs`` (Fig. 2's
+log-probabilities). The micro base's pretraining and the probes that choose its design are the next
+stage, ``pretraining``. Imports ``core``, ``data`` and ``sim``.
 """
 
 from .loader import chat_prompt, encode, generate, is_multimodal, load, resolve, tokenizer_of

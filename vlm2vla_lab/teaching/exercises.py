@@ -141,7 +141,7 @@ def _toy_items(seed: int):
 def _compare_per_category(name, fn, column, what):
     import datasets
 
-    from ..models.minibench import baselines
+    from ..pretraining.minibench import baselines
 
     for seed in (0, 1):
         train, bench = _toy_items(seed)

@@ -436,7 +436,7 @@ def plot_vision_probe(
     held-out error in cm, with the carrot's measured capture radius as a dashed line."""
     import matplotlib.pyplot as plt
 
-    from ..models.vision_probe import CAPTURE_RADIUS_CM, QUANTITIES, READERS
+    from ..pretraining.vision_probe import CAPTURE_RADIUS_CM, QUANTITIES, READERS
 
     _style()
     tolerance_cm = CAPTURE_RADIUS_CM if tolerance_cm is None else tolerance_cm
@@ -618,7 +618,7 @@ def plot_ladder(df, ax=None):
     """Held-out accuracy against steps, one line per rung (and line style per family); chance dashed."""
     import matplotlib.pyplot as plt
 
-    from ..models.ladder import RUNGS
+    from ..pretraining.ladder import RUNGS
 
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 3.2))

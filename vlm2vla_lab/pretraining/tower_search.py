@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .micro import PROJECTOR_INIT_STD  # the candidates' projector spread
+from ..models.micro import PROJECTOR_INIT_STD  # the candidates' projector spread
 
 #: The two probe sets of a search: the perception probe's own seeds and a sibling set.
 PROBE_SEEDS = (7000, 200_000)
@@ -89,8 +89,8 @@ CANDIDATES = {
 
 def candidate_model(candidate: TowerCandidate, image_size: int, seed: int):
     """A fresh micro VLM with the candidate's tower (the micro tokenizer; the language side is unused)."""
-    from .loader import load
-    from .micro import MicroConfig, build_micro
+    from ..models.loader import load
+    from ..models.micro import MicroConfig, build_micro
     from .pretrain import init_vision_positions
 
     _, proc = load("micro-untrained")
@@ -305,9 +305,9 @@ def position_head_scores(model, head, states) -> dict:
     of episodes, as ``frozen_token_scores`` holds out), with nothing trained on the probe. Beside
     ``frozen_token_scores`` it says whether the frozen tokens hold the offset (the head finds it) and
     a reader fitted on a few thousand probe states does not get it out, or the tokens do not hold it."""
+    from ..models.world import POSITION_TARGETS
     from .pretrain import head_positions
     from .vision_probe import QUANTITIES, held_out_split, near_goal_scores
-    from .world import POSITION_TARGETS
 
     test = held_out_split(states.episode)
     was_training = model.training
@@ -326,8 +326,8 @@ def stage1_position_head(run_dir, model):
 
     import torch
 
+    from ..models.world import POSITION_TARGETS
     from .pretrain import position_head
-    from .world import POSITION_TARGETS
 
     saved = torch.load(Path(run_dir) / "vision_stage.pt", weights_only=False)
     if "position_head" not in saved:
@@ -476,7 +476,7 @@ def stage1_gate(
                 )
             if model is None:
                 if cfg is None:
-                    from .loader import load
+                    from ..models.loader import load
 
                     model, _ = load("micro")
                 else:

@@ -36,8 +36,8 @@ _ANSWERS = ("yes", "no")
 
 def ladder_questions(layout, rng: np.random.Generator, families=FAMILIES) -> list[tuple[str, str, str]]:
     """(family, question, answer) for one layout; the presence question is balanced yes/no."""
+    from ..models.world import left_of_question, presence_question
     from ..sim.scene import OBJECTS
-    from .world import left_of_question, presence_question
 
     objs = list(layout.objects)
     pos = {o: np.array(p) for o, p in layout.objects.items()}
@@ -75,7 +75,7 @@ class _Oracle:
 def token_classes(labels: np.ndarray, side: int) -> np.ndarray:
     """The dominant thing in each of ``side`` x ``side`` cells of a segmentation (objects, cards,
     containers and the hand before the background), row major."""
-    from .world import cell_counts
+    from ..models.world import cell_counts
 
     counts = cell_counts(labels, side, int(labels.max()) + 1)
     fg = counts[:, 1:]
@@ -102,9 +102,9 @@ def ladder_data(families, n_scenes: int, n_heldout: int, seed: int, progress: bo
     their questions (``ladder_questions``)."""
     import torch
 
-    from .loader import load
-    from .micro import build_micro
-    from .world import BENCH_SEED_OFFSET, render_scenes
+    from ..models.loader import load
+    from ..models.micro import build_micro
+    from ..models.world import BENCH_SEED_OFFSET, render_scenes
 
     _, base_proc = load("micro-untrained")
     tok = base_proc.tokenizer
@@ -141,8 +141,8 @@ class RungModel:
     def __init__(self, rung: str, data: LadderData, seed: int, tower=None):
         import torch
 
+        from ..models.micro import build_micro
         from ..sim.env import SEGMENT_CLASSES
-        from .micro import build_micro
 
         self.rung, self.data, tok = rung, data, data.tok
         torch.manual_seed(seed)
@@ -165,7 +165,7 @@ class RungModel:
 
     def prompt(self, split: str, i: int, question: str) -> list[int]:
         """The token ids of the question's chat prompt (for ``text``, with the scene's objects listed)."""
-        from .loader import chat_prompt
+        from ..models.loader import chat_prompt
 
         tok, proc = self.data.tok, self.proc
         if self.rung == "text":

@@ -32,7 +32,7 @@ The staged recipe (``PRESETS['paper']``; real VLMs are built in stages too):
 
 Why staged: trained end to end from scratch, a model learns the text-only prior and never uses the
 image. A fresh language model binds a question word to the objects quickly when the image tokens
-carry them cleanly, and slowly from a weak tower (the diagnostic ladder, ``models.ladder``, measures
+carry them cleanly, and slowly from a weak tower (the diagnostic ladder, ``pretraining.ladder``, measures
 it), so stage 1 makes the tokens clean and the curriculum teaches that binding alone first. The
 measurements behind the recipe are in docs/history.md.
 Images are rendered at the model's input size and normalised exactly as ``Gemma3ImageProcessorPil``
@@ -51,7 +51,7 @@ import numpy as np
 
 from ..core.errors import UnknownName, lookup
 from ..core.storage import append_jsonl, atomic_dir, atomic_path, check_settings, read_jsonl, rewrite_jsonl
-from .micro import PROJECTOR_INIT_STD
+from ..models.micro import PROJECTOR_INIT_STD
 
 
 @dataclass
@@ -259,7 +259,7 @@ class QADataset:
     """
 
     def __init__(self, items: list[dict], processor):
-        from .loader import chat_prompt
+        from ..models.loader import chat_prompt
 
         tok = processor.tokenizer
         images, index = [], {}
@@ -356,7 +356,7 @@ class VisionTargets:
     object and the gripper are (``world.position_targets``: ``positions`` (N, K, 3) cm, ``present`` (N, K))."""
 
     def __init__(self, scenes, side: int, sub: int = 1, positions: bool = False):
-        from .world import fine_token_targets, position_targets, token_targets
+        from ..models.world import fine_token_targets, position_targets, token_targets
 
         self.images = np.stack([sc.image for sc in scenes])
         self.targets = np.stack([token_targets(sc, side) for sc in scenes])
@@ -442,7 +442,7 @@ def head_positions(model, head, images: np.ndarray, batch_size: int = 128) -> np
 
 def position_metrics(model, head, data: VisionTargets, batch_size: int = 128) -> dict:
     """Held-out error (cm) of the position head: the carrot's (x, y) and the gripper's (x, y, z), mean Euclidean."""
-    from .world import POSITION_TARGETS
+    from ..models.world import POSITION_TARGETS
 
     pred = head_positions(model, head, data.images, batch_size)
     c, g = POSITION_TARGETS.index("carrot"), len(POSITION_TARGETS) - 1
@@ -630,12 +630,12 @@ def pretraining_items(cfg: PretrainConfig, scenes, image_size: int) -> list[dict
     """The corpus of a run: the scene items of ``world.corpus_items``, ``cfg.web_items`` continuations of
     ``world.web_texts`` and ``cfg.text_items`` extra text questions. With extra text, MiniBench's number-comparison questions (``world.SKILL_FAMILIES``;
     the question alone fixes the answer) are dropped from both, so the benchmark tests the skill."""
+    from ..models.world import SKILL_FAMILIES, corpus_items, text_items
     from .minibench import load_benchmark
-    from .world import SKILL_FAMILIES, corpus_items, text_items
 
     items = corpus_items(cfg.n_scenes, seed=0, image_size=image_size, scenes=scenes, pointing=cfg.pointing)
     if cfg.web_items:
-        from .world import continuation_items, web_texts
+        from ..models.world import continuation_items, web_texts
 
         items += continuation_items(web_texts(max(1, cfg.web_items // 4), seed=2), cfg.web_items, scenes, seed=3)
     if not cfg.text_items:
@@ -678,8 +678,8 @@ def eval_subset(n: int):
 def initial_model(cfg: PretrainConfig, seed: int):
     """The model a run starts from: the untrained micro checkpoint, or a fresh micro model of
     ``cfg.micro``'s shape with the same tokenizer."""
-    from .loader import load
-    from .micro import MicroConfig, build_micro
+    from ..models.loader import load
+    from ..models.micro import MicroConfig, build_micro
 
     if cfg.micro:
         _, base_proc = load("micro-untrained")
@@ -762,7 +762,7 @@ def vision_stage(
     stage is done."""
     import torch
 
-    from .world import BENCH_SEED_OFFSET, VISION_SEED_OFFSET, RandomScene, render_scenes
+    from ..models.world import BENCH_SEED_OFFSET, VISION_SEED_OFFSET, RandomScene, render_scenes
 
     metrics = out / "metrics.jsonl"
     ckpt = out / VISION_CHECKPOINT
@@ -914,8 +914,8 @@ def pretrain(
     import torch
     from tqdm.auto import tqdm
 
-    from .micro import save_micro
-    from .world import render_scenes
+    from ..models.micro import save_micro
+    from ..models.world import render_scenes
 
     cfg = pretrain_config(config)
     out = Path(out_dir).expanduser() if out_dir else run_dir(cfg, seed)
@@ -1010,7 +1010,7 @@ def pretrain(
     model.eval()
     with atomic_dir(out / "final") as final:  # a kill mid-save leaves no half model for ship_base to copy
         save_micro(model, processor, final)
-    print(f"done: {out} (plot with vlm2vla_lab.models.pretrain.read_metrics('{out}'))")
+    print(f"done: {out} (plot with vlm2vla_lab.pretraining.pretrain.read_metrics('{out}'))")
     return out
 
 
@@ -1029,7 +1029,7 @@ def ship_base(run: str | os.PathLike, out: str | os.PathLike | None = None, repo
     config, the run's config.json and metrics.jsonl, and its MiniBench report beside the baselines)."""
     import shutil
 
-    from .micro import REPO_ROOT
+    from ..models.micro import REPO_ROOT
 
     run = Path(run)
     if not (run / "final" / "config.json").exists():

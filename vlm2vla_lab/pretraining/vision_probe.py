@@ -402,7 +402,7 @@ def vision_probe(
 
     processor = None
     if isinstance(model, str):
-        from .loader import load
+        from ..models.loader import load
 
         model, processor = load(model)
     if states is None:

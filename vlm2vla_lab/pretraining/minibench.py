@@ -15,8 +15,8 @@ import os
 from pathlib import Path
 
 from ..core.storage import atomic_path
-from .micro import REPO_ROOT
-from .world import answer_correct
+from ..models.micro import REPO_ROOT
+from ..models.world import answer_correct
 
 MAX_NEW_TOKENS = 16
 
@@ -38,7 +38,7 @@ def build_minibench(
     import datasets
     from PIL import Image
 
-    from .world import minibench_items
+    from ..models.world import minibench_items
 
     items = minibench_items(n_scenes, image_size, progress=progress, pointing=pointing)
     rows = []
@@ -82,7 +82,7 @@ def load_benchmark(split: str = "test", path: str | os.PathLike | None = None):
     path = Path(path) if path else minibench_path()
     if not path.exists():
         raise FileNotFoundError(
-            f"MiniBench is missing at {path}; build it with vlm2vla_lab.models.minibench.build_minibench()"
+            f"MiniBench is missing at {path}; build it with vlm2vla_lab.pretraining.minibench.build_minibench()"
         )
     return datasets.load_dataset("parquet", data_files={"test": str(path)}, split="test")
 
@@ -129,7 +129,7 @@ def answer_minibench(
     from PIL import Image
     from tqdm.auto import tqdm
 
-    from .loader import generate
+    from ..models.loader import generate
 
     rows = []
     for start in tqdm(range(0, len(ds), batch_size), desc="MiniBench", disable=not progress):
@@ -191,8 +191,8 @@ def minibench_report(
     Returns a DataFrame (rows: categories and 'overall'; columns: model, blank_image, untrained, majority, n)."""
     import pandas as pd
 
-    from .loader import load
-    from .world import corpus_items
+    from ..models.loader import load
+    from ..models.world import corpus_items
 
     bench = load_benchmark()
     if limit is not None:
