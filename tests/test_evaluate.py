@@ -58,11 +58,13 @@ def test_wilson_interval():
 
 
 class Counting(RandomPolicy):
+    """A random policy that counts the episodes it starts (``reset``, as the harness's loop calls it)."""
+
     calls = 0
 
-    def run_episode(self, *a, **k):
+    def reset(self, *a, **k):
         Counting.calls += 1
-        return super().run_episode(*a, **k)
+        return super().reset(*a, **k)
 
 
 def test_suite_resumes_after_an_interruption(tmp_path):

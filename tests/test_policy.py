@@ -531,3 +531,46 @@ def test_lockstep_keeps_at_most_its_width_of_episodes_open_and_refills(tiny, mon
     rows = list(closed_loop.run_lockstep(pol, jobs, max_steps=3 + 0, width=2))
     assert sorted(r["seed"] for r in rows) == [40, 41, 42, 43, 44] and most[0] == 2 and open_now[0] == 0
     assert opened == [40, 41, 42, 43, 44]
+
+
+# --- LeRobot's shape: the plain loop against the coroutine --------------------------------------
+
+
+def _log_fields(log):
+    cycles = [
+        (c.subtask, c.plan, c.actions, c.retries, c.fallback, c.steps, c.verified, c.oracle, c.error)
+        for c in log.cycles
+    ]
+    frames = None if log.frames is None else [f.tobytes() for f in log.frames]
+    return log.plan_text, log.subtasks, log.subtask_retries, cycles, frames, log.overlays
+
+
+@pytest.mark.parametrize(
+    "kind", ["hierarchical-oracle", "hierarchical-open-loop", "hierarchical-tokens", "reactive", "random"]
+)
+def test_the_plain_loop_is_the_coroutine_episode(tiny, codec, kind):
+    """``closed_loop.rollout`` (reset, select_action, the harness's env.step, finish) gives the same
+    record as the episode's generator driven alone (``run_episode``), sampled decoding included: the
+    same subtasks, plans, chunks, verdicts, steps, frames and captions."""
+    from vlm2vla_lab.evaluation.closed_loop import rollout
+
+    model, processor = tiny
+    kw = dict(sampling=PAPER_SAMPLING, constrained=True, max_new_tokens={"motion": 12})
+    make = {
+        "hierarchical-oracle": lambda: HierarchicalPolicy(model, processor, verifier=OracleVerifier(), **kw),
+        "hierarchical-open-loop": lambda: HierarchicalPolicy(model, processor, max_attempts=2, **kw),
+        "hierarchical-tokens": lambda: HierarchicalPolicy(
+            model, processor, representation="tokens", codec=codec, verifier=OracleVerifier(), **kw
+        ),
+        "reactive": lambda: ReactivePolicy(model, processor, **kw),
+        "random": lambda: RandomPolicy(),
+    }[kind]
+    for task, seed in (("pick_up_carrot", 3), ("item_above_picture", 4)):
+        env, obs, info = _env(task, seed, max_steps=14)
+        plain = rollout(make(), env, obs, info, seed=seed, record=True)
+        env, obs, info = _env(task, seed, max_steps=14)
+        alone = make().run_episode(env, obs, info, seed=seed, record=True)
+        assert _log_fields(plain) == _log_fields(alone)
+        assert len(plain.frames) == len(plain.overlays) > 1
+        if kind != "random":
+            assert sum(c.steps for c in plain.cycles) == len(plain.frames) - 1 and plain.cycles

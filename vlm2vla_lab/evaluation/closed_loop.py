@@ -176,6 +176,38 @@ def _episode_row(policy, env, log, seed: int, trial: int, image_size: int, max_s
     return row
 
 
+def rollout(policy, env, obs, info, seed: int = 0, record: bool = False):
+    """One episode as the paper runs it (App. C.4), the harness stepping the environment: the
+    policy's ``EpisodeLog``, with the frames and their captions if ``record``.
+
+    The policy (LeRobot's shape) is reset with the episode's seed; each step it is given the
+    observation and the simulator's info and returns an action. A hierarchical policy predicts the
+    subtasks once from o_0 and the instruction, then per inference cycle a motion plan and an action
+    chunk, whose actions it returns one by one; when the chunk has run, the verifier (App. C.5)
+    judges the subtask on the current observation and the policy advances or retries. The episode
+    ends when the policy is done (every subtask), when the task succeeds, or at the step budget. The
+    scripted expert steps the simulator itself (its own ``run_episode``)."""
+    import numpy as np
+
+    if not policy.selects_actions:
+        return policy.run_episode(env, obs, info, seed=seed, record=record)
+    policy.reset(seed, env.task.in_distribution, env)
+    frames, overlays = ([obs["image"]], [("", "", None)]) if record else (None, None)
+    while True:
+        action = policy.select_action(obs, info)
+        if action is None:  # every subtask done
+            break
+        obs, _, terminated, truncated, info = env.step(np.asarray(action, float))
+        if record:
+            frames.append(obs["image"])
+            overlays.append((*policy.caption, [round(float(v), 3) for v in action]))
+        if terminated or truncated:  # the task succeeded, or the step budget ran out
+            break
+    log = policy.finish(obs, info)
+    log.frames, log.overlays = frames, overlays
+    return log
+
+
 def run_episode(
     policy,
     task: str,
@@ -190,7 +222,7 @@ def run_episode(
     the task's step budget (App. C.1's tasks: 50 to 150 steps)."""
     env, obs, info = _open_episode(task, trial, seed, image_size, max_steps)
     try:
-        log = policy.run_episode(env, obs, info, seed=seed, record=record)
+        log = rollout(policy, env, obs, info, seed=seed, record=record)
         return _episode_row(policy, env, log, seed, trial, image_size, max_steps, record)
     finally:
         env.close()

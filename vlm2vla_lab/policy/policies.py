@@ -20,7 +20,12 @@ Robustness, measured rather than assumed:
   chat header and the image tokens) once per cycle and generates both answers from a copy of its
   key/value cache.
 
-An episode is also a generator (``Policy.episode``) that yields each generation it needs as a
+A policy has LeRobot's shape: ``reset(seed)`` starts an episode and ``select_action(obs, info)``
+returns its next action, from a queue that the hierarchy fills one inference cycle at a time;
+``finish(obs, info)`` closes the record. The harness steps the environment
+(``evaluation.closed_loop.rollout``, a plain loop).
+
+The same episode is also a generator (``Policy.episode``) that yields each generation it needs as a
 ``GenRequest`` and is sent the text back: ``drive`` runs one alone, ``lockstep`` runs many together
 and generates the requests of one kind in one batched call (``Generator.batch``);
 ``closed_loop.run_suite(batch_size=...)`` evaluates that way (``policy.generation`` has the machinery).
@@ -35,6 +40,7 @@ from __future__ import annotations
 
 import functools
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -110,6 +116,24 @@ class EpisodeLog:
     overlays: list | None = None  # per frame: (subtask, plan, action) shown by the rollout viewer
 
 
+@dataclass
+class _Episode:
+    """One episode's progress under ``reset`` / ``select_action``: its seed stream, the record so far,
+    the current subtask, its attempts, the gripper's last command and the current cycle's queue."""
+
+    next_seed: Callable[[], int]
+    in_distribution: bool = True
+    env: object = None
+    instruction: str = ""
+    log: EpisodeLog | None = None
+    i: int = 0
+    attempts: int = 0
+    gripper: float = 1.0
+    cycle: Cycle | None = None
+    before: dict | None = None
+    queue: deque = field(default_factory=deque)
+
+
 class Rollout:
     """Steps an environment for a policy, keeping frames and their captions when asked."""
 
@@ -149,6 +173,27 @@ class Policy:
     name = "policy"
     planning = False  # scored with its plan text (App. C.1)
     constrained = False
+    #: whether the policy offers LeRobot's shape: ``reset``, ``select_action`` and ``finish``, with the
+    #: harness stepping the environment (``evaluation.closed_loop.rollout``)
+    selects_actions = False
+
+    def reset(self, seed: int = 0, in_distribution: bool = True, env=None) -> None:
+        """Start an episode (LeRobot's ``reset``): ``seed`` seeds its generation calls,
+        ``in_distribution`` picks the subtask temperature; ``env`` is read only by the policy
+        diagnostic's subtask oracle."""
+        raise NotImplementedError
+
+    def select_action(self, obs: dict, info: dict) -> list[float] | None:
+        """The next action (LeRobot's ``select_action``) given the observation and the simulator's
+        ``info`` (its instruction; the oracle verifier's ground truth); None once the policy is done."""
+        raise NotImplementedError
+
+    def finish(self, obs: dict, info: dict) -> EpisodeLog:
+        """The episode's record, its last cycle closed on the final observation."""
+        raise NotImplementedError
+
+    #: (subtask, plan) the current action comes from, the caption of a recorded frame
+    caption = ("", "")
 
     def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
         raise NotImplementedError
@@ -205,7 +250,9 @@ class _ModelPolicy(Policy):
             return getattr(value, "__qualname__", type(value).__qualname__)  # a verifier or an oracle: what it is
 
         settings = sorted(
-            (k, describe(v)) for k, v in vars(self).items() if k not in ("generate", "_oracle", "_calls", "fingerprint")
+            (k, describe(v))
+            for k, v in vars(self).items()
+            if k not in ("generate", "_oracle", "_calls", "fingerprint", "_episode")
         )
         if self.constrained:
             from .constrained import GRAMMAR_REVISION
@@ -416,6 +463,91 @@ class HierarchicalPolicy(_ModelPolicy):
         action chunk conditioned on it (``chunk`` given: that one)."""
         return self.drive(self._cycle_steps(image, subtask, functools.partial(self._seed, seed), gripper, plan, chunk))
 
+    def _judge(self, cyc: Cycle, subtasks: list, i: int, before: dict, after: dict, info: dict) -> bool:
+        """App. C.5: the verifier's verdict on subtask ``i`` after ``cyc``'s chunk (kept in ``cyc``,
+        with the oracle's beside it when asked); whether to advance to the next subtask."""
+        nxt = subtasks[i + 1] if i + 1 < len(subtasks) else None
+        judge = (subtasks[i], nxt, before, after, info)
+        if isinstance(self.verifier, OracleVerifier):
+            cyc.verified = cyc.oracle = self.verifier(*judge)
+            return cyc.verified is not False  # None: the subtask cannot be judged, so move on
+        cyc.oracle = self._oracle(*judge) if self.shadow_oracle else None
+        if self.verifier is None:
+            return True  # no verifier: advance after every chunk
+        try:
+            cyc.verified = bool(self.verifier(*judge))
+        except VerifierParseError as exc:
+            cyc.verified, cyc.error = None, f"verifier: {exc}"
+            return False
+        return cyc.verified
+
+    def _oracle_plan_and_chunk(self, subtasks: list, i: int, obs: dict, info: dict, gripper: float):
+        """The diagnostic's oracle plan and chunk for subtask ``i`` (None where there is no oracle)."""
+        plan = self.plan_oracle(subtasks[i], obs, info, subtasks, gripper) if self.plan_oracle is not None else None
+        chunk = self.chunk_oracle(subtasks[i], obs, info, gripper) if self.chunk_oracle is not None else None
+        return plan, chunk
+
+    # --- LeRobot's shape: the harness steps the environment -----------------------------------------
+
+    selects_actions = True
+
+    def reset(self, seed: int = 0, in_distribution: bool = True, env=None) -> None:
+        self._episode = _Episode(seed_stream(seed), in_distribution, env)
+
+    @property
+    def caption(self):
+        cyc = getattr(self, "_episode", None) and self._episode.cycle
+        return (cyc.subtask, cyc.plan) if cyc else ("", "")
+
+    def select_action(self, obs: dict, info: dict) -> list[float] | None:
+        """The paper's loop, one action at a time: on the first call the subtask list (App. C.4, from
+        o_0 and the instruction); then an action of the queue the current cycle's chunk filled. When
+        the queue runs out, the verifier judges the subtask on this observation (advance, or retry it,
+        up to ``max_attempts`` cycles), and the next cycle predicts its motion plan and chunk. None
+        once every subtask is done."""
+        ep = self._episode
+        if ep.log is None:
+            if self.subtask_oracle is not None:
+                subtasks, retries = list(self.subtask_oracle(ep.env)), 0
+                raw = repr(subtasks)
+            else:
+                subtasks, retries, raw = self.drive(
+                    self._subtask_steps(obs["image"], info["instruction"], ep.next_seed, ep.in_distribution)
+                )
+            ep.log = EpisodeLog(plan_text=raw, subtasks=subtasks, subtask_retries=retries)
+        subtasks = ep.log.subtasks
+        while True:
+            if ep.cycle is not None and not ep.queue:  # the chunk has run: judge the subtask
+                self._close_cycle(obs, info)
+            if ep.i >= len(subtasks):
+                return None
+            if ep.cycle is None:  # a new inference cycle: motion plan, then the chunk conditioned on it
+                plan, chunk = self._oracle_plan_and_chunk(subtasks, ep.i, obs, info, ep.gripper)
+                ep.cycle = self.drive(
+                    self._cycle_steps(obs["image"], subtasks[ep.i], ep.next_seed, ep.gripper, plan, chunk)
+                )
+                ep.before, ep.queue = obs, deque(expand_chunk(ep.cycle.actions))
+            if ep.queue:
+                action = ep.queue.popleft()
+                ep.cycle.steps += 1
+                ep.gripper = float(action[3] >= 0.5)
+                return action
+
+    def _close_cycle(self, obs: dict, info: dict) -> None:
+        ep = self._episode
+        ok = self._judge(ep.cycle, ep.log.subtasks, ep.i, ep.before, obs, info)
+        ep.log.cycles.append(ep.cycle)
+        ep.cycle, ep.attempts = None, ep.attempts + 1
+        if ok or ep.attempts >= self.max_attempts:
+            ep.i, ep.attempts = ep.i + 1, 0
+
+    def finish(self, obs: dict, info: dict) -> EpisodeLog:
+        if self._episode.cycle is not None:  # the episode ended mid-chunk, or right after it
+            self._close_cycle(obs, info)
+        return self._episode.log
+
+    # --- the same episode as a generator of generation requests (the batched, lockstep path) ------
+
     def episode(self, env, obs, info, seed: int = 0, record: bool = False, in_distribution: bool | None = None):
         """The episode as a generator of ``GenRequest``s (see ``Policy``); returns its ``EpisodeLog``.
         In lockstep the cycle times (``Cycle.cycle_s``) include the other episodes' share of each batch."""
@@ -434,33 +566,14 @@ class HierarchicalPolicy(_ModelPolicy):
         i, attempts, gripper = 0, 0, 1.0
         while i < len(subtasks) and not roll.done:
             before = roll.obs
-            plan = (
-                self.plan_oracle(subtasks[i], before, roll.info, subtasks, gripper)
-                if self.plan_oracle is not None
-                else None
-            )
-            chunk = (
-                self.chunk_oracle(subtasks[i], before, roll.info, gripper) if self.chunk_oracle is not None else None
-            )
+            plan, chunk = self._oracle_plan_and_chunk(subtasks, i, before, roll.info, gripper)
             cyc = yield from self._cycle_steps(before["image"], subtasks[i], next_seed, gripper, plan=plan, chunk=chunk)
             for a in expand_chunk(cyc.actions):
                 cyc.steps += 1
                 gripper = float(a[3] >= 0.5)
                 if not roll.step(a, (subtasks[i], cyc.plan)):
                     break
-            nxt = subtasks[i + 1] if i + 1 < len(subtasks) else None
-            judge = (subtasks[i], nxt, before, roll.obs, roll.info)
-            if isinstance(self.verifier, OracleVerifier):
-                cyc.verified = cyc.oracle = self.verifier(*judge)
-                ok = cyc.verified is not False  # None: the subtask cannot be judged, so move on
-            else:
-                cyc.oracle = self._oracle(*judge) if self.shadow_oracle else None
-                ok = True  # no verifier: advance after every chunk
-                if self.verifier is not None:
-                    try:
-                        cyc.verified = ok = bool(self.verifier(*judge))
-                    except VerifierParseError as exc:
-                        cyc.verified, ok, cyc.error = None, False, f"verifier: {exc}"
+            ok = self._judge(cyc, subtasks, i, before, roll.obs, roll.info)
             log.cycles.append(cyc)
             attempts += 1
             if ok or attempts >= self.max_attempts:
@@ -481,6 +594,42 @@ class ReactivePolicy(_ModelPolicy):
 
     name = "reactive"
     planning = False
+    selects_actions = True
+
+    def reset(self, seed: int = 0, in_distribution: bool = True, env=None) -> None:
+        self._episode = _Episode(seed_stream(seed), in_distribution, log=EpisodeLog(plan_text=None))
+
+    @property
+    def caption(self):
+        return (self._episode.instruction, "") if getattr(self, "_episode", None) else ("", "")
+
+    def select_action(self, obs: dict, info: dict) -> list[float]:
+        """An action of the current chunk; when it runs out, the next chunk from this observation and
+        the instruction (``REACTIVE_PROMPT``). It never ends the episode itself: the budget does."""
+        ep = self._episode
+        if not ep.instruction:
+            ep.instruction = info["instruction"]
+        while not ep.queue:
+            if ep.cycle is not None:
+                ep.log.cycles.append(ep.cycle)
+            t0 = time.perf_counter()
+            prompt = REACTIVE_PROMPT.format(instruction=ep.instruction)
+            actions, retries, fallback, error, _ = self.drive(
+                self._chunk_steps(prompt, obs["image"], ep.next_seed, ep.gripper)
+            )
+            dt = time.perf_counter() - t0
+            ep.cycle = Cycle(ep.instruction, "", actions, dt, 0.0, dt, retries, fallback, error=error)
+            ep.queue = deque(expand_chunk(actions))
+        action = ep.queue.popleft()
+        ep.cycle.steps += 1
+        ep.gripper = float(action[3] >= 0.5)
+        return action
+
+    def finish(self, obs: dict, info: dict) -> EpisodeLog:
+        if self._episode.cycle is not None:
+            self._episode.log.cycles.append(self._episode.cycle)
+            self._episode.cycle = None
+        return self._episode.log
 
     def episode(self, env, obs, info, seed: int = 0, record: bool = False):
         next_seed = seed_stream(seed)
@@ -509,7 +658,9 @@ class ReactivePolicy(_ModelPolicy):
 
 
 class ExpertPolicy(Policy):
-    """The scripted expert (``sim.expert.ScriptedExpert``) reading the true state: the upper bound."""
+    """The scripted expert (``sim.expert.ScriptedExpert``) reading the true state: the upper bound.
+    It steps the simulator itself (its moves are closed-loop on the true state), so it keeps
+    ``run_episode`` only."""
 
     name = "expert"
 
@@ -531,6 +682,16 @@ class RandomPolicy(Policy):
     """Uniform random displacements (up to 3 cm per axis) and a random gripper command each step: the lower bound."""
 
     name = "random"
+    selects_actions = True
+
+    def reset(self, seed: int = 0, in_distribution: bool = True, env=None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def select_action(self, obs: dict, info: dict) -> list[float]:
+        return [*self._rng.uniform(-0.03, 0.03, 3), float(self._rng.random() < 0.5)]
+
+    def finish(self, obs: dict, info: dict) -> EpisodeLog:
+        return EpisodeLog(plan_text=None)
 
     def run_episode(self, env, obs, info, seed: int = 0, record: bool = False) -> EpisodeLog:
         rng = np.random.default_rng(seed)
