@@ -340,18 +340,14 @@ def stage1_position_head(run_dir, model):
 def _stage1_measured(rows, tower: str, seed: int, probe_seed: int, approach: float, fit_episodes: int = 0) -> bool:
     """Whether ``rows`` hold the measurement of ``tower`` from ``seed`` on that probe set already (with
     the reader fitted on ``fit_episodes`` extra episodes; rows from before the option: 0)."""
-    from .vision_probe import row_approach
-
-    def extra(r):
-        value = r.get("fit_episodes", 0)
-        return 0 if value is None or value != value else int(value)
+    from .vision_probe import row_approach, row_value
 
     return any(
         r["tower"] == tower
         and r["seed"] == seed
         and r["probe_seed"] == probe_seed
         and row_approach(r) == approach
-        and extra(r) == fit_episodes
+        and row_value(r, "fit_episodes") == fit_episodes
         for r in rows
     )
 

@@ -509,10 +509,16 @@ def held_out_split(episode: np.ndarray, test_fraction: float = 0.2) -> np.ndarra
     return episode >= first_test
 
 
+def row_value(row: dict, key: str, default: float = 0.0) -> float:
+    """A result row's setting ``key``; ``default`` for rows written before the setting existed (a
+    missing column, or the NaN a CSV gives it)."""
+    value = row.get(key, default)
+    return default if value is None or value != value else float(value)
+
+
 def row_approach(row: dict) -> float:
     """A result row's ``approach`` share (rows written before the option existed: 0, a plain walk)."""
-    value = row.get("approach", 0.0)
-    return 0.0 if value is None or value != value else float(value)
+    return row_value(row, "approach")
 
 
 #: The headroom sweep's options: (rendering name in ``sim.scene.RENDERINGS``, image size in px).
