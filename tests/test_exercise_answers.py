@@ -163,7 +163,8 @@ def test_mean_logprob_accepts_correct_answers_and_rejects_wrong_ones():
 
 def codec_leaving_out(rule):
     """Exercise 01.2 from its text, the skipping rules in order as a student would write them, with
-    the rule named ``rule`` left out (or made too strict); ``None``: every rule as the text states it."""
+    the rule named ``rule`` left out (or made too strict; "atomic": no check that the token stays one
+    id inside a chunk); ``None``: every rule as the text states it."""
     from vlm2vla_lab.models.logprobs import atomic_in_actions
 
     def codec(tokenizer, order):
@@ -183,8 +184,9 @@ def codec_leaving_out(rule):
                 continue
             if "\ufffd" in t or (rule != "overlap" and any(t in k or k in t for k in kept)):
                 continue
-            if tokenizer.encode(t, add_special_tokens=False) != [i] or not atomic_in_actions(
-                tokenizer, kept + [t], kept_ids + [i]
+            if rule != "atomic" and (
+                tokenizer.encode(t, add_special_tokens=False) != [i]
+                or not atomic_in_actions(tokenizer, kept + [t], kept_ids + [i])
             ):
                 continue
             kept.append(t)
@@ -208,25 +210,7 @@ def test_token_codec_accepts_correct_answers_and_rejects_wrong_ones():
     fails(exercises.check_token_codec(first_ten))
     fails(exercises.check_token_codec(lambda tok, order: (["a"] * 10, [NAN] * 10)))
 
-    def no_atomic_check(tok, order):
-        kept, ids = [], []
-        for i in map(int, order):
-            t = tok.decode([i])
-            if (
-                i in tok.all_special_ids
-                or not t.strip()
-                or t.strip().isdigit()
-                or set("[]-., \t\n") & set(t.strip())
-                or any(t in k or k in t for k in kept)
-            ):
-                continue
-            kept.append(t)
-            ids.append(i)
-            if len(kept) == 10:
-                break
-        return kept, ids
-
-    fails(exercises.check_token_codec(no_atomic_check), "cannot stand for a digit", "multi-byte")
+    fails(exercises.check_token_codec(codec_leaving_out("atomic")), "cannot stand for a digit", "splits or merges")
 
 
 def test_token_codec_refuses_each_rule_left_out_and_names_it():

@@ -285,7 +285,7 @@ def check_token_codec(fn) -> CheckResult:
         first = next(k for k, (a, b) in enumerate(zip(ids, want_ids)) if a != b)
         why = skip_reason(tok, ids[first], want_tokens[:first], want_ids[:first])
         if why is not None:
-            fault = f"id {ids[first]} ({tokens[first]!r}) cannot stand for a digit: it is {why}"
+            fault = f"id {ids[first]} ({tokens[first]!r}) cannot stand for a digit ({why})"
         else:
             fault = (
                 f"you skipped id {want_ids[first]} ({want_tokens[first]!r}), which can stand for a digit "
