@@ -276,6 +276,12 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
     fewer = towers[(towers["tower"] == "micro_base_reach_v10000x48000") & (towers["fit_episodes"] == 0)]
     fewer = fewer.groupby("approach")["near_error_cm"].mean()
     assert f"same reader missed ({fewer[0.5]:.2f} and {fewer[0.0]:.2f} cm)" in text
+    # the longer stage 1 (15,000 steps): read on approach states so far, the page says what they show
+    longer = towers[(towers["tower"] == "micro_base_reach_v15000x48000") & (towers["fit_episodes"] == 4500)]
+    on_approach = longer[longer["approach"] == 0.5].sort_values("seed")
+    assert len(on_approach) == 2 and on_approach["passes"].astype(bool).all()
+    near = " and ".join(f"{v:.2f}" for v in on_approach["near_error_cm"])
+    assert f"passes on approach states with both seeds, read by the same reader: {near} cm near the goal" in text
     heads = pd.read_csv(data / "vision_stage1_head_reader.csv")
     for _, row in heads.iterrows():
         cell = f"{row['error_cm']:.2f} / {row['near_error_cm']:.2f} / {row['near_within_capture']:.2f}"
