@@ -10,7 +10,6 @@ import pytest
 from vlm2vla_lab.data.annotators import RuleAnnotator
 from vlm2vla_lab.data.relabel import annotate_trajectory
 from vlm2vla_lab.evaluation import diagnose
-from vlm2vla_lab.policy.policies import HierarchicalPolicy
 from vlm2vla_lab.policy.verifiers import OracleVerifier
 from vlm2vla_lab.sim import KitchenEnv, run_expert
 from vlm2vla_lab.sim.tasks import TASKS
@@ -69,7 +68,7 @@ def test_limiting_stage_is_the_largest_gain():
 
 def _oracle_only(**kw):
     # every stage an oracle: the model is never called, so none is needed
-    return HierarchicalPolicy(None, None, verifier=OracleVerifier(), reuse_prefix=False, **kw)
+    return diagnose.OracleStagesPolicy(None, None, verifier=OracleVerifier(), reuse_prefix=False, **kw)
 
 
 @pytest.mark.parametrize(
@@ -122,7 +121,7 @@ def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
     model, processor = loader.load("micro")[:2]
 
     def factory(**kw):
-        return HierarchicalPolicy(
+        return diagnose.OracleStagesPolicy(
             model,
             processor,
             sampling=GREEDY,
@@ -183,7 +182,7 @@ def test_policy_diagnostic_end_to_end_on_the_micro_base(tmp_path):
     pd.testing.assert_frame_equal(again.items, d.items)
 
     # resumed from its work folder: nothing is generated or simulated again
-    class Exploding(HierarchicalPolicy):
+    class Exploding(diagnose.OracleStagesPolicy):
         def run_episode(self, *a, **k):
             raise AssertionError("an episode ran again")
 

@@ -408,3 +408,29 @@ def test_notebook_05s_suite_is_the_one_its_cached_rows_were_run_with():
         committed[row["policy"]] = row["fingerprint"]
     for name, factory in {**constrained, **free}.items():
         assert policy_fingerprint(factory) == committed[name], name
+
+
+def test_a_policy_spec_fingerprint_is_the_one_scheme_over_its_arguments_and_run_files(tmp_path):
+    """``policy_fingerprint`` of a ``make_policy`` factory is ``core.fingerprint.fingerprint`` of its
+    description (with the grammars' revision when constrained) and of its run folder's files; a
+    changed byte of the adapter changes it."""
+    import functools
+    import shutil
+
+    from vlm2vla_lab.core.fingerprint import fingerprint
+    from vlm2vla_lab.evaluation.closed_loop import make_policy, policy_fingerprint
+    from vlm2vla_lab.policy.constrained import GRAMMAR_REVISION
+    from vlm2vla_lab.training.recipes import shipped_policies
+
+    run = tmp_path / "vlm2vla"
+    shutil.copytree(shipped_policies()["vlm2vla"], run)
+    spec = functools.partial(make_policy, "hierarchical", run=str(run), constrained=True)
+    names = [n for n in ("config.json", "codec.json", "adapter/adapter_model.safetensors") if (run / n).exists()]
+    settings = sorted([("constrained", "True"), ("grammar_revision", repr(GRAMMAR_REVISION))])
+    expected = fingerprint(("make_policy", ("hierarchical",), settings), [(n, (run / n).read_bytes()) for n in names])
+    assert policy_fingerprint(spec) == expected and len(expected) == 16
+    weights = run / "adapter" / "adapter_model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 1
+    weights.write_bytes(bytes(data))
+    assert policy_fingerprint(spec) != expected

@@ -198,6 +198,26 @@ def test_garbage_output_is_retried_counted_and_falls_back_to_a_zero_action(tiny)
     env.close()
 
 
+def test_the_oracle_verdict_is_kept_only_when_asked_or_when_the_verifier_is_the_oracle(tiny):
+    """``Cycle.oracle``: the verdict itself under the oracle verifier; beside a model verifier (or
+    none) only with ``shadow_oracle=True``, and then the one ``OracleVerifier`` gives."""
+    model, processor = tiny
+    kw = dict(sampling=GREEDY, max_new_tokens={"actions": 24, "motion": 8, "subtasks": 24})
+
+    def cycles(**more):
+        env, obs, info = _env(max_steps=6)
+        log = HierarchicalPolicy(model, processor, **kw, **more).run_episode(env, obs, info, seed=0)
+        env.close()
+        return log.cycles
+
+    assert all(c.oracle is None for c in cycles())  # open loop, no shadow: nothing read from the simulator
+    shadow = cycles(shadow_oracle=True)
+    judged = cycles(verifier=OracleVerifier())
+    assert [c.oracle for c in shadow] == [False] * len(shadow)  # the expert's goal is never reached here
+    assert [c.oracle for c in judged] == [c.verified for c in judged] and all(c.verified is False for c in judged)
+    assert all(c.verified is None for c in shadow)  # no verifier: advanced after every chunk, unjudged
+
+
 def test_prefix_cache_reuse_gives_the_same_greedy_output(tiny):
     model, processor = tiny
     env, obs, _ = _env()
@@ -546,18 +566,28 @@ def _log_fields(log):
 
 
 @pytest.mark.parametrize(
-    "kind", ["hierarchical-oracle", "hierarchical-open-loop", "hierarchical-tokens", "reactive", "random"]
+    "kind",
+    ["hierarchical-oracle", "oracle-stages", "hierarchical-open-loop", "hierarchical-tokens", "reactive", "random"],
 )
 def test_the_plain_loop_is_the_coroutine_episode(tiny, codec, kind):
     """``closed_loop.rollout`` (reset, select_action, the harness's env.step, finish) gives the same
     record as the episode's generator driven alone (``run_episode``), sampled decoding included: the
     same subtasks, plans, chunks, verdicts, steps, frames and captions."""
+    from vlm2vla_lab.evaluation import diagnose
     from vlm2vla_lab.evaluation.closed_loop import rollout
 
     model, processor = tiny
     kw = dict(sampling=PAPER_SAMPLING, constrained=True, max_new_tokens={"motion": 12})
     make = {
         "hierarchical-oracle": lambda: HierarchicalPolicy(model, processor, verifier=OracleVerifier(), **kw),
+        "oracle-stages": lambda: diagnose.OracleStagesPolicy(
+            model,
+            processor,
+            verifier=OracleVerifier(),
+            subtask_oracle=diagnose.OracleSubtasks(),
+            plan_oracle=diagnose.OraclePlanner(),
+            **kw,
+        ),
         "hierarchical-open-loop": lambda: HierarchicalPolicy(model, processor, max_attempts=2, **kw),
         "hierarchical-tokens": lambda: HierarchicalPolicy(
             model, processor, representation="tokens", codec=codec, verifier=OracleVerifier(), **kw

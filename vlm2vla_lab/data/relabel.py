@@ -108,12 +108,11 @@ def _shard_rows(rows: list[dict]) -> list[dict]:
 def trajectory_fingerprint(traj: Trajectory) -> str:
     """A short hash of what a trajectory is (instruction, actions, frames): D_lan rows record it, so
     that a resumed ``relabel`` notices when an id now names a different trajectory."""
-    h = hashlib.blake2b(digest_size=12)
-    h.update(traj.instruction.encode("utf-8"))
-    h.update(np.ascontiguousarray(traj.actions, dtype=np.float64).tobytes())
-    h.update(repr(traj.images.shape).encode())
-    h.update(np.ascontiguousarray(traj.images).tobytes())
-    return h.hexdigest()
+    from ..core.fingerprint import fingerprint
+
+    actions = np.ascontiguousarray(traj.actions, dtype=np.float64).tobytes()
+    frames = np.ascontiguousarray(traj.images).tobytes()
+    return fingerprint(("trajectory", traj.instruction, traj.images.shape), (("actions", actions), ("frames", frames)))
 
 
 def annotator_settings(annotator) -> dict:

@@ -42,7 +42,8 @@ def trials_for(task: str, trials: int) -> int:
 
 def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
     """A policy: ``kind`` 'hierarchical' or 'reactive' (from a fine-tuning run folder), 'expert' or 'random'.
-    Extra keywords go to the policy (e.g. ``constrained=True``, ``verifier=OracleVerifier()``, ``name=``)."""
+    Extra keywords go to the policy (e.g. ``constrained=True``, ``verifier=OracleVerifier()``, ``name=``);
+    a hierarchical policy given oracle stages (``subtask_oracle=`` ...) is ``diagnose.OracleStagesPolicy``."""
     from ..policy import policies as P
 
     if kind == "expert":
@@ -60,6 +61,8 @@ def make_policy(kind: str, run: str | os.PathLike | None = None, **kw):
     )  # a LoRA adapter folded into its base: the same policy, generated faster
     representation = "tokens" if codec is not None else "language"
     cls = P.HierarchicalPolicy if kind == "hierarchical" else P.ReactivePolicy
+    if kind == "hierarchical" and {"subtask_oracle", "plan_oracle", "chunk_oracle"} & set(kw):
+        from .diagnose import OracleStagesPolicy as cls  # the policy diagnostic's oracle stages
     return cls(model, processor, representation=representation, codec=codec, **kw)
 
 
@@ -285,26 +288,20 @@ def policy_fingerprint(spec) -> str | None:
     same policy: for a ``make_policy`` factory, its arguments and its run folder's config, codec and
     weights; for a ``Policy`` object, its ``fingerprint`` attribute (the model policies hash their settings
     and weights; None, as for a policy without one: rows reused by name)."""
-    import hashlib
+    from ..core.fingerprint import fingerprint
+    from ..policy.policies import grammar_setting
 
     if not hasattr(spec, "func"):
         return getattr(spec, "fingerprint", None)
     kw = dict(spec.keywords or {})
     run = kw.pop("run", None)
-    if kw.get("constrained"):  # the grammars' language is part of what the policy is
-        from ..policy.constrained import GRAMMAR_REVISION
-
-        kw["grammar_revision"] = GRAMMAR_REVISION
-    h = hashlib.sha256(
-        repr((getattr(spec.func, "__name__", ""), spec.args, sorted((k, repr(v)) for k, v in kw.items()))).encode()
-    )
+    settings = sorted([(k, repr(v)) for k, v in kw.items()] + grammar_setting(kw.get("constrained", False)))
+    files = ()
     if run is not None:
         run = Path(run)
-        for name in ("config.json", "codec.json", "adapter/adapter_model.safetensors", "model/model.safetensors"):
-            if (run / name).exists():
-                h.update(name.encode())
-                h.update((run / name).read_bytes())
-    return h.hexdigest()[:16]
+        names = ("config.json", "codec.json", "adapter/adapter_model.safetensors", "model/model.safetensors")
+        files = [(name, (run / name).read_bytes()) for name in names if (run / name).exists()]
+    return fingerprint((getattr(spec.func, "__name__", ""), spec.args, settings), files)
 
 
 def _check_rows(path: Path, rows: list[dict], image_size: int, max_steps: int | None) -> None:

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.actions import AXES, DIRECTION_THRESHOLD, direction_label
+from ..policy.policies import HierarchicalPolicy
 from ..sim.scene import IMAGE_SIZE
 from ..sim.tasks import TASKS, get_task
 
@@ -139,7 +140,7 @@ def _rule():
 
 class OracleSubtasks:
     """The oracle's subtask list for an episode: the relabeled expert demonstration of the same task,
-    seed and trial (``expert_demo``), cached per episode. Called by ``HierarchicalPolicy`` with the
+    seed and trial (``expert_demo``), cached per episode. Called by ``OracleStagesPolicy`` with the
     environment it runs in."""
 
     def __init__(self, annotator=None):
@@ -194,7 +195,7 @@ def oracle_chunk(subtask: str, obs: dict, info: dict, gripper: float) -> list[li
 class OraclePlanner:
     """The oracle's motion plan for the current subtask: what the rule annotator writes
     (``RuleAnnotator.motion_plan``) for the displacement from the current state to the subtask's goal
-    (``subtask_goal``). Called by ``HierarchicalPolicy`` once per cycle."""
+    (``subtask_goal``). Called by ``OracleStagesPolicy`` once per cycle."""
 
     def __init__(self, annotator=None):
         self.annotator = annotator or _rule()
@@ -210,6 +211,36 @@ class OraclePlanner:
             from ..core.actions import describe_motion
 
             return describe_motion([goal], gripper)
+
+
+class OracleStagesPolicy(HierarchicalPolicy):
+    """The hierarchical policy with the oracles given in place of its stages, the model's elsewhere
+    (the rungs of ``rung_policies``); the other arguments are ``HierarchicalPolicy``'s.
+
+    Args:
+        subtask_oracle: ``f(env) -> list of subtasks`` used instead of the model's list
+            (``OracleSubtasks``).
+        plan_oracle: ``f(subtask, obs, info, subtasks, gripper) -> motion plan`` used instead of the
+            model's plan in every cycle (``OraclePlanner``).
+        chunk_oracle: ``f(subtask, obs, info, gripper) -> action chunk`` used instead of the model's
+            chunk (``oracle_chunk``: with both oracles above, the harness's own ceiling).
+    """
+
+    def __init__(self, *args, subtask_oracle=None, plan_oracle=None, chunk_oracle=None, **kw):
+        super().__init__(*args, **kw)
+        self.subtask_oracle, self.plan_oracle, self.chunk_oracle = subtask_oracle, plan_oracle, chunk_oracle
+
+    def _subtasks(self, env, obs, info, next_seed, in_distribution):
+        if self.subtask_oracle is None:
+            return (yield from super()._subtasks(env, obs, info, next_seed, in_distribution))
+        subtasks = list(self.subtask_oracle(env))
+        return subtasks, 0, repr(subtasks)
+
+    def _given_plan_and_chunk(self, subtasks, i, obs, info, gripper):
+        s = subtasks[i]
+        plan = self.plan_oracle(s, obs, info, subtasks, gripper) if self.plan_oracle is not None else None
+        chunk = self.chunk_oracle(s, obs, info, gripper) if self.chunk_oracle is not None else None
+        return plan, chunk
 
 
 # --- teacher-forced accuracy -----------------------------------------------------------------------
@@ -532,7 +563,8 @@ def policy_diagnostic(
         constrained, sampling: how the policy decodes (default: grammar-constrained, paper sampling);
             the verifier is the simulator's oracle, as in notebook 05.
         rungs: which closed-loop rungs to run (``RUNGS``); ``teacher=False`` skips the teacher-forced part.
-        policy_factory: instead of ``run``, a callable ``f(**kw) -> HierarchicalPolicy``.
+        policy_factory: instead of ``run``, a callable ``f(**kw) -> OracleStagesPolicy`` (``kw``: the
+            rung's oracles and name).
         max_steps: overrides each task's step budget (for quick runs).
         work_dir: a folder where each finished episode's rows are appended (``progress.jsonl``) as
             it finishes, so that an interrupted diagnostic resumes there; its settings are
@@ -554,10 +586,8 @@ def policy_diagnostic(
         model, processor, codec = load_run(run)
 
         def policy_factory(**kw):
-            from ..policy.policies import HierarchicalPolicy
-
             rep = "tokens" if codec is not None else "language"
-            return HierarchicalPolicy(
+            return OracleStagesPolicy(
                 model,
                 processor,
                 representation=rep,

@@ -105,6 +105,17 @@ def tokenizer_corpus(n_scenes: int = 1500, seed: int = 0) -> list[str]:
     return texts
 
 
+def pretraining_token_ids(processor, n_scenes: int = 2000) -> set[int]:
+    """The token ids the micro base's pretraining shows it as inputs: those of the mini-internet's
+    text (``world.mini_internet_text``). Fine-tuning trains the embedding rows of the others its rows
+    use (``trainer.new_token_ids``)."""
+    from .loader import tokenizer_of
+    from .world import mini_internet_text
+
+    tok = tokenizer_of(processor)
+    return {i for text in mini_internet_text(n_scenes) for i in tok(text, add_special_tokens=False)["input_ids"]}
+
+
 # --- the micro model ------------------------------------------------------------------------------
 
 

@@ -203,6 +203,16 @@ class Policy:
         yield  # a generator that asks for no generation
 
 
+def grammar_setting(constrained: bool) -> list[tuple[str, str]]:
+    """What a fingerprint adds for grammar-constrained decoding: the grammars' revision, since the
+    language they accept is part of what the policy is."""
+    if not constrained:
+        return []
+    from .constrained import GRAMMAR_REVISION
+
+    return [("grammar_revision", repr(GRAMMAR_REVISION))]
+
+
 class _ModelPolicy(Policy):
     def __init__(
         self,
@@ -238,9 +248,9 @@ class _ModelPolicy(Policy):
         """A short hash of what this policy is: its class, settings, codec, verifier and oracles (by
         type) and the model's weights. ``closed_loop.run_suite`` reuses a cached episode row only under the
         same one, so rows of another model under the same policy name are run again. Computed on first use."""
-        import hashlib
-
         import torch
+
+        from ..core.fingerprint import fingerprint
 
         def describe(value):
             if value is None or isinstance(
@@ -254,15 +264,12 @@ class _ModelPolicy(Policy):
             for k, v in vars(self).items()
             if k not in ("generate", "_oracle", "_calls", "fingerprint", "_episode")
         )
-        if self.constrained:
-            from .constrained import GRAMMAR_REVISION
-
-            settings.append(("grammar_revision", repr(GRAMMAR_REVISION)))
-        h = hashlib.sha256(repr((type(self).__name__, settings)).encode())
-        for key, tensor in sorted(self.generate.model.state_dict().items()):
-            h.update(key.encode())
-            h.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
-        return h.hexdigest()[:16]
+        settings += grammar_setting(self.constrained)
+        weights = (
+            (key, tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+            for key, tensor in sorted(self.generate.model.state_dict().items())
+        )
+        return fingerprint((type(self).__name__, settings), weights)
 
     def _temperature(self, first: float, attempt: int) -> float:
         """A greedy stage resamples its retries at ``retry_temperature`` (greedy would repeat itself)."""
@@ -334,13 +341,12 @@ class HierarchicalPolicy(_ModelPolicy):
         max_attempts: cycles spent on one subtask before moving on even if the verifier says no.
         reuse_prefix: share the image prefix's key/value cache between the motion and action prompts.
         in_distribution: picks the subtask temperature; None asks the task (``Task.in_distribution``).
-        shadow_oracle: also record the oracle's verdict, to measure a verifier's agreement with it.
-        subtask_oracle: ``f(env) -> list of subtasks`` used instead of the model's list (the policy
-            diagnostic's 'oracle subtasks', ``diagnose.OracleSubtasks``).
-        plan_oracle: ``f(subtask, obs, info, subtasks, gripper) -> motion plan`` used instead of the
-            model's plan in every cycle (``diagnose.OraclePlanner``).
-        chunk_oracle: ``f(subtask, obs, info, gripper) -> action chunk`` used instead of the model's
-            chunk (``diagnose.subtask_goal``: with both oracles above, the harness's own ceiling).
+        shadow_oracle: also record the simulator oracle's verdict beside another verifier's
+            (``Cycle.oracle``), to measure their agreement (``tables.verifier_agreement``); off by
+            default, since it reads the simulator's ground truth on every cycle.
+
+    The policy diagnostic's oracle stages (``diagnose.OracleStagesPolicy``) override ``_subtasks``
+    and ``_given_plan_and_chunk``; here they are the model's.
     """
 
     name = "VLM2VLA"
@@ -358,12 +364,9 @@ class HierarchicalPolicy(_ModelPolicy):
         max_retries: int = 2,
         max_attempts: int = 3,
         reuse_prefix: bool = True,
-        shadow_oracle: bool = True,
+        shadow_oracle: bool = False,
         name: str | None = None,
         max_new_tokens: dict | None = None,
-        subtask_oracle: Callable | None = None,
-        plan_oracle: Callable | None = None,
-        chunk_oracle: Callable | None = None,
     ):
         super().__init__(
             model,
@@ -378,8 +381,15 @@ class HierarchicalPolicy(_ModelPolicy):
             max_new_tokens,
         )
         self.verifier, self.max_attempts, self.shadow_oracle = verifier, int(max_attempts), shadow_oracle
-        self.subtask_oracle, self.plan_oracle, self.chunk_oracle = subtask_oracle, plan_oracle, chunk_oracle
         self._oracle = OracleVerifier()
+
+    def _subtasks(self, env, obs: dict, info: dict, next_seed, in_distribution: bool):
+        """App. C.4's first stage as generation requests: (subtasks, retries, raw text) from o_0."""
+        return (yield from self._subtask_steps(obs["image"], info["instruction"], next_seed, in_distribution))
+
+    def _given_plan_and_chunk(self, subtasks: list, i: int, obs: dict, info: dict, gripper: float):
+        """A motion plan and an action chunk to use instead of the model's (None: the model's)."""
+        return None, None
 
     def _subtask_steps(self, image, instruction: str, next_seed, in_distribution: bool = True):
         s = self.sampling
@@ -468,24 +478,18 @@ class HierarchicalPolicy(_ModelPolicy):
         with the oracle's beside it when asked); whether to advance to the next subtask."""
         nxt = subtasks[i + 1] if i + 1 < len(subtasks) else None
         judge = (subtasks[i], nxt, before, after, info)
-        if isinstance(self.verifier, OracleVerifier):
-            cyc.verified = cyc.oracle = self.verifier(*judge)
-            return cyc.verified is not False  # None: the subtask cannot be judged, so move on
-        cyc.oracle = self._oracle(*judge) if self.shadow_oracle else None
-        if self.verifier is None:
-            return True  # no verifier: advance after every chunk
-        try:
-            cyc.verified = bool(self.verifier(*judge))
-        except VerifierParseError as exc:
-            cyc.verified, cyc.error = None, f"verifier: {exc}"
-            return False
-        return cyc.verified
-
-    def _oracle_plan_and_chunk(self, subtasks: list, i: int, obs: dict, info: dict, gripper: float):
-        """The diagnostic's oracle plan and chunk for subtask ``i`` (None where there is no oracle)."""
-        plan = self.plan_oracle(subtasks[i], obs, info, subtasks, gripper) if self.plan_oracle is not None else None
-        chunk = self.chunk_oracle(subtasks[i], obs, info, gripper) if self.chunk_oracle is not None else None
-        return plan, chunk
+        advance = True  # no verifier: advance after every chunk
+        if self.verifier is not None:
+            try:
+                cyc.verified = self.verifier(*judge)
+                advance = cyc.verified is not False  # None: the subtask cannot be judged, so move on
+            except VerifierParseError as exc:
+                cyc.verified, cyc.error, advance = None, f"verifier: {exc}", False
+        if getattr(self.verifier, "reads_state", False):
+            cyc.oracle = cyc.verified  # the verifier is the oracle
+        elif self.shadow_oracle:
+            cyc.oracle = self._oracle(*judge)
+        return advance
 
     # --- LeRobot's shape: the harness steps the environment -----------------------------------------
 
@@ -507,13 +511,7 @@ class HierarchicalPolicy(_ModelPolicy):
         once every subtask is done."""
         ep = self._episode
         if ep.log is None:
-            if self.subtask_oracle is not None:
-                subtasks, retries = list(self.subtask_oracle(ep.env)), 0
-                raw = repr(subtasks)
-            else:
-                subtasks, retries, raw = self.drive(
-                    self._subtask_steps(obs["image"], info["instruction"], ep.next_seed, ep.in_distribution)
-                )
+            subtasks, retries, raw = self.drive(self._subtasks(ep.env, obs, info, ep.next_seed, ep.in_distribution))
             ep.log = EpisodeLog(plan_text=raw, subtasks=subtasks, subtask_retries=retries)
         subtasks = ep.log.subtasks
         while True:
@@ -522,7 +520,7 @@ class HierarchicalPolicy(_ModelPolicy):
             if ep.i >= len(subtasks):
                 return None
             if ep.cycle is None:  # a new inference cycle: motion plan, then the chunk conditioned on it
-                plan, chunk = self._oracle_plan_and_chunk(subtasks, ep.i, obs, info, ep.gripper)
+                plan, chunk = self._given_plan_and_chunk(subtasks, ep.i, obs, info, ep.gripper)
                 ep.cycle = self.drive(
                     self._cycle_steps(obs["image"], subtasks[ep.i], ep.next_seed, ep.gripper, plan, chunk)
                 )
@@ -554,19 +552,13 @@ class HierarchicalPolicy(_ModelPolicy):
         next_seed = seed_stream(seed)
         if in_distribution is None:
             in_distribution = env.task.in_distribution
-        if self.subtask_oracle is not None:
-            subtasks = list(self.subtask_oracle(env))
-            sub_retries, raw = 0, repr(subtasks)
-        else:
-            subtasks, sub_retries, raw = yield from self._subtask_steps(
-                obs["image"], info["instruction"], next_seed, in_distribution
-            )
+        subtasks, sub_retries, raw = yield from self._subtasks(env, obs, info, next_seed, in_distribution)
         log = EpisodeLog(plan_text=raw, subtasks=subtasks, subtask_retries=sub_retries)
         roll = Rollout(env, obs, info, record)
         i, attempts, gripper = 0, 0, 1.0
         while i < len(subtasks) and not roll.done:
             before = roll.obs
-            plan, chunk = self._oracle_plan_and_chunk(subtasks, i, before, roll.info, gripper)
+            plan, chunk = self._given_plan_and_chunk(subtasks, i, before, roll.info, gripper)
             cyc = yield from self._cycle_steps(before["image"], subtasks[i], next_seed, gripper, plan=plan, chunk=chunk)
             for a in expand_chunk(cyc.actions):
                 cyc.steps += 1

@@ -89,6 +89,8 @@ class OracleVerifier:
     xy_tol: float = 0.015
     z_tol: float = 0.015
     name: str = "oracle"
+    #: it reads the simulator's state, not the image: its verdict is the oracle's (``Cycle.oracle``)
+    reads_state = True
 
     def __call__(self, subtask: str, next_subtask: str | None, before: dict, after: dict, info: dict) -> bool | None:
         from ..sim.expert import grasp_height

@@ -89,19 +89,19 @@ def lora_target_regex(model) -> str:
 
 
 def new_token_ids(processor, rows, n_scenes: int = 2000) -> list[int]:
-    """The token ids that the SFT ``rows`` use (prompt and completion text) and the mini-internet
-    never does (``world.mini_internet_text``): for the micro base, rows its pretraining never trained
-    as inputs, and only ever pushed down as outputs. A web-scale VLM has trained every English token;
+    """The token ids that the SFT ``rows`` use (prompt and completion text) and the micro base's
+    pretraining never shows as inputs (``micro.pretraining_token_ids``): rows it never trained as
+    inputs, and only ever pushed down as outputs. A web-scale VLM has trained every English token;
     our mini-internet is small, so the title-case step names, brackets and plan phrases of D_lan are
     new to the micro base, and LoRA alone (frozen embeddings) must steer hidden states onto random
     rows. Training just those rows (``TrainConfig.new_token_rows``) leaves every row MiniBench
     uses as the base had it."""
     from ..data.sft import completion_text, prompt_text
     from ..models.loader import tokenizer_of
-    from ..models.world import mini_internet_text
+    from ..models.micro import pretraining_token_ids
 
     tok = tokenizer_of(processor)
-    seen = {i for text in mini_internet_text(n_scenes) for i in tok(text, add_special_tokens=False)["input_ids"]}
+    seen = pretraining_token_ids(processor, n_scenes)
     used = {
         i
         for r in rows
