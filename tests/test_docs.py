@@ -251,37 +251,40 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
     towers = gate[gate["tower"] != "shipped base"]
     both = towers.groupby(["tower", "approach", "fit_episodes"])["passes"].agg(["all", "size"])
     held = both[both["all"] & (both["size"] >= 2)].reset_index()
-    # gate 4 asks for both seeds on both state sets: no stage 1 and reader has that yet, and the page
-    # says so with the cell that misses (the long `reach` stage 1, its reader fitted on 4,500 more episodes)
-    assert not any(held.groupby(["tower", "fit_episodes"])["approach"].nunique() == 2)
-    assert "**Gate 4 is missed, by 0.07 cm in one of its four cells.**" in page
+    # gate 4 asks for both seeds on both state sets: only the 15,000-step stage 1 with the reader
+    # fitted on 4,500 more episodes has that, and the page says so with its four cells
+    pairs = held.groupby(["tower", "fit_episodes"])["approach"].nunique()
+    assert list(pairs[pairs == 2].index) == [("micro_base_reach_v15000x48000", 4500)]
+    assert "**Gate 4 holds, in all four of its cells, with stage 1 for 15,000 steps.**" in page
+    from vlm2vla_lab.pretraining.pretrain import PRESETS
+
+    nxt = PRESETS["reach_long"]  # the next base is the recipe whose stage 1 passed
+    assert f"micro_base_reach_v{nxt.vision_steps}x{nxt.vision_scenes}" == pairs[pairs == 2].index[0][0]
+    text = " ".join(page.split())
+    longer = towers[(towers["tower"] == "micro_base_reach_v15000x48000") & (towers["fit_episodes"] == 4500)]
+    assert len(longer) == 4 and (longer["n_fit"] == 21420).all() and longer["passes"].astype(bool).all()
+    for approach, states in ((0.5, "on approach states"), (0.0, "on the plain walk")):
+        cells = longer[longer["approach"] == approach].sort_values("seed")
+        near = " and ".join(f"{v:.2f}" for v in cells["near_error_cm"])
+        within = " and ".join(f"{v:.0%}" for v in cells["near_within_capture"])
+        assert f"{near} cm near the goal {states} ({within} within" in text or (
+            f"{near} cm on the plain walk ({within})" in text
+        ), (near, within)
+    # the 10,000-step stage 1 missed by one cell, and the page names it
     gated = towers[(towers["tower"] == "micro_base_reach_v10000x48000") & (towers["fit_episodes"] == 4500)]
     missed = gated[~gated["passes"].astype(bool)]
     assert len(gated) == 4 and len(missed) == 1
     assert (
-        f"{missed.iloc[0]['near_error_cm'] - 2.0:.2f} cm" in page
-        and f"at {missed.iloc[0]['near_error_cm']:.2f} cm" in page
+        f"missed by {missed.iloc[0]['near_error_cm'] - 2.0:.2f} cm in one cell" in text
+        and f"approach states, {missed.iloc[0]['near_error_cm']:.2f} cm" in text
     )
     for _, row in gate.iterrows():  # every stage-1 row, and the shipped base's, is in section 3's tables
         cell = f"{row['error_cm']:.2f} / {row['near_error_cm']:.2f} / {row['near_within_capture']:.2f}"
         assert cell in page.replace("**", ""), cell
-    text = " ".join(page.split())
-    means = gated.groupby("approach")["near_error_cm"].agg(["mean", "size"])
-    assert (means["size"] == 2).all()
-    assert (
-        f"{means.loc[0.5, 'mean']:.2f} cm near the goal on approach states and {means.loc[0.0, 'mean']:.2f} cm on the plain walk"
-        in text
-    )
     assert "reader fitted on 21,420 states" in text and (gated["n_fit"] == 21420).all()
     fewer = towers[(towers["tower"] == "micro_base_reach_v10000x48000") & (towers["fit_episodes"] == 0)]
     fewer = fewer.groupby("approach")["near_error_cm"].mean()
-    assert f"same reader missed ({fewer[0.5]:.2f} and {fewer[0.0]:.2f} cm)" in text
-    # the longer stage 1 (15,000 steps): read on approach states so far, the page says what they show
-    longer = towers[(towers["tower"] == "micro_base_reach_v15000x48000") & (towers["fit_episodes"] == 4500)]
-    on_approach = longer[longer["approach"] == 0.5].sort_values("seed")
-    assert len(on_approach) == 2 and on_approach["passes"].astype(bool).all()
-    near = " and ".join(f"{v:.2f}" for v in on_approach["near_error_cm"])
-    assert f"passes on approach states with both seeds, read by the same reader: {near} cm near the goal" in text
+    assert f"same reader missed even the 10,000-step tokens ({fewer[0.5]:.2f} and {fewer[0.0]:.2f} cm)" in text
     heads = pd.read_csv(data / "vision_stage1_head_reader.csv")
     for _, row in heads.iterrows():
         cell = f"{row['error_cm']:.2f} / {row['near_error_cm']:.2f} / {row['near_within_capture']:.2f}"

@@ -233,11 +233,12 @@ PRESETS["grasp"] = replace(
 #: counter (``vision_near``): the poses of a grasp's last chunks, which scenes with the gripper anywhere in
 #: the reach seldom show. Stage 1 is gated on the perception probe (docs/vision.md, section 3).
 PRESETS["reach"] = replace(PRESETS["grasp"], name="micro_base_reach", vision_near=0.5)
-#: The 'reach' recipe with twice the stage 1 (10,000 steps on 48,000 scenes, the same 13 epochs): the
-#: stage 1 whose frozen tokens passed gate 4 on the approach states over two seeds, read by the
-#: transformer reader fitted on 21,420 states (docs/vision.md, section 3). Its stage-1 runs are
-#: ``experiments/stage1_gate.py --presets reach --vision-steps 10000 --vision-scenes 48000``'s; the next base.
-PRESETS["reach_long"] = replace(PRESETS["reach"], name="micro_base_reach_long", vision_steps=10000, vision_scenes=48000)
+#: The 'reach' recipe with three times the stage 1 (15,000 steps on 48,000 scenes, about 20 epochs):
+#: the stage 1 whose frozen tokens pass gate 4 in all four cells (approach states and the plain walk,
+#: two seeds), read by the transformer reader fitted on 21,420 states (docs/vision.md, section 3);
+#: at 10,000 steps seed 0 missed by 0.07 cm near the goal. Its stage-1 runs are
+#: ``experiments/stage1_gate.py --presets reach --vision-steps 15000 --vision-scenes 48000``'s; the next base.
+PRESETS["reach_long"] = replace(PRESETS["reach"], name="micro_base_reach_long", vision_steps=15000, vision_scenes=48000)
 
 
 # --- data --------------------------------------------------------------------------------------
