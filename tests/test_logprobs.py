@@ -212,3 +212,24 @@ def test_fig3_study_table(tiny_vlm, small_trajectories):
     wide = df.pivot_table(index="example_id", columns="representation", values="n_tokens")
     assert (wide["language"] == wide["least_likely"]).all()  # one codec token per digit
     assert np.allclose(df.logprob_sum, df.logprob_per_token * df.n_tokens)
+
+
+def test_the_committed_fig3_gaps_are_scipys_bootstrap_of_the_committed_logprobs():
+    """``figures/data/fig3_gaps.csv`` is ``gap_table`` (scipy's paired percentile bootstrap, the
+    teach preset's 2,000 resamples, seed 0) of the per-chunk log-probs it sits beside."""
+    import ast
+    from pathlib import Path
+
+    from vlm2vla_lab.models.logprobs import gap_table
+    from vlm2vla_lab.teaching.presets import notebook_settings
+
+    data = Path(__file__).resolve().parents[1] / "figures" / "data"
+    scores = pd.read_csv(data / "fig3_logprobs.csv")
+    committed = pd.read_csv(data / "fig3_gaps.csv")
+    again = gap_table(scores, n_boot=notebook_settings("01", "teach").n_boot, seed=0)
+    assert len(again) == len(committed) == 12
+    for (_, a), (_, c) in zip(again.iterrows(), committed.iterrows()):
+        assert (a["model"], a["vs"], a["measure"], a["n"]) == (c["model"], c["vs"], c["measure"], c["n"])
+        assert a["gap"] == pytest.approx(c["gap"], abs=1e-9)
+        for col in ("language_ci", "other_ci", "gap_ci"):
+            assert list(a[col]) == pytest.approx(ast.literal_eval(c[col]), abs=1e-9), col
