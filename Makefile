@@ -1,7 +1,7 @@
 # vlm2vla-lab: one-command setup, figures and tests.
 #   make figures   set up (if needed), then execute every notebook and write figures/ (PRESET=teach)
 #   make test      set up (if needed), then check the code with ruff and run the test suite (notebooks in the quick preset)
-#   make test-fast the same without the slow tier (notebooks, browser, faults, tests over about 10 s)
+#   make test-fast the same without the slow tier (notebooks, browser, faults, tests over about 3 s)
 #   make lab       set up (if needed), then open JupyterLab on notebooks/ (PRESET=quick for small runs)
 PYTHON ?= python3
 VENV   := .venv
