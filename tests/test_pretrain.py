@@ -324,11 +324,12 @@ def test_reach_preset_is_the_grasp_recipe_with_half_its_stage_one_scenes_near_an
     grasp, reach = PRESETS["grasp"], PRESETS["reach"]
     changed = {k for k in dataclasses.asdict(grasp) if getattr(grasp, k) != getattr(reach, k)}
     assert changed == {"name", "vision_near"} and reach.vision_near == 0.5 and grasp.vision_near == 0.0
-    # the next base: the same recipe with the stage 1 that passed gate 4 (twice the steps and scenes)
+    # the next base: the same recipe with the stage 1 that passed gate 4 (three times the steps on
+    # twice the scenes)
     long = PRESETS["reach_long"]
     changed = {k for k in dataclasses.asdict(reach) if getattr(reach, k) != getattr(long, k)}
     assert changed == {"name", "vision_steps", "vision_scenes"}
-    assert (long.vision_steps, long.vision_scenes) == (2 * reach.vision_steps, 2 * reach.vision_scenes)
+    assert (long.vision_steps, long.vision_scenes) == (3 * reach.vision_steps, 2 * reach.vision_scenes)
 
 
 def test_tune_steps_extend_a_finished_run_with_the_tower_training(tmp_path):
