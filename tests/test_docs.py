@@ -437,6 +437,10 @@ def test_the_readmes_perception_numbers_are_the_probes_rows():
     assert f"tokens place the carrot {tokens:.1f} cm off" in text
     assert f"same pixels gets within {cnn:.1f} cm" in text
     assert f"measured {CAPTURE_RADIUS_CM:.1f} cm capture radius" in text
+    results = " ".join((ROOT / "docs" / "results.md").read_text().split())
+    share = probe[probe["quantity"] == "carrot - gripper (x, y)"].set_index("reader")["within_capture"]
+    assert f"and {tokens:.1f} cm (two transformer layers), {share['frozen image tokens, transformer']:.0%}" in results
+    assert f"64 px pixels: {cnn:.1f} cm ({share['pixels, small CNN']:.0%} within)" in results
 
 
 def test_the_readmes_retention_and_transfer_sentences_are_the_data():
