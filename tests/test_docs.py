@@ -291,6 +291,23 @@ def test_the_vision_page_reads_its_numbers_from_the_committed_rows():
         assert cell in page.replace("**", ""), cell
 
 
+def test_the_base_bars_shipped_row_is_the_data():
+    """docs/vision.md's numbers for the shipped base on MiniBench with pointing are
+    figures/data/vision_base_bar.csv's (``experiments/base_bar.py micro``)."""
+    import pandas as pd
+
+    bar = pd.read_csv(ROOT / "figures" / "data" / "vision_base_bar.csv").set_index(["scope", "name"])["accuracy"]
+    text = " ".join((ROOT / "docs" / "vision.md").read_text().split())
+    points = bar[("family", "point")], bar[("family", "point_gripper")]
+    assert max(points) == 0.0 and "(no point within 0.05)" in text
+    assert (
+        f"{bar[('overall', 'overall')]:.3f} overall, pointing {bar[('category', 'pointing')]:.2f} (no point within "
+        f"0.05), 'nearest' {bar[('family', 'nearest')]:.2f}, spatial {bar[('category', 'spatial')]:.2f}, "
+        f"pictures {bar[('category', 'pictures')]:.2f}" in text
+    )
+    assert bar[("overall", "overall")] < 0.85 and bar[("category", "spatial")] < 0.75  # 'misses every line'
+
+
 def _api_faults(source: str) -> list[str]:
     """What a Python block gets wrong about the package's API, parsed rather than run: an imported
     name that ``vlm2vla_lab`` does not define, an attribute of one of its modules or classes that is
